@@ -1,0 +1,9 @@
+"""slc2: SLC2-SLAM, semantic-guided loop closure with shared latent codes for NeRF SLAM.
+
+Layers (imports point down): cli -> eval / slam -> loop -> model -> ops -> data, geometry, _backend.
+Conventions (poses, cameras, quaternions) are written once in :mod:`slc2.geometry`.
+"""
+
+from ._version import __version__
+
+__all__ = ["__version__"]

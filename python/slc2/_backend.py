@@ -1,0 +1,176 @@
+"""Loading the native module and choosing an implementation per kernel family.
+
+Families and their implementations:
+
+* ``hashgrid``, ``raysample``: ``torch`` (pure-torch twin, always there), ``cpu`` (native OpenMP kernel),
+  ``cuda`` (native CUDA kernel; needs a CUDA build of the module *and* a CUDA device in torch).
+* ``posegraph``: ``torch`` (sparse Gauss-Newton/LM in torch), ``ceres`` (native Ceres core),
+  ``pypose`` (PyPose's LM, the paper's optimiser; a reference for small graphs).
+
+``SLC2_BACKEND=torch`` hides the native module everywhere (every family falls back to ``torch``).
+``SLC2_NATIVE_DIR=DIR`` loads ``_native*.so`` from a CMake build folder instead of the installed package
+(for developing the kernels without reinstalling).
+"""
+
+from __future__ import annotations
+
+import functools
+import glob
+import importlib
+import importlib.util
+import os
+import sys
+import warnings
+from dataclasses import dataclass, field
+from types import ModuleType
+
+FAMILIES = ("hashgrid", "raysample", "posegraph")
+
+
+@dataclass(frozen=True)
+class NativeStatus:
+    """What loading ``slc2._native`` gave: the module (or None), where from, and why not."""
+
+    module: ModuleType | None
+    path: str | None
+    error: str | None
+    features: dict = field(default_factory=dict)
+
+    @property
+    def loaded(self) -> bool:
+        return self.module is not None
+
+
+def _forced_torch() -> bool:
+    return os.environ.get("SLC2_BACKEND", "").strip().lower() == "torch"
+
+
+def _load_from_dir(path: str) -> ModuleType:
+    hits = sorted(glob.glob(os.path.join(path, "_native*.so")) + glob.glob(os.path.join(path, "_native*.pyd")))
+    if not hits:
+        raise ImportError(f"SLC2_NATIVE_DIR={path!r} holds no _native*.so")
+    spec = importlib.util.spec_from_file_location("slc2._native", hits[0])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    sys.modules["slc2._native"] = mod
+    return mod
+
+
+@functools.lru_cache(maxsize=None)
+def native() -> NativeStatus:
+    """Load the native module once per process; never raises."""
+    if _forced_torch():
+        return NativeStatus(None, None, "disabled by SLC2_BACKEND=torch")
+    try:
+        dev_dir = os.environ.get("SLC2_NATIVE_DIR")
+        mod = _load_from_dir(dev_dir) if dev_dir else importlib.import_module("slc2._native")
+    except ImportError as exc:
+        warnings.warn(
+            f"slc2: native module unavailable ({exc}); using the pure-torch fallbacks for every kernel",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return NativeStatus(None, None, str(exc))
+    return NativeStatus(mod, getattr(mod, "__file__", None), None, dict(mod.features))
+
+
+def native_module() -> ModuleType | None:
+    """The loaded native module, or None."""
+    return native().module
+
+
+def has_native(family: str) -> bool:
+    """Whether the native module carries the kernels of ``family``."""
+    _check_family(family)
+    st = native()
+    return st.loaded and family in st.features.get("parts", [])
+
+
+@functools.lru_cache(maxsize=None)
+def _torch_cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def cuda_usable() -> bool:
+    """A CUDA build of the native module and a CUDA device torch can use."""
+    st = native()
+    return st.loaded and bool(st.features.get("cuda")) and _torch_cuda()
+
+
+def _pypose_available() -> bool:
+    return importlib.util.find_spec("pypose") is not None
+
+
+def available(family: str) -> list[str]:
+    """Implementations of ``family`` usable in this process, fallback first."""
+    _check_family(family)
+    if family == "posegraph":
+        impls = ["torch"]
+        if has_native("posegraph") and native().features.get("ceres"):
+            impls.append("ceres")
+        if _pypose_available():
+            impls.append("pypose")
+        return impls
+    impls = ["torch"]
+    if has_native(family):
+        impls.append("cpu")
+        if cuda_usable():
+            impls.append("cuda")
+    return impls
+
+
+def default(family: str, device: str = "cpu") -> str:
+    """The implementation used for ``family`` on tensors of ``device`` ("cpu" or "cuda")."""
+    impls = available(family)
+    if family == "posegraph":
+        return "ceres" if "ceres" in impls else "torch"
+    if device.startswith("cuda"):
+        return "cuda" if "cuda" in impls else "torch"
+    return "cpu" if "cpu" in impls else "torch"
+
+
+def resolve(family: str, requested: str | None, device: str = "cpu") -> str:
+    """Check a user's ``backend=`` choice (None or "auto" picks the default); clear error if unusable."""
+    if requested is None or requested == "auto":
+        return default(family, device)
+    impls = available(family)
+    if requested not in impls:
+        why = native().error or "the native module was built without it"
+        raise ValueError(
+            f"backend {requested!r} is not available for {family} (available: {', '.join(impls)}; {why})"
+        )
+    return requested
+
+
+def _check_family(family: str) -> None:
+    if family not in FAMILIES:
+        raise ValueError(f"unknown kernel family {family!r} (known: {', '.join(FAMILIES)})")
+
+
+def report() -> dict:
+    """Everything ``slc2 info --json`` prints."""
+    import torch
+
+    from ._version import __version__
+
+    st = native()
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    return {
+        "version": __version__,
+        "python": sys.version.split()[0],
+        "torch": {
+            "version": torch.__version__,
+            "device": dev,
+            "cuda_available": torch.cuda.is_available(),
+            "num_threads": torch.get_num_threads(),
+        },
+        "native": {
+            "loaded": st.loaded,
+            "path": st.path,
+            "error": st.error,
+            "features": st.features,
+        },
+        "backends": {f: {"available": available(f), "default": default(f, dev)} for f in FAMILIES},
+    }

@@ -1,0 +1,93 @@
+"""Rigid transforms in numpy: quaternions (x, y, z, w), rotation matrices and 4x4 poses.
+
+Batched: every function takes ``[..., 4]`` quaternions / ``[..., 3, 3]`` rotations / ``[..., 4, 4]`` poses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``[..., 4]`` (x, y, z, w) to rotation matrices ``[..., 3, 3]``.
+
+    The quaternion is normalised first; a zero quaternion raises ``ValueError``.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12) or not np.all(np.isfinite(n)):
+        raise ValueError("quat_to_rotmat: zero-norm or non-finite quaternion")
+    x, y, z, w = np.moveaxis(q / n, -1, 0)
+    r = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return r.reshape(q.shape[:-1] + (3, 3))
+
+
+def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``[..., 3, 3]`` to unit quaternions ``[..., 4]`` (x, y, z, w) with ``w >= 0``.
+
+    Uses the largest-diagonal branch (Shepperd's method) so it is stable near 180 degrees.
+    """
+    r = np.asarray(r, dtype=np.float64)
+    flat = r.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 4))
+    for i, m in enumerate(flat):
+        tr = m[0, 0] + m[1, 1] + m[2, 2]
+        k = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))
+        if k == 0:
+            s = 2.0 * np.sqrt(max(tr + 1.0, 1e-300))
+            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+        elif k == 1:
+            s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
+            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+        elif k == 2:
+            s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
+            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        else:
+            s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
+            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+        q = np.asarray(q)
+        q /= np.linalg.norm(q)
+        out[i] = -q if q[3] < 0 else q
+    return out.reshape(r.shape[:-2] + (4,))
+
+
+def pose_from_tq(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Translation ``[..., 3]`` and quaternion ``[..., 4]`` (x, y, z, w) to a pose ``[..., 4, 4]``."""
+    t = np.asarray(t, dtype=np.float64)
+    rot = quat_to_rotmat(q)
+    out = np.zeros(rot.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def pose_to_tq(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A pose ``[..., 4, 4]`` (or ``[..., 3, 4]``) to translation ``[..., 3]`` and quaternion ``[..., 4]``."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return pose[..., :3, 3].copy(), rotmat_to_quat(pose[..., :3, :3])
+
+
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of rigid poses ``[..., 4, 4]`` (transpose the rotation; no general matrix inverse)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    rt = np.swapaxes(pose[..., :3, :3], -1, -2)
+    out = np.zeros(pose.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, pose[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
+    """Angle (degrees) of rotations ``[..., 3, 3]``, from the trace, clipped for round-off."""
+    r = np.asarray(r, dtype=np.float64)
+    c = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))

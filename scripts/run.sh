@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# scripts/run.sh: install whatever is missing, then run one job. Safe to re-run: each step is skipped
+# when its result is already there (Debian packages, .venv, Python packages, an up-to-date slc2 build).
+#
+#   bash scripts/run.sh setup          install only
+#   bash scripts/run.sh demo [ARGS]    install, then `slc2 demo` on the built-in synthetic scene
+#   bash scripts/run.sh test [ARGS]    install, then the test suite (ARGS go to pytest)
+#
+# Environment: PYTHON (interpreter for the venv, default python3), SLC2_CUDA (AUTO/ON/OFF; OFF by default
+# where no NVIDIA driver is present, since CUDA kernels without a GPU only cost build time; the test suite
+# still compiles them once where nvcc exists).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$(pwd)
+VENV="$ROOT/.venv"
+PY="${PYTHON:-python3}"
+job="${1:-setup}"
+shift || true
+
+log() { printf '[slc2 setup] %s\n' "$*" >&2; }
+
+have_gpu() { command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; }
+
+# ---- Debian packages --------------------------------------------------------------------------------
+apt_pkgs=(libceres-dev libeigen3-dev libusb-1.0-0 libgomp1 g++ cmake)
+if ! "$PY" -c 'import ensurepip' >/dev/null 2>&1; then apt_pkgs+=(python3-venv); fi
+if ! "$PY" -c 'import sysconfig, os, sys; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))'; then
+  apt_pkgs+=(python3-dev)
+fi
+missing=()
+for p in "${apt_pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  log "installing Debian packages: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# ---- virtual environment and Python dependencies ----------------------------------------------------
+if [ ! -x "$VENV/bin/python" ]; then
+  log "creating $VENV"
+  "$PY" -m venv "$VENV"
+fi
+VPY="$VENV/bin/python"
+pipi() { "$VPY" -m pip install -q --disable-pip-version-check "$@"; }
+
+if have_gpu; then torch_req="torch"; o3d_req="open3d"; else torch_req="torch==2.13.0"; o3d_req="open3d-cpu"; fi
+if ! "$VPY" -c 'import torch' >/dev/null 2>&1; then
+  log "installing $torch_req"
+  pipi "$torch_req"
+fi
+if ! "$VPY" -c 'import open3d' >/dev/null 2>&1; then
+  log "installing $o3d_req"
+  pipi "$o3d_req"
+fi
+# Build tools live in the venv so that the build needs no isolated environment (keeps rebuilds incremental).
+if ! "$VPY" -c 'import scikit_build_core, pybind11, ninja' >/dev/null 2>&1; then
+  log "installing build tools"
+  pipi "scikit-build-core>=0.10" "pybind11>=2.12" ninja
+fi
+
+# ---- slc2 itself ----------------------------------------------------------------------------------
+if ! have_gpu; then export SLC2_CUDA="${SLC2_CUDA:-OFF}"; fi
+stamp_now=$( (cat pyproject.toml CMakeLists.txt; find csrc python -type f \( -name '*.py' -o -name '*.cpp' -o -name '*.h' -o -name '*.cu' -o -name '*.cuh' \) -print0 | sort -z | xargs -0 cat; echo "cuda=${SLC2_CUDA:-AUTO}") | sha256sum | cut -d' ' -f1)
+stamp_file="$VENV/.slc2-build-stamp"
+if [ ! -f "$stamp_file" ] || [ "$(cat "$stamp_file")" != "$stamp_now" ] || ! "$VPY" -c 'import slc2, pytest, evo' >/dev/null 2>&1; then
+  log "building and installing slc2 (SLC2_CUDA=${SLC2_CUDA:-AUTO})"
+  pipi --no-build-isolation ".[test]"
+  echo "$stamp_now" > "$stamp_file"
+fi
+
+case "$job" in
+  setup) log "ready: $VENV/bin/slc2" ;;
+  demo) exec "$VENV/bin/slc2" demo "$@" ;;
+  test) exec "$VPY" -m pytest -q -ra tests "$@" ;;
+  *) log "unknown job '$job' (setup, demo, test)"; exit 2 ;;
+esac
