@@ -1,5 +1,11 @@
-"""RGB-D datasets behind one interface (:class:`Frame`), and the built-in synthetic world."""
+"""RGB-D datasets behind one interface (:class:`Frame`), and the built-in synthetic world.
 
+>>> ds = open_dataset("path/to/7scenes-redkitchen")       # kind detected from the layout
+>>> f = ds[0]; f.rgb.shape, f.depth.dtype, f.K, f.pose
+"""
+
+from .dataset import FrameFiles, RGBDDataset, detect_kind, open_dataset
+from .errors import DatasetError
 from .frame import DatasetInfo, Frame
 
-__all__ = ["DatasetInfo", "Frame"]
+__all__ = ["DatasetError", "DatasetInfo", "Frame", "FrameFiles", "RGBDDataset", "detect_kind", "open_dataset"]

@@ -21,6 +21,8 @@ class Frame:
         semantics: ``int32 [H, W]`` class ids, -1 unknown; None where the dataset has no labels.
         pose: ground-truth ``float64 [4, 4]`` camera-to-world (OpenCV axes), or None where unknown/invalid.
             For evaluation only: the SLAM core never reads it.
+        source_index: index of the frame in the dataset's full file list (before start, stride and skipped
+            frames), e.g. the ``XXXXXX`` of a 7-Scenes file name; -1 where not from a file list.
     """
 
     index: int
@@ -30,6 +32,7 @@ class Frame:
     K: np.ndarray
     semantics: np.ndarray | None = None
     pose: np.ndarray | None = None
+    source_index: int = -1
 
     @property
     def size(self) -> tuple[int, int]:
@@ -48,7 +51,11 @@ class DatasetInfo:
         bounds: scene bounds ``float64 [2, 3]`` (min, max corner) in metres, or None if unknown.
         mesh_path: ground-truth mesh, or None.
         depth_scale: raw depth units per metre as stored on disk (informational).
-        skipped: ``(index, reason)`` of frames dropped by the bad-frame policy, for the run report.
+        skipped: ``(index, reason)`` of frames dropped by the bad-frame policy, for the run report
+            (``index`` is the source index, see :attr:`Frame.source_index`).
+        invalid_poses: ``(index, reason)`` of frames kept with ``pose=None`` because their ground-truth pose
+            was not finite or not rigid.
+        extra: format-specific metadata (e.g. the synthetic world's ``scene.json``).
     """
 
     name: str
@@ -58,3 +65,5 @@ class DatasetInfo:
     mesh_path: Path | None = None
     depth_scale: float = 1.0
     skipped: list[tuple[int, str]] = field(default_factory=list)
+    invalid_poses: list[tuple[int, str]] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)

@@ -1,0 +1,81 @@
+"""``slc2 synth``: generate the built-in synthetic RGB-D world (Replica layout + semantics + GT mesh)."""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+
+from ..cli import CLIError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="generate a synthetic RGB-D sequence with semantics and loops",
+        description="Generate a deterministic indoor scene and a looping RGB-D sequence through it, written in "
+        "the Replica layout (results/, traj.txt) plus semantic/, mesh.ply and scene.json.",
+    )
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes; default 0)")
+    p.add_argument("--rooms", type=int, default=2, help="number of rooms joined by doorways (default 2)")
+    p.add_argument("--frames", type=int, default=300, help="number of frames (default 300)")
+    p.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
+    p.add_argument("--noise", default="none",
+                   help="sensor noise: a preset (none, light, kinect) or key=value pairs among depth_sigma, "
+                   "holes, grazing_deg, color_sigma, max_depth, e.g. 'depth_sigma=1,holes=0.01' (default none)")
+    p.add_argument("--second-pass", action="store_true", help="fly the second half of the frames in reverse")
+    p.add_argument("--ssaa", type=int, default=1, help="colour supersampling per axis (default 1)")
+    p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=run)
+
+
+def parse_noise(text: str):
+    """A preset name or ``key=value,...`` into a SensorNoise; CLIError naming a bad key or value."""
+    from dataclasses import fields
+
+    from ..data.synth import PRESETS, SensorNoise
+
+    if text in PRESETS:
+        return PRESETS[text]
+    known = {f.name for f in fields(SensorNoise)}
+    vals = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise CLIError(f"--noise: {item!r} is neither a preset ({', '.join(PRESETS)}) nor key=value")
+        if key not in known:
+            raise CLIError(f"--noise: unknown key {key!r} (known: {', '.join(sorted(known))})")
+        try:
+            vals[key] = float(value)
+        except ValueError:
+            raise CLIError(f"--noise: {key}={value!r} is not a number") from None
+        if vals[key] < 0:
+            raise CLIError(f"--noise: {key} must be >= 0")
+    return SensorNoise(**vals)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..data.synth import SynthConfig, synthesize
+
+    m = re.fullmatch(r"(\d+)[xX](\d+)", args.size.strip())
+    if not m:
+        raise CLIError(f"--size: expected WxH such as 320x240, got {args.size!r}")
+    cfg = SynthConfig(seed=args.seed, rooms=args.rooms, frames=args.frames, width=int(m.group(1)),
+                      height=int(m.group(2)), noise=parse_noise(args.noise), second_pass=args.second_pass,
+                      ssaa=args.ssaa)
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise CLIError(f"--out {out} already exists (use --force to replace it)")
+    t0 = time.perf_counter()
+    synthesize(out, cfg, overwrite=args.force, quiet=args.quiet)
+    if not args.quiet:
+        print(f"slc2 synth: wrote {cfg.frames} frames to {out} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0

@@ -1,0 +1,203 @@
+"""g2o pose-graph files: ``VERTEX_SE3:QUAT``, ``EDGE_SE3:QUAT`` and ``FIX`` (R. Kuemmerle et al.,
+"g2o: A general framework for graph optimization", ICRA 2011).
+
+Lines::
+
+    VERTEX_SE3:QUAT id x y z qx qy qz qw
+    EDGE_SE3:QUAT i j x y z qx qy qz qw  I11 I12 ... I16  I22 ... I26  ...  I66   (21 upper-triangular entries,
+                                                                                 translation block first)
+    FIX id [id ...]
+
+This module only parses and writes arrays (:class:`G2OGraph`); ``slc2.ops.posegraph.PoseGraph.from_g2o``
+builds an optimisable graph from them (data sits below ops in the layers). A malformed line raises :class:`G2OFormatError` naming the file and line. Lines with any other tag
+are never skipped silently: by default they raise one error listing every unknown tag with its first line;
+``unknown="warn"`` reads the known lines and emits one warning listing them instead.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+VERTEX = "VERTEX_SE3:QUAT"
+EDGE = "EDGE_SE3:QUAT"
+FIX = "FIX"
+
+_TRIU = np.triu_indices(6)
+
+
+class G2OFormatError(ValueError):
+    """A g2o file that cannot be read; the message names the file and (where known) the line."""
+
+
+@dataclass
+class G2OGraph:
+    """The arrays of a g2o file; nodes are in increasing id order.
+
+    Attributes:
+        poses: ``[N, 7]`` (t, quat xyzw). node_ids: ``[N]`` the file's vertex ids.
+        edge_i, edge_j: ``[M]`` node *indices* (into ``poses``). measurements: ``[M, 7]``.
+        information: ``[M, 6, 6]`` symmetric. fixed: indices of ``FIX``-ed nodes.
+    """
+
+    poses: np.ndarray
+    edge_i: np.ndarray
+    edge_j: np.ndarray
+    measurements: np.ndarray
+    information: np.ndarray
+    fixed: tuple[int, ...] = ()
+    node_ids: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self):
+        if self.node_ids is None:
+            self.node_ids = np.arange(len(self.poses), dtype=np.int64)
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.edge_i.shape[0])
+
+
+def read_g2o(path: str | os.PathLike, unknown: str = "error") -> G2OGraph:
+    """Read a 3-D g2o pose graph.
+
+    Args:
+        path: the ``.g2o`` file.
+        unknown: ``"error"`` (default) raises on lines with unknown tags, ``"warn"`` warns once and reads on.
+
+    Returns:
+        a :class:`G2OGraph` (nodes in increasing id order; ``fixed`` the indices of ``FIX``-ed vertices).
+    """
+    if unknown not in ("error", "warn"):
+        raise ValueError(f"read_g2o: unknown must be 'error' or 'warn', got {unknown!r}")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"g2o file not found: {path}")
+    vertices: dict[int, tuple[int, list[float]]] = {}
+    edges: list[tuple[int, int, int, list[float], list[float]]] = []
+    fixed_ids: list[tuple[int, int]] = []
+    unknown_tags: OrderedDict[str, list[int]] = OrderedDict()
+
+    def fail(lineno: int, msg: str) -> G2OFormatError:
+        return G2OFormatError(f"{path}:{lineno}: {msg}")
+
+    def numbers(lineno, tok, tag, conv=float):
+        try:
+            vals = [conv(t) for t in tok]
+        except ValueError as exc:
+            raise fail(lineno, f"{tag}: {exc}") from None
+        if conv is float and not np.all(np.isfinite(vals)):
+            raise fail(lineno, f"{tag}: non-finite number")
+        return vals
+
+    with open(path, encoding="utf-8", errors="strict") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            tok = line.split()
+            if not tok or tok[0].startswith("#"):
+                continue
+            tag = tok[0]
+            if tag == VERTEX:
+                if len(tok) != 9:
+                    raise fail(lineno, f"{VERTEX} needs an id and 7 numbers, got {len(tok) - 1} fields")
+                (vid,) = numbers(lineno, tok[1:2], VERTEX, int)
+                if vid in vertices:
+                    raise fail(lineno, f"{VERTEX}: vertex {vid} defined twice (first on line {vertices[vid][0]})")
+                pose = numbers(lineno, tok[2:], VERTEX)
+                if np.linalg.norm(pose[3:]) < 1e-12:
+                    raise fail(lineno, f"{VERTEX}: vertex {vid} has a zero quaternion")
+                vertices[vid] = (lineno, pose)
+            elif tag == EDGE:
+                if len(tok) != 31:
+                    raise fail(lineno, f"{EDGE} needs 2 ids, 7 numbers and 21 information entries, got {len(tok) - 1} fields")
+                i, j = numbers(lineno, tok[1:3], EDGE, int)
+                meas = numbers(lineno, tok[3:10], EDGE)
+                if np.linalg.norm(meas[3:]) < 1e-12:
+                    raise fail(lineno, f"{EDGE}: edge {i} -> {j} has a zero quaternion")
+                edges.append((lineno, i, j, meas, numbers(lineno, tok[10:], EDGE)))
+            elif tag == FIX:
+                if len(tok) < 2:
+                    raise fail(lineno, "FIX needs at least one vertex id")
+                fixed_ids += [(lineno, v) for v in numbers(lineno, tok[1:], FIX, int)]
+            else:
+                unknown_tags.setdefault(tag, []).append(lineno)
+
+    if unknown_tags:
+        listing = ", ".join(f"{t} ({len(ls)} lines, first line {ls[0]})" for t, ls in unknown_tags.items())
+        msg = f"{path}: unsupported g2o tags: {listing} (supported: {VERTEX}, {EDGE}, {FIX})"
+        if unknown == "error":
+            raise G2OFormatError(msg)
+        warnings.warn(msg + "; those lines were not read", RuntimeWarning, stacklevel=2)
+    if not vertices:
+        raise G2OFormatError(f"{path}: no {VERTEX} lines")
+
+    ids = np.array(sorted(vertices), dtype=np.int64)
+    index = {int(v): k for k, v in enumerate(ids)}
+    poses = np.array([vertices[int(v)][1] for v in ids], dtype=np.float64)
+    m = len(edges)
+    ei = np.empty(m, dtype=np.int64)
+    ej = np.empty(m, dtype=np.int64)
+    meas = np.empty((m, 7))
+    info = np.zeros((m, 6, 6))
+    for k, (lineno, i, j, z, upper) in enumerate(edges):
+        for v in (i, j):
+            if v not in index:
+                raise fail(lineno, f"{EDGE}: vertex {v} is not defined by any {VERTEX} line")
+        ei[k], ej[k] = index[i], index[j]
+        meas[k] = z
+        info[k][_TRIU] = upper
+        info[k] = info[k] + np.triu(info[k], 1).T
+    fixed = []
+    for lineno, v in fixed_ids:
+        if v not in index:
+            raise fail(lineno, f"FIX: vertex {v} is not defined by any {VERTEX} line")
+        fixed.append(index[v])
+    return G2OGraph(poses, ei, ej, meas, info, fixed=tuple(sorted(set(fixed))), node_ids=ids)
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))  # shortest string that reads back to the same double
+
+
+def write_g2o(graph, path: str | os.PathLike, fixed: bool = True) -> None:
+    """Write a graph as g2o; atomic (temp file + rename).
+
+    Args:
+        graph: a :class:`G2OGraph` or anything with its attributes (e.g. ``slc2.ops.posegraph.PoseGraph``).
+        path: the output file.
+        fixed: write a ``FIX`` line for ``graph.fixed`` (when non-empty).
+    """
+    path = Path(path)
+    ids = graph.node_ids
+    lines = []
+    for k in range(graph.num_nodes):
+        lines.append(" ".join([VERTEX, str(int(ids[k]))] + [_fmt(v) for v in graph.poses[k]]))
+    for k in range(graph.num_edges):
+        upper = graph.information[k][_TRIU]
+        lines.append(
+            " ".join(
+                [EDGE, str(int(ids[graph.edge_i[k]])), str(int(ids[graph.edge_j[k]]))]
+                + [_fmt(v) for v in graph.measurements[k]]
+                + [_fmt(v) for v in upper]
+            )
+        )
+    if fixed and graph.fixed:
+        lines.append(" ".join([FIX] + [str(int(ids[f])) for f in graph.fixed]))
+    directory = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,140 @@
+"""Replica (Straub et al., "The Replica Dataset: A Digital Replica of Indoor Spaces", arXiv 2019) as rendered
+and distributed by NICE-SLAM (Zhu et al., CVPR 2022), and the output of ``slc2 synth`` (same layout).
+
+Layout: ``results/frameXXXXXX.jpg``, ``results/depthXXXXXX.png`` (uint16, 6553.5 units per metre),
+``traj.txt`` (one c2w per line, 16 numbers row-major, OpenCV axes). Optional: ``semantic/`` masks (one per
+frame, see :func:`slc2.data.imageio.read_labels`), ``scene.json`` (written by ``slc2 synth``: intrinsics,
+class names, bounds, mesh), ``cam_params.json`` (Co-SLAM style ``{"camera": {w, h, fx, fy, cx, cy, scale}}``,
+here or one folder up).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import FrameFiles, RGBDDataset, list_masks
+from .errors import DatasetError
+from .frame import DatasetInfo
+
+#: NICE-SLAM's Replica camera (1200x680).
+REPLICA_K = np.array([[600.0, 0.0, 599.5], [0.0, 600.0, 339.5], [0.0, 0.0, 1.0]])
+REPLICA_DEPTH_SCALE = 6553.5
+_DEPTH = re.compile(r"^depth(\d+)\.png$")
+
+
+def _load_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DatasetError(path, f"not readable JSON ({exc})") from None
+
+
+def _k_from(d: dict, path: Path) -> np.ndarray:
+    try:
+        return np.array([[float(d["fx"]), 0.0, float(d["cx"])], [0.0, float(d["fy"]), float(d["cy"])], [0, 0, 1.0]])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(path, f"intrinsics need fx, fy, cx, cy ({exc!r})") from None
+
+
+def read_traj(path: Path) -> list[np.ndarray | str]:
+    """``traj.txt`` as one 4x4 c2w per line, or the problem of that line as a string."""
+    if not path.is_file():
+        raise DatasetError(path, "file not found")
+    out: list[np.ndarray | str] = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            vals = np.array(line.split(), dtype=np.float64)
+        except ValueError:
+            out.append(f"line {n} is not numbers")
+            continue
+        out.append(vals.reshape(4, 4) if vals.size == 16 else f"line {n} has {vals.size} numbers, expected 16")
+    return out
+
+
+class ReplicaDataset(RGBDDataset):
+    """A NICE-SLAM Replica scene folder (or a ``slc2 synth`` output).
+
+    Args:
+        root: the scene folder (holding ``results/`` and ``traj.txt``).
+        K: override the intrinsics (3x3). Default: ``scene.json``, else ``cam_params.json``, else NICE-SLAM's
+            1200x680 Replica camera (refused for other image sizes).
+        depth_scale: raw depth units per metre; default from ``scene.json``/``cam_params.json``, else 6553.5.
+        fps: frame rate for timestamps (``source_index / fps``).
+        **options: shared options of :class:`RGBDDataset`.
+    """
+
+    @staticmethod
+    def detect(root: Path) -> bool:
+        res = root / "results"
+        return res.is_dir() and any(res.glob("depth*.png")) and (root / "traj.txt").exists()
+
+    def __init__(self, root: str | Path, K: np.ndarray | None = None, depth_scale: float | None = None,
+                 fps: float = 30.0, **options):
+        root = Path(root)
+        res = root / "results"
+        if not res.is_dir():
+            raise DatasetError(res, "folder not found (Replica layout needs results/)")
+        numbered = sorted((int(m.group(1)), m.group(1), p) for p in res.iterdir() if (m := _DEPTH.match(p.name)))
+        traj_path = root / "traj.txt"
+        traj = read_traj(traj_path)
+        if numbered and len(traj) != len(numbered):
+            raise DatasetError(traj_path, f"has {len(traj)} poses but results/ has {len(numbered)} depth images")
+
+        meta: dict = {}
+        info = DatasetInfo(name=f"replica/{root.name}", root=root)
+        scene_json = root / "scene.json"
+        cam_file = next((p for p in (root / "cam_params.json", root.parent / "cam_params.json") if p.is_file()), None)
+        if scene_json.is_file():
+            meta = _load_json(scene_json)
+            info.name = f"synth/{root.name}"
+            info.class_names = [str(c) for c in meta.get("class_names", [])]
+            if meta.get("bounds") is not None:
+                info.bounds = np.asarray(meta["bounds"], dtype=np.float64).reshape(2, 3)
+            if meta.get("mesh"):
+                mesh = root / meta["mesh"]
+                if not mesh.is_file():
+                    raise DatasetError(mesh, "mesh named in scene.json not found")
+                info.mesh_path = mesh
+            info.extra = meta
+            if K is None:
+                K = _k_from(meta.get("intrinsics", {}), scene_json)
+            if depth_scale is None and "depth_scale" in meta:
+                depth_scale = float(meta["depth_scale"])
+        elif cam_file is not None:
+            cam = _load_json(cam_file).get("camera", {})
+            if K is None:
+                K = _k_from(cam, cam_file)
+            if depth_scale is None and "scale" in cam:
+                depth_scale = float(cam["scale"])
+        if depth_scale is None:
+            depth_scale = REPLICA_DEPTH_SCALE
+
+        sem_dir = root / "semantic"
+        masks = list_masks(sem_dir) if sem_dir.is_dir() and options.get("semantics") is None else None
+        if masks is not None and len(masks) != len(numbered):
+            raise DatasetError(sem_dir, f"has {len(masks)} masks but results/ has {len(numbered)} frames")
+
+        files = []
+        for i, (_, num, depth) in enumerate(numbered):
+            pose = traj[i]
+            files.append(FrameFiles(
+                color=res / f"frame{num}.jpg" if not (res / f"frame{num}.png").is_file() else res / f"frame{num}.png",
+                depth=depth, timestamp=i / float(fps),
+                pose=pose if isinstance(pose, np.ndarray) else None,
+                pose_error=pose if isinstance(pose, str) else None,
+                pose_source=f"{traj_path} line {i + 1}",
+                labels=None if masks is None else masks[i],
+            ))
+        if K is None:
+            from .imageio import image_size
+
+            if files and image_size(files[0].depth) != (680, 1200):
+                raise DatasetError(root, "no scene.json or cam_params.json and images are not 1200x680: pass K=")
+            K = REPLICA_K
+        super().__init__(info, files, K, depth_scale=depth_scale, **options)

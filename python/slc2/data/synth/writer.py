@@ -1,0 +1,225 @@
+"""``synthesize``: build the world, fly the camera, render and write a Replica-layout sequence atomically.
+
+Output folder (readable back with ``slc2.data.open_dataset``)::
+
+    results/frame000000.jpg   colour, JPEG quality 95, 4:4:4, baseline (fixed encoder settings)
+    results/depth000000.png   uint16 depth, 6553.5 units per metre (NICE-SLAM's Replica scale)
+    semantic/semantic000000.png  uint8 class ids (255 = none), ids index scene.json's class_names
+    traj.txt                  one c2w per line, 16 numbers, OpenCV camera axes
+    mesh.ply                  ground-truth mesh (faces inside the rooms), per-vertex colour and class id ("label")
+    scene.json                class names, bounds, intrinsics, depth scale, generator parameters
+
+Same seed and configuration give the same bytes (no timestamps, fixed encoders, seeded noise).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..imageio import write_color_jpg, write_depth_png, write_labels_png
+from .path import camera_path
+from .render import PRESETS, Renderer, SensorNoise
+from .scene import CLASS_NAMES, SceneLayout, build_scene
+
+DEPTH_SCALE = 6553.5
+GENERATOR_VERSION = 1
+
+
+@dataclass
+class SynthConfig:
+    """Parameters of the synthetic sequence.
+
+    Attributes:
+        seed: drives every random choice (layout details, textures, noise).
+        rooms: number of rooms in a row, joined by doorways.
+        frames: number of frames.
+        width, height: image size (pixels).
+        hfov_deg: horizontal field of view; ``fx = fy``, principal point at the image centre.
+        noise: sensor effects (``SensorNoise`` or a preset name: "none", "light", "kinect").
+        second_pass: the second half of the frames flies the lap in the opposite direction.
+        ssaa: colour supersampling per axis (1 = one ray per pixel).
+        blur_sigma: lens blur of the colour images, pixels (0 = none).
+        jpeg_quality: JPEG quality of the colour images.
+        layout: room sizes (``rooms`` overrides ``layout.rooms``).
+    """
+
+    seed: int = 0
+    rooms: int = 2
+    frames: int = 300
+    width: int = 320
+    height: int = 240
+    hfov_deg: float = 80.0
+    noise: SensorNoise | str = "none"
+    second_pass: bool = False
+    ssaa: int = 1
+    blur_sigma: float = 0.5
+    jpeg_quality: int = 95
+    layout: SceneLayout = field(default_factory=SceneLayout)
+
+    def resolved_noise(self) -> SensorNoise:
+        if isinstance(self.noise, SensorNoise):
+            return self.noise
+        if self.noise not in PRESETS:
+            raise ValueError(f"unknown noise preset {self.noise!r} (known: {', '.join(PRESETS)})")
+        return PRESETS[self.noise]
+
+    def validate(self) -> None:
+        if self.rooms < 1 or self.frames < 2 or self.width < 8 or self.height < 8:
+            raise ValueError(f"need rooms >= 1, frames >= 2, size >= 8x8 (got {self.rooms}, {self.frames}, "
+                             f"{self.width}x{self.height})")
+        if (not (20.0 <= self.hfov_deg <= 120.0) or self.ssaa < 1 or self.blur_sigma < 0
+                or not (1 <= self.jpeg_quality <= 100)):
+            raise ValueError("need 20 <= hfov_deg <= 120, ssaa >= 1, blur_sigma >= 0, 1 <= jpeg_quality <= 100")
+        self.resolved_noise()
+
+    def intrinsics(self) -> np.ndarray:
+        fx = 0.5 * self.width / np.tan(np.radians(self.hfov_deg) / 2)
+        return np.array([[fx, 0.0, (self.width - 1) / 2], [0.0, fx, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def write_ply(path: Path, vertices: np.ndarray, colours: np.ndarray, labels: np.ndarray, triangles: np.ndarray):
+    """Binary little-endian PLY with ``x y z`` float, ``red green blue`` uchar, ``label`` int per vertex."""
+    vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+                    ("label", "<i4")])
+    v = np.empty(len(vertices), vdt)
+    v["x"], v["y"], v["z"] = vertices[:, 0], vertices[:, 1], vertices[:, 2]
+    v["red"], v["green"], v["blue"] = colours[:, 0], colours[:, 1], colours[:, 2]
+    v["label"] = labels
+    fdt = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+    f = np.empty(len(triangles), fdt)
+    f["n"] = 3
+    f["i"] = triangles
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment slc2 synthetic world; label = class id\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty int label\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(v.tobytes())
+        fh.write(f.tobytes())
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read a mesh written by :func:`write_ply`: ``(vertices [V,3], colours [V,3], labels [V], triangles [T,3])``."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    head = data[:end].decode("ascii").splitlines()
+    nv = int(next(s for s in head if s.startswith("element vertex")).split()[-1])
+    nf = int(next(s for s in head if s.startswith("element face")).split()[-1])
+    vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+                    ("label", "<i4")])
+    fdt = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+    v = np.frombuffer(data, vdt, nv, end)
+    f = np.frombuffer(data, fdt, nf, end + nv * vdt.itemsize)
+    xyz = np.stack([v["x"], v["y"], v["z"]], -1).astype(np.float64)
+    rgb = np.stack([v["red"], v["green"], v["blue"]], -1)
+    return xyz, rgb, v["label"].astype(np.int32), f["i"].astype(np.int64)
+
+
+def interior_mesh(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The triangles inside the rooms' bounds (the outer faces of walls, floor and ceiling slabs can never be
+    seen, and would count as missed surface in completion metrics), with unused vertices dropped.
+
+    Returns:
+        ``(vertices [V, 3], colours uint8 [V, 3], labels int32 [V], triangles [T, 3])``.
+    """
+    lo, hi = scene.bounds
+    cent = scene.vertices[scene.triangles].mean(axis=1)
+    keep = np.all((cent >= lo - 1e-6) & (cent <= hi + 1e-6), axis=1)
+    tris = scene.triangles[keep]
+    used = np.unique(tris)
+    remap = np.full(len(scene.vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return scene.vertices[used], scene.vertex_colour()[used], scene.vertex_class()[used], remap[tris]
+
+
+def _progress(i: int, n: int, quiet: bool) -> None:
+    if quiet:
+        return
+    if i == n or i % max(1, n // 20) == 0:
+        if sys.stderr.isatty():  # one updating line on a terminal, separate lines in a log
+            print(f"\rslc2 synth: frame {i}/{n}", end="\n" if i == n else "", file=sys.stderr, flush=True)
+        else:
+            print(f"slc2 synth: frame {i}/{n}", file=sys.stderr, flush=True)
+
+
+def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwrite: bool = False,
+               quiet: bool = True) -> Path:
+    """Generate a synthetic RGB-D sequence into ``out_dir`` (see the module docstring for the layout).
+
+    Args:
+        out_dir: folder to create. It must not exist unless ``overwrite``.
+        config: parameters; default :class:`SynthConfig()` (2 rooms, 300 frames, 320x240).
+        overwrite: replace an existing ``out_dir``.
+        quiet: no progress lines on stderr.
+
+    Returns:
+        ``out_dir``. Everything is written into a temporary sibling folder first and renamed at the end, so
+        a failure leaves nothing behind.
+    """
+    cfg = config or SynthConfig()
+    cfg.validate()
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: already exists (pass overwrite=True / --force)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    layout = SceneLayout(**{**asdict(cfg.layout), "rooms": cfg.rooms})
+    noise = cfg.resolved_noise()
+    K = cfg.intrinsics()
+
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        scene = build_scene(cfg.seed, layout)
+        poses = camera_path(layout, cfg.frames, second_pass=cfg.second_pass)
+        renderer = Renderer(scene, K, cfg.width, cfg.height, ssaa=cfg.ssaa, blur_sigma=cfg.blur_sigma)
+        (tmp / "results").mkdir()
+        (tmp / "semantic").mkdir()
+        noise_rng = np.random.default_rng([cfg.seed, 1])
+        for i, pose in enumerate(poses):
+            rgb, depth, sem = renderer.render(pose, noise, noise_rng)
+            write_color_jpg(tmp / "results" / f"frame{i:06d}.jpg", rgb, cfg.jpeg_quality)
+            write_depth_png(tmp / "results" / f"depth{i:06d}.png", depth, DEPTH_SCALE)
+            write_labels_png(tmp / "semantic" / f"semantic{i:06d}.png", sem)
+            _progress(i + 1, len(poses), quiet)
+        with open(tmp / "traj.txt", "w") as fh:
+            for p in poses:
+                fh.write(" ".join(f"{x:.10e}" for x in p.reshape(-1)) + "\n")
+        write_ply(tmp / "mesh.ply", *interior_mesh(scene))
+        meta = {
+            "format": "slc2-synth",
+            "class_names": CLASS_NAMES,
+            "bounds": scene.bounds.tolist(),
+            "mesh": "mesh.ply",
+            "depth_scale": DEPTH_SCALE,
+            "frames": int(cfg.frames),
+            "intrinsics": {"width": cfg.width, "height": cfg.height, "fx": float(K[0, 0]), "fy": float(K[1, 1]),
+                           "cx": float(K[0, 2]), "cy": float(K[1, 2])},
+            "rooms": [{"min": [r * layout.length, 0.0, 0.0], "max": [(r + 1) * layout.length, layout.width,
+                                                                      layout.height]} for r in range(layout.rooms)],
+            "objects": scene.objects,
+            "generator": {"name": "slc2.data.synth", "version": GENERATOR_VERSION,
+                          "config": {**asdict(cfg), "noise": asdict(noise), "layout": asdict(layout)}},
+        }
+        (tmp / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        os.chmod(tmp, 0o755)
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, trash / "old")
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
