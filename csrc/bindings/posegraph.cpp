@@ -1,6 +1,150 @@
-// pybind11 bindings of the posegraph kernels (filled in by the posegraph issue).
+// pybind11 bindings of the pose-graph core: numpy in, numpy + summary dict out. The Python wrapper
+// (slc2.ops.posegraph) validates graphs with friendly errors; the checks here guard the kernel itself.
 #include "bindings/common.h"
 
+#ifdef SLC2_WITH_CERES
+#include "posegraph/posegraph.h"
+#endif
+
 namespace slc2 {
-void bind_posegraph(py::module_& m) { (void)m; }
+
+#ifdef SLC2_WITH_CERES
+namespace {
+
+struct GraphArrays {
+  carray<int64_t> edge_i, edge_j;
+  carray<double> measurements, information;
+  carray<int8_t> kinds;
+
+  posegraph::GraphView view(py::ssize_t num_nodes) const {
+    const py::ssize_t m = edge_i.shape(0);
+    check_shape(edge_j, "edge_j", {m});
+    check_shape(measurements, "measurements", {m, 7});
+    check_shape(information, "information", {m, 6, 6});
+    check_shape(kinds, "kinds", {m});
+    posegraph::GraphView g;
+    g.num_nodes = num_nodes;
+    g.num_edges = m;
+    g.edge_i = edge_i.data();
+    g.edge_j = edge_j.data();
+    g.measurements = measurements.data();
+    g.information = information.data();
+    g.kinds = kinds.data();
+    return g;
+  }
+};
+
+posegraph::SolveOptions make_options(int max_iterations, int num_threads, const std::string& robust,
+                                     double robust_scale, const std::string& jacobian,
+                                     const std::string& sparse_library, double function_tolerance,
+                                     double gradient_tolerance, double parameter_tolerance, bool verbose) {
+  posegraph::SolveOptions o;
+  o.max_iterations = max_iterations;
+  o.num_threads = num_threads;
+  o.robust = robust;
+  o.robust_scale = robust_scale;
+  o.jacobian = jacobian;
+  o.sparse_library = sparse_library;
+  o.function_tolerance = function_tolerance;
+  o.gradient_tolerance = gradient_tolerance;
+  o.parameter_tolerance = parameter_tolerance;
+  o.verbose = verbose;
+  return o;
+}
+
+}  // namespace
+#endif
+
+void bind_posegraph(py::module_& m) {
+#ifdef SLC2_WITH_CERES
+  m.def(
+      "posegraph_solve",
+      [](const carray<double>& poses, const carray<int64_t>& edge_i, const carray<int64_t>& edge_j,
+         const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds,
+         const carray<int64_t>& fixed, int max_iterations, int num_threads, const std::string& robust,
+         double robust_scale, const std::string& jacobian, const std::string& sparse_library,
+         double function_tolerance, double gradient_tolerance, double parameter_tolerance, bool verbose) {
+        check_shape(poses, "poses", {-1, 7});
+        check_shape(fixed, "fixed", {-1});
+        check_shape(edge_i, "edge_i", {-1});
+        GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
+        const posegraph::GraphView g = ga.view(poses.shape(0));
+        const auto opt = make_options(max_iterations, num_threads, robust, robust_scale, jacobian, sparse_library,
+                                      function_tolerance, gradient_tolerance, parameter_tolerance, verbose);
+        carray<double> out({poses.shape(0), py::ssize_t(7)});
+        std::copy(poses.data(), poses.data() + poses.size(), out.mutable_data());
+        posegraph::SolveSummary s;
+        {
+          py::gil_scoped_release nogil;
+          s = posegraph::solve(g, out.mutable_data(), fixed.data(), fixed.shape(0), opt);
+        }
+        py::dict d;
+        d["initial_cost"] = s.initial_cost;
+        d["final_cost"] = s.final_cost;
+        d["iterations"] = s.iterations;
+        d["successful_steps"] = s.successful_steps;
+        d["seconds"] = s.seconds;
+        d["linear_solver_seconds"] = s.linear_solver_seconds;
+        d["jacobian_seconds"] = s.jacobian_seconds;
+        d["preprocessor_seconds"] = s.preprocessor_seconds;
+        d["termination"] = s.termination;
+        d["message"] = s.message;
+        d["usable"] = s.usable;
+        d["sparse_library"] = s.sparse_library;
+        return py::make_tuple(out, d);
+      },
+      py::arg("poses"), py::arg("edge_i"), py::arg("edge_j"), py::arg("measurements"), py::arg("information"),
+      py::arg("kinds"), py::arg("fixed"), py::arg("max_iterations") = 100, py::arg("num_threads") = 1,
+      py::arg("robust") = "none", py::arg("robust_scale") = 1.0, py::arg("jacobian") = "analytic",
+      py::arg("sparse_library") = "auto", py::arg("function_tolerance") = 1e-6,
+      py::arg("gradient_tolerance") = 1e-10, py::arg("parameter_tolerance") = 1e-8, py::arg("verbose") = false,
+      "Levenberg-Marquardt on an SE(3) pose graph with Ceres (sparse normal Cholesky).\n\n"
+      "poses [N,7] (t, quat xyzw), edge_i/edge_j [M] int64, measurements [M,7], information [M,6,6],\n"
+      "kinds [M] int8 (0 odometry, 1 loop; the robust loss applies to loops), fixed [F] int64.\n"
+      "Returns (optimised poses [N,7], summary dict). Cost = 0.5 * sum rho(|U e|^2), Omega = U^T U.");
+
+  m.def(
+      "posegraph_evaluate",
+      [](const carray<double>& poses, const carray<int64_t>& edge_i, const carray<int64_t>& edge_j,
+         const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds,
+         const std::string& robust, double robust_scale) {
+        check_shape(poses, "poses", {-1, 7});
+        check_shape(edge_i, "edge_i", {-1});
+        GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
+        const posegraph::GraphView g = ga.view(poses.shape(0));
+        posegraph::SolveOptions opt;
+        opt.robust = robust;
+        opt.robust_scale = robust_scale;
+        carray<double> res({edge_i.shape(0), py::ssize_t(6)});
+        double cost;
+        {
+          py::gil_scoped_release nogil;
+          cost = posegraph::evaluate(g, poses.data(), opt, res.mutable_data());
+        }
+        return py::make_tuple(cost, res);
+      },
+      py::arg("poses"), py::arg("edge_i"), py::arg("edge_j"), py::arg("measurements"), py::arg("information"),
+      py::arg("kinds"), py::arg("robust") = "none", py::arg("robust_scale") = 1.0,
+      "Cost and whitened residuals [M,6] (after Ceres' robust-loss correction when robust != 'none').");
+
+  m.def(
+      "posegraph_jacobian_check",
+      [](const carray<double>& poses, const carray<int64_t>& edge_i, const carray<int64_t>& edge_j,
+         const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds) {
+        check_shape(poses, "poses", {-1, 7});
+        check_shape(edge_i, "edge_i", {-1});
+        GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
+        const posegraph::GraphView g = ga.view(poses.shape(0));
+        double scale = 0.0;
+        const double worst = posegraph::jacobian_discrepancy(g, poses.data(), &scale);
+        return py::make_tuple(worst, scale);
+      },
+      py::arg("poses"), py::arg("edge_i"), py::arg("edge_j"), py::arg("measurements"), py::arg("information"),
+      py::arg("kinds"),
+      "(max |analytic - autodiff| over residuals and ambient Jacobians, max |autodiff Jacobian|).");
+#else
+  (void)m;
+#endif
+}
+
 }  // namespace slc2

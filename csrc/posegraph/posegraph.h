@@ -1,0 +1,73 @@
+// SE(3) pose-graph optimisation on Ceres (compiled only where Ceres is found: SLC2_WITH_CERES).
+//
+// Poses are stored [N, 7] row-major: translation (x, y, z) then unit quaternion (x, y, z, w), the
+// layout of g2o's VERTEX_SE3:QUAT and of Eigen::Quaterniond in memory. An edge i -> j carries the
+// measured relative pose Z_ij (same 7-layout) and a 6x6 information matrix Omega (translation first).
+//
+// Residual (the quaternion form of Log(Z_ij^-1 T_i^-1 T_j); equal to it to first order):
+//   T_err = Z^-1 T_i^-1 T_j,  e = [ t(T_err) ; 2 vec(q(T_err)) ]  (6), q(T_err) taken with w >= 0
+//   (= [ t ; 2 sin(theta/2) axis ], theta in [0, pi], so stored quaternion signs do not matter)
+// whitened as r = U e with U = L^T, Omega = L L^T, so that |r|^2 = e^T Omega e exactly, also for
+// non-diagonal Omega (the Ceres pose_graph_3d example uses L e, which is e^T L^T L e != e^T Omega e).
+// Cost = 0.5 * sum_edges rho(|r|^2), rho the identity except on loop edges when a robust loss is set.
+#pragma once
+
+#include <cstdint>
+#include <string>
+
+namespace slc2 {
+namespace posegraph {
+
+struct SolveOptions {
+  int max_iterations = 100;
+  int num_threads = 1;
+  std::string robust = "none";    // "none" | "huber" | "cauchy" (applied to loop edges only)
+  double robust_scale = 1.0;      // the loss's scale a, in whitened residual units
+  std::string jacobian = "analytic";  // "analytic" | "autodiff"
+  std::string sparse_library = "auto";  // "auto" (SuiteSparse, else Eigen) | "suitesparse" | "eigen"
+  double function_tolerance = 1e-6;  // Ceres' defaults
+  double gradient_tolerance = 1e-10;
+  double parameter_tolerance = 1e-8;
+  bool verbose = false;
+};
+
+struct SolveSummary {
+  double initial_cost = 0.0;
+  double final_cost = 0.0;
+  int iterations = 0;          // LM iterations (successful + unsuccessful steps)
+  int successful_steps = 0;
+  double seconds = 0.0;        // Ceres' total time (problem set-up excluded)
+  double linear_solver_seconds = 0.0;  // of which: sparse Cholesky (incl. forming J^T J)
+  double jacobian_seconds = 0.0;       // of which: residual + Jacobian evaluation
+  double preprocessor_seconds = 0.0;   // of which: ordering, symbolic analysis
+  std::string termination;     // CONVERGENCE | NO_CONVERGENCE | FAILURE | ...
+  std::string message;
+  bool usable = false;         // Ceres' IsSolutionUsable()
+  std::string sparse_library;  // the sparse Cholesky library actually used
+};
+
+// The arrays of one graph; pointers are borrowed for the duration of a call.
+struct GraphView {
+  int64_t num_nodes = 0;
+  int64_t num_edges = 0;
+  const int64_t* edge_i = nullptr;      // [M]
+  const int64_t* edge_j = nullptr;      // [M]
+  const double* measurements = nullptr; // [M, 7]
+  const double* information = nullptr;  // [M, 6, 6], symmetric positive definite
+  const int8_t* kinds = nullptr;        // [M], 0 odometry, 1 loop
+};
+
+// Optimises `poses` ([N, 7], in place) with the nodes in `fixed` held constant.
+// Throws std::invalid_argument on bad indices / non-SPD information / unknown options.
+SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int64_t num_fixed,
+                   const SolveOptions& opt);
+
+// Cost (0.5 * sum rho(|r|^2)) at `poses` and the whitened residuals r ([M, 6], may be null).
+double evaluate(const GraphView& g, const double* poses, const SolveOptions& opt, double* residuals);
+
+// Largest |analytic - autodiff| entry over all edges' ambient Jacobians [6, 7] at `poses` (a self-check of
+// the hand-written derivatives); `max_abs` receives the largest |autodiff| entry for scale.
+double jacobian_discrepancy(const GraphView& g, const double* poses, double* max_abs);
+
+}  // namespace posegraph
+}  // namespace slc2

@@ -1,0 +1,338 @@
+// Ceres core of the SE(3) pose-graph optimiser; the residual is defined in posegraph.h.
+#include "posegraph/posegraph.h"
+
+#include <ceres/ceres.h>
+
+#include <Eigen/Cholesky>
+#include <Eigen/Core>
+#include <Eigen/Geometry>
+#include <algorithm>
+#include <cmath>
+#include <memory>
+#include <sstream>
+#include <stdexcept>
+#include <vector>
+
+namespace slc2 {
+namespace posegraph {
+namespace {
+
+using Mat3 = Eigen::Matrix3d;
+using Mat6 = Eigen::Matrix<double, 6, 6, Eigen::RowMajor>;
+using Vec3 = Eigen::Vector3d;
+using Quat = Eigen::Quaterniond;
+
+Mat3 skew(const Vec3& v) {
+  Mat3 s;
+  s << 0, -v.z(), v.y(), v.z(), 0, -v.x(), -v.y(), v.x(), 0;
+  return s;
+}
+
+// Matrix of q (x) . acting on the xyzw coefficient vector of the right factor.
+Eigen::Matrix4d left_mult(const Quat& a) {
+  Eigen::Matrix4d m;
+  m.topLeftCorner<3, 3>() = a.w() * Mat3::Identity() + skew(a.vec());
+  m.topRightCorner<3, 1>() = a.vec();
+  m.bottomLeftCorner<1, 3>() = -a.vec().transpose();
+  m(3, 3) = a.w();
+  return m;
+}
+
+// Matrix of . (x) b acting on the xyzw coefficient vector of the left factor.
+Eigen::Matrix4d right_mult(const Quat& b) {
+  Eigen::Matrix4d m;
+  m.topLeftCorner<3, 3>() = b.w() * Mat3::Identity() - skew(b.vec());
+  m.topRightCorner<3, 1>() = b.vec();
+  m.bottomLeftCorner<1, 3>() = -b.vec().transpose();
+  m(3, 3) = b.w();
+  return m;
+}
+
+// Per-edge constants shared by both Jacobian flavours.
+struct EdgeData {
+  Vec3 pz;
+  Quat qz_conj;
+  Mat3 rz_t;
+  Mat6 u;  // upper Cholesky factor, Omega = U^T U
+};
+
+// Analytic Jacobians with respect to the ambient (x, y, z, w) quaternion coordinates; Ceres multiplies
+// them by EigenQuaternionManifold's PlusJacobian. Derivatives are those of the unit-quaternion formulas,
+// which agree with the true function along the sphere, the only directions the manifold uses.
+class EdgeAnalytic final : public ceres::SizedCostFunction<6, 7, 7> {
+ public:
+  explicit EdgeAnalytic(const EdgeData& d) : d_(d) {}
+
+  bool Evaluate(double const* const* x, double* residuals, double** jac) const override {
+    const Eigen::Map<const Vec3> pi(x[0]), pj(x[1]);
+    const Eigen::Map<const Quat> qi(x[0] + 3), qj(x[1] + 3);
+    const Vec3 delta = pj - pi;
+    const Mat3 ri_t = qi.toRotationMatrix().transpose();
+    const Vec3 a = ri_t * delta;
+    const Quat qzi = d_.qz_conj * qi.conjugate();
+    const Quat qe = qzi * qj;
+    Eigen::Matrix<double, 6, 1> e;
+    e.head<3>() = d_.rz_t * (a - d_.pz);  // R_z^T (p_ij - p_z)
+    // q and -q are one rotation: the sign making w >= 0 gives the error 2 sin(theta/2) axis with
+    // theta in [0, pi], so the cost does not depend on the signs of the stored quaternions.
+    const double sgn = qe.w() < 0.0 ? -1.0 : 1.0;
+    e.tail<3>() = 2.0 * sgn * qe.vec();
+    Eigen::Map<Eigen::Matrix<double, 6, 1>> res(residuals);
+    res = d_.u * e;
+    if (jac == nullptr) return true;
+
+    const Mat3 rzri = d_.rz_t * ri_t;
+    // One 7-vector block per pose (t, q): columns 0-2 translation, 3-6 the ambient quaternion.
+    if (jac[0]) {
+      // d(R(q)^T v)/d(u, w) for q = (u, w): R^T v = v - 2w (u x v) + 2 u x (u x v).
+      const Vec3 u = qi.vec();
+      const double w = qi.w();
+      Eigen::Matrix<double, 3, 4> drt;
+      drt.leftCols<3>() = 2.0 * w * skew(delta) +
+                          2.0 * (u.dot(delta) * Mat3::Identity() + u * delta.transpose() - 2.0 * delta * u.transpose());
+      drt.col(3) = -2.0 * u.cross(delta);
+      Eigen::Matrix4d m = left_mult(d_.qz_conj) * right_mult(qj);
+      m.leftCols<3>() *= -1.0;  // conjugation of q_i
+      Eigen::Matrix<double, 6, 7> j = Eigen::Matrix<double, 6, 7>::Zero();
+      j.topLeftCorner<3, 3>() = -rzri;
+      j.topRightCorner<3, 4>() = d_.rz_t * drt;
+      j.bottomRightCorner<3, 4>() = 2.0 * sgn * m.topRows<3>();
+      Eigen::Map<Eigen::Matrix<double, 6, 7, Eigen::RowMajor>> out(jac[0]);
+      out = d_.u * j;
+    }
+    if (jac[1]) {
+      Eigen::Matrix<double, 6, 7> j = Eigen::Matrix<double, 6, 7>::Zero();
+      j.topLeftCorner<3, 3>() = rzri;
+      j.bottomRightCorner<3, 4>() = 2.0 * sgn * left_mult(qzi).topRows<3>();
+      Eigen::Map<Eigen::Matrix<double, 6, 7, Eigen::RowMajor>> out(jac[1]);
+      out = d_.u * j;
+    }
+    return true;
+  }
+
+ private:
+  EdgeData d_;
+};
+
+// The same residual through ceres::AutoDiffCostFunction (kept for the Jacobian-speed comparison).
+struct EdgeAutodiff {
+  explicit EdgeAutodiff(const EdgeData& d) : d_(d) {}
+
+  template <typename T>
+  bool operator()(const T* ti, const T* tj, T* r) const {
+    using V3 = Eigen::Matrix<T, 3, 1>;
+    const Eigen::Map<const V3> pi(ti), pj(tj);
+    const Eigen::Map<const Eigen::Quaternion<T>> qi(ti + 3), qj(tj + 3);
+    const Eigen::Quaternion<T> qi_c = qi.conjugate();
+    const Eigen::Quaternion<T> qzc = d_.qz_conj.template cast<T>();
+    const V3 pij = qi_c * (pj - pi);
+    const Eigen::Quaternion<T> qe = qzc * (qi_c * qj);
+    Eigen::Matrix<T, 6, 1> e;
+    e.template head<3>() = qzc * (pij - d_.pz.template cast<T>());
+    e.template tail<3>() = (qe.w() < T(0.0) ? T(-2.0) : T(2.0)) * qe.vec();
+    Eigen::Map<Eigen::Matrix<T, 6, 1>> res(r);
+    res = d_.u.template cast<T>() * e;
+    return true;
+  }
+
+  EdgeData d_;
+};
+
+// A pose is one 7-vector block: fewer, larger blocks make Ceres' block-sparse J^T J cheaper to build.
+using PoseManifold = ceres::ProductManifold<ceres::EuclideanManifold<3>, ceres::EigenQuaternionManifold>;
+
+struct Built {
+  std::unique_ptr<ceres::Problem> problem;
+  std::unique_ptr<ceres::LossFunction> loss;
+  std::unique_ptr<ceres::Manifold> manifold;
+};
+
+std::string bad(const std::string& what) { return "posegraph: " + what; }
+
+void check_graph(const GraphView& g) {
+  if (g.num_nodes <= 0) throw std::invalid_argument(bad("the graph has no nodes"));
+  for (int64_t k = 0; k < g.num_edges; ++k) {
+    const int64_t i = g.edge_i[k], j = g.edge_j[k];
+    if (i < 0 || i >= g.num_nodes || j < 0 || j >= g.num_nodes) {
+      std::ostringstream msg;
+      msg << "edge " << k << " (" << i << " -> " << j << ") has a node index outside [0, " << g.num_nodes << ")";
+      throw std::invalid_argument(bad(msg.str()));
+    }
+    if (i == j) throw std::invalid_argument(bad("edge " + std::to_string(k) + " connects node " + std::to_string(i) + " to itself"));
+    if (g.kinds[k] != 0 && g.kinds[k] != 1)
+      throw std::invalid_argument(bad("edge " + std::to_string(k) + " has kind " + std::to_string(int(g.kinds[k])) + " (0 odometry, 1 loop)"));
+  }
+}
+
+EdgeData edge_data(const GraphView& g, int64_t k) {
+  EdgeData d;
+  const double* z = g.measurements + 7 * k;
+  d.pz = Vec3(z[0], z[1], z[2]);
+  Quat qz(z[6], z[3], z[4], z[5]);
+  const double n = qz.norm();
+  if (!(n > 1e-12) || !std::isfinite(n)) throw std::invalid_argument(bad("edge " + std::to_string(k) + " has a zero or non-finite measurement quaternion"));
+  qz.coeffs() /= n;
+  d.qz_conj = qz.conjugate();
+  d.rz_t = qz.toRotationMatrix().transpose();
+  const Eigen::Map<const Mat6> omega(g.information + 36 * k);
+  if (!omega.allFinite() || (omega - omega.transpose()).cwiseAbs().maxCoeff() > 1e-9 * (1.0 + omega.cwiseAbs().maxCoeff()))
+    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not finite and symmetric"));
+  const Eigen::LLT<Eigen::Matrix<double, 6, 6>> llt(omega.transpose());
+  if (llt.info() != Eigen::Success)
+    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not positive definite"));
+  d.u = llt.matrixU();
+  return d;
+}
+
+// Builds the problem over `poses` (normalising its quaternions in place).
+Built build(const GraphView& g, double* poses, const SolveOptions& opt) {
+  check_graph(g);
+  for (int64_t n = 0; n < g.num_nodes; ++n) {
+    Eigen::Map<Eigen::Vector4d> q(poses + 7 * n + 3);
+    const double norm = q.norm();
+    if (!(norm > 1e-12) || !std::isfinite(norm) || !Eigen::Map<Vec3>(poses + 7 * n).allFinite())
+      throw std::invalid_argument(bad("node " + std::to_string(n) + " has a non-finite pose or zero quaternion"));
+    q /= norm;
+  }
+  Built b;
+  if (opt.robust == "huber") {
+    b.loss = std::make_unique<ceres::HuberLoss>(opt.robust_scale);
+  } else if (opt.robust == "cauchy") {
+    b.loss = std::make_unique<ceres::CauchyLoss>(opt.robust_scale);
+  } else if (opt.robust != "none") {
+    throw std::invalid_argument(bad("unknown robust loss '" + opt.robust + "' (none, huber, cauchy)"));
+  }
+  if (b.loss && !(opt.robust_scale > 0.0)) throw std::invalid_argument(bad("robust_scale must be > 0"));
+  if (opt.jacobian != "analytic" && opt.jacobian != "autodiff")
+    throw std::invalid_argument(bad("unknown jacobian '" + opt.jacobian + "' (analytic, autodiff)"));
+
+  ceres::Problem::Options po;
+  po.loss_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
+  po.manifold_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
+  // The residual blocks are built once here; Ceres need not guard against later removal.
+  po.enable_fast_removal = false;
+  b.problem = std::make_unique<ceres::Problem>(po);
+  b.manifold = std::make_unique<PoseManifold>(ceres::EuclideanManifold<3>{}, ceres::EigenQuaternionManifold{});
+  for (int64_t k = 0; k < g.num_edges; ++k) {
+    const EdgeData d = edge_data(g, k);
+    ceres::CostFunction* cf;
+    if (opt.jacobian == "analytic") {
+      cf = new EdgeAnalytic(d);
+    } else {
+      cf = new ceres::AutoDiffCostFunction<EdgeAutodiff, 6, 7, 7>(new EdgeAutodiff(d));
+    }
+    double* ti = poses + 7 * g.edge_i[k];
+    double* tj = poses + 7 * g.edge_j[k];
+    b.problem->AddResidualBlock(cf, g.kinds[k] == 1 ? b.loss.get() : nullptr, ti, tj);
+  }
+  for (int64_t n = 0; n < g.num_nodes; ++n) {
+    double* t = poses + 7 * n;
+    if (b.problem->HasParameterBlock(t)) b.problem->SetManifold(t, b.manifold.get());
+  }
+  return b;
+}
+
+}  // namespace
+
+SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int64_t num_fixed,
+                   const SolveOptions& opt) {
+  Built b = build(g, poses, opt);
+  for (int64_t f = 0; f < num_fixed; ++f) {
+    if (fixed[f] < 0 || fixed[f] >= g.num_nodes)
+      throw std::invalid_argument(bad("fixed node " + std::to_string(fixed[f]) + " is outside [0, " + std::to_string(g.num_nodes) + ")"));
+    double* t = poses + 7 * fixed[f];
+    if (b.problem->HasParameterBlock(t)) {
+      b.problem->SetParameterBlockConstant(t);
+    }
+  }
+
+  ceres::Solver::Options so;
+  so.minimizer_type = ceres::TRUST_REGION;
+  so.trust_region_strategy_type = ceres::LEVENBERG_MARQUARDT;
+  so.linear_solver_type = ceres::SPARSE_NORMAL_CHOLESKY;
+  ceres::SparseLinearAlgebraLibraryType lib;
+  if (opt.sparse_library == "auto") {
+    lib = ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ? ceres::SUITE_SPARSE : ceres::EIGEN_SPARSE;
+  } else if (opt.sparse_library == "suitesparse") {
+    lib = ceres::SUITE_SPARSE;
+  } else if (opt.sparse_library == "eigen") {
+    lib = ceres::EIGEN_SPARSE;
+  } else {
+    throw std::invalid_argument(bad("unknown sparse_library '" + opt.sparse_library + "' (auto, suitesparse, eigen)"));
+  }
+  if (!ceres::IsSparseLinearAlgebraLibraryTypeAvailable(lib))
+    throw std::invalid_argument(bad("sparse library '" + opt.sparse_library + "' is not available in this Ceres build"));
+  so.sparse_linear_algebra_library_type = lib;
+  so.max_num_iterations = opt.max_iterations;
+  so.num_threads = opt.num_threads > 0 ? opt.num_threads : 1;
+  so.function_tolerance = opt.function_tolerance;
+  so.gradient_tolerance = opt.gradient_tolerance;
+  so.parameter_tolerance = opt.parameter_tolerance;
+  so.minimizer_progress_to_stdout = opt.verbose;
+  so.logging_type = opt.verbose ? ceres::PER_MINIMIZER_ITERATION : ceres::SILENT;
+
+  ceres::Solver::Summary sum;
+  ceres::Solve(so, b.problem.get(), &sum);
+
+  SolveSummary out;
+  out.initial_cost = sum.initial_cost;
+  out.final_cost = sum.final_cost;
+  out.iterations = sum.num_successful_steps + sum.num_unsuccessful_steps;
+  out.successful_steps = sum.num_successful_steps;
+  out.seconds = sum.total_time_in_seconds;
+  out.linear_solver_seconds = sum.linear_solver_time_in_seconds;
+  out.jacobian_seconds = sum.jacobian_evaluation_time_in_seconds + sum.residual_evaluation_time_in_seconds;
+  out.preprocessor_seconds = sum.preprocessor_time_in_seconds;
+  out.termination = ceres::TerminationTypeToString(sum.termination_type);
+  out.message = sum.message;
+  out.usable = sum.IsSolutionUsable();
+  out.sparse_library = ceres::SparseLinearAlgebraLibraryTypeToString(lib);
+  if (g.num_edges == 0) {  // Ceres reports nothing for an empty problem.
+    out.termination = "CONVERGENCE";
+    out.usable = true;
+  }
+  return out;
+}
+
+double evaluate(const GraphView& g, const double* poses, const SolveOptions& opt, double* residuals) {
+  std::vector<double> copy(poses, poses + 7 * g.num_nodes);
+  Built b = build(g, copy.data(), opt);
+  if (g.num_edges == 0) return 0.0;
+  double cost = 0.0;
+  std::vector<double> r;
+  ceres::Problem::EvaluateOptions eo;
+  eo.apply_loss_function = true;
+  b.problem->Evaluate(eo, &cost, residuals ? &r : nullptr, nullptr, nullptr);
+  if (residuals) std::copy(r.begin(), r.end(), residuals);
+  return cost;
+}
+
+double jacobian_discrepancy(const GraphView& g, const double* poses, double* max_abs) {
+  check_graph(g);
+  std::vector<double> x(poses, poses + 7 * g.num_nodes);
+  for (int64_t n = 0; n < g.num_nodes; ++n) Eigen::Map<Eigen::Vector4d>(x.data() + 7 * n + 3).normalize();
+  double worst = 0.0, scale = 0.0;
+  for (int64_t k = 0; k < g.num_edges; ++k) {
+    const EdgeData d = edge_data(g, k);
+    EdgeAnalytic analytic(d);
+    ceres::AutoDiffCostFunction<EdgeAutodiff, 6, 7, 7> autodiff(new EdgeAutodiff(d));
+    const double* params[2] = {x.data() + 7 * g.edge_i[k], x.data() + 7 * g.edge_j[k]};
+    double ra[6], rb[6], ja[2][42], jb[2][42];
+    double* jpa[2] = {ja[0], ja[1]};
+    double* jpb[2] = {jb[0], jb[1]};
+    analytic.Evaluate(params, ra, jpa);
+    autodiff.Evaluate(params, rb, jpb);
+    for (int r = 0; r < 6; ++r) worst = std::max(worst, std::abs(ra[r] - rb[r]));
+    for (int b = 0; b < 2; ++b) {
+      for (int e = 0; e < 42; ++e) {
+        worst = std::max(worst, std::abs(ja[b][e] - jb[b][e]));
+        scale = std::max(scale, std::abs(jb[b][e]));
+      }
+    }
+  }
+  if (max_abs) *max_abs = scale;
+  return worst;
+}
+
+}  // namespace posegraph
+}  // namespace slc2

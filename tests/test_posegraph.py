@@ -1,0 +1,425 @@
+"""Pose-graph optimisation: residual/cost definition, backend agreement, gauge, validation, real graphs, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from slc2 import _backend
+from slc2.geometry import lie
+from slc2.geometry.se3 import invert_pose, pose_from_tq, quat_to_rotmat, rotmat_to_quat
+from slc2.ops.posegraph import PoseGraph, SolverOptions, optimize, pypose_memory_mb
+from slc2.ops.posegraph_torch import edge_residuals, retract
+
+HAS_CERES = "ceres" in _backend.available("posegraph")
+HAS_PYPOSE = "pypose" in _backend.available("posegraph")
+needs_ceres = pytest.mark.skipif(not HAS_CERES, reason="native module built without Ceres (posegraph part)")
+needs_pypose = pytest.mark.skipif(not HAS_PYPOSE, reason="pypose not installed")
+TIGHT = SolverOptions(function_tolerance=1e-12, gradient_tolerance=1e-12, parameter_tolerance=1e-12)
+
+
+# ---- synthetic graphs ------------------------------------------------------------------------------
+def _rand_rot(rng, n, scale=np.pi):
+    phi = rng.normal(size=(n, 3))
+    phi *= (scale * rng.uniform(size=(n, 1))) / np.linalg.norm(phi, axis=1, keepdims=True)
+    return lie.so3_exp(torch.as_tensor(phi)).numpy()
+
+
+def _rand_spd(rng, m, diag=False):
+    a = rng.normal(size=(m, 6, 6)) * (0.0 if diag else 0.5)
+    w = np.exp(rng.uniform(np.log(20.0), np.log(500.0), size=(m, 6)))
+    return np.einsum("mij,mkj->mik", a, a) + np.einsum("mi,ij->mij", w, np.eye(6))
+
+
+def _noise_pose(rng, m, sigma_t, sigma_r):
+    xi = np.concatenate([rng.normal(size=(m, 3)) * sigma_t, rng.normal(size=(m, 3)) * sigma_r], 1)
+    p = lie.se3_exp(torch.as_tensor(xi)).numpy()
+    return pose_from_tq(p[:, :3], p[:, 3:])
+
+
+def _graph_from_gt(rng, gt, pairs, kinds, sigma=(0.01, 0.005), diag=False):
+    """Edges measured from ground-truth c2w ``gt [N,4,4]`` with noise; the initial guess is ground truth
+    perturbed far beyond the measurement noise (0.3 m, 0.15 rad), node 0 exact."""
+    pairs = np.asarray(pairs)
+    rel = np.einsum("mij,mjk->mik", invert_pose(gt[pairs[:, 0]]), gt[pairs[:, 1]])
+    meas = np.einsum("mij,mjk->mik", rel, _noise_pose(rng, len(pairs), *sigma))
+    init = np.einsum("nij,njk->nik", gt, _noise_pose(rng, len(gt), 0.3, 0.15))
+    init[0] = gt[0]
+    return PoseGraph.from_edges(init, pairs, meas, _rand_spd(rng, len(pairs), diag), kinds)
+
+
+def noisy_loop(seed=0, n=12, diag=False):
+    rng = np.random.default_rng(seed)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    gt = np.zeros((n, 4, 4))
+    for k, a in enumerate(ang):
+        gt[k] = pose_from_tq([3 * np.cos(a), 3 * np.sin(a), 0.2 * np.sin(3 * a)], rotmat_to_quat(
+            quat_to_rotmat([0, 0, np.sin(a / 2), np.cos(a / 2)]) @ _rand_rot(rng, 1, 0.2)[0]))
+    pairs = [(k, k + 1) for k in range(n - 1)] + [(n - 1, 0), (n // 2, 0)]
+    kinds = ["odometry"] * (n - 1) + ["loop", "loop"]
+    return _graph_from_gt(rng, gt, pairs, kinds, diag=diag), gt
+
+
+def grid_with_loops(seed=1, nx=3, ny=3, nz=2):
+    rng = np.random.default_rng(seed)
+    cells = [(x, y if x % 2 == 0 else ny - 1 - y, z) for z in range(nz) for x in range(nx) for y in range(ny)]
+    gt = np.stack([pose_from_tq(np.array(c, float), rotmat_to_quat(_rand_rot(rng, 1, 0.5)[0])) for c in cells])
+    index = {c: k for k, c in enumerate(cells)}
+    pairs = [(k, k + 1) for k in range(len(cells) - 1)]
+    kinds = ["odometry"] * len(pairs)
+    for c, k in index.items():
+        for d in ((1, 0, 0), (0, 1, 0), (0, 0, 1)):
+            nb = (c[0] + d[0], c[1] + d[1], c[2] + d[2])
+            if nb in index and abs(index[nb] - k) != 1:
+                pairs.append((k, index[nb]))
+                kinds.append("loop")
+    return _graph_from_gt(rng, gt, pairs, kinds), gt
+
+
+def _backends():
+    return [b for b in ("torch", "ceres", "pypose") if b in _backend.available("posegraph")]
+
+
+def _pose_err(poses7, gt):
+    est = pose_from_tq(poses7[:, :3], poses7[:, 3:])
+    return np.abs(est[:, :3, 3] - gt[:, :3, 3]).max()
+
+
+# ---- SO(3) / SE(3) helpers ----------------------------------------------------------------------------
+def test_lie_matches_numpy_and_is_small_angle_safe():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    r_np = quat_to_rotmat(q)
+    np.testing.assert_allclose(lie.quat_to_rotmat(torch.as_tensor(q)).numpy(), r_np, atol=1e-12)
+    np.testing.assert_allclose(lie.rotmat_to_quat(torch.as_tensor(r_np)).numpy(), rotmat_to_quat(r_np), atol=1e-10)
+    for scale in (0.0, 1e-12, 1e-6, 1e-3, 1.0, np.pi - 1e-6):
+        phi = rng.normal(size=(20, 3))
+        phi = phi / np.linalg.norm(phi, axis=1, keepdims=True) * scale
+        t = torch.as_tensor(phi)
+        back = lie.quat_log(lie.quat_exp(t))
+        np.testing.assert_allclose(back.numpy(), phi, atol=1e-9)
+        r = lie.so3_exp(t).numpy()
+        assert np.all(np.isfinite(r))
+        np.testing.assert_allclose(np.einsum("kji,kjl->kil", r, r), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    xi = torch.as_tensor(rng.normal(size=(30, 6)) * 0.7)
+    np.testing.assert_allclose(lie.se3_log(lie.se3_exp(xi)).numpy(), xi.numpy(), atol=1e-10)
+    # se3_exp against a 4x4 matrix exponential.
+    xi0 = xi[0].numpy()
+    hat = np.zeros((4, 4))
+    hat[:3, :3] = lie.skew(torch.as_tensor(xi0[3:])).numpy()
+    hat[:3, 3] = xi0[:3]
+    from scipy.linalg import expm
+
+    p = lie.se3_exp(xi[:1]).numpy()[0]
+    np.testing.assert_allclose(pose_from_tq(p[:3], p[3:]), expm(hat), atol=1e-10)
+    # Gradients stay finite at zero rotation.
+    z = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    lie.quat_exp(z).sum().backward()
+    assert torch.isfinite(z.grad).all()
+
+
+def test_log_to_quat_error_matches_the_quaternion_form():
+    rng = np.random.default_rng(4)
+    xi = torch.as_tensor(rng.normal(size=(40, 6)))
+    pose = lie.se3_exp(xi)
+    q = pose[:, 3:]
+    want = torch.cat([pose[:, :3], 2 * torch.where(q[:, 3:] < 0, -q, q)[:, :3]], 1)
+    np.testing.assert_allclose(lie.log_to_quat_error(xi).numpy(), want.numpy(), atol=1e-12)
+
+
+# ---- residual, cost and Jacobians -------------------------------------------------------------------------
+def _reference_cost(g: PoseGraph, poses7) -> tuple[float, np.ndarray]:
+    """0.5 sum e^T Omega e with e from 4x4 matrices (independent of the torch/C++ code)."""
+    t = pose_from_tq(poses7[:, :3], poses7[:, 3:])
+    z = pose_from_tq(g.measurements[:, :3], g.measurements[:, 3:])
+    err = np.einsum("mij,mjk->mik", invert_pose(z), np.einsum("mij,mjk->mik", invert_pose(t[g.edge_i]), t[g.edge_j]))
+    e = np.concatenate([err[:, :3, 3], 2 * rotmat_to_quat(err[:, :3, :3])[:, :3]], 1)
+    return 0.5 * float(np.einsum("mi,mij,mj->", e, g.information, e)), e
+
+
+def test_cost_is_half_e_omega_e_with_non_diagonal_information():
+    g, _ = noisy_loop(seed=5)
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(g.num_edges, 6, 6)) * 3.0
+    g.information = np.einsum("mij,mkj->mik", a, a) + 0.5 * np.eye(6)  # strongly correlated
+    # Random poses far from the optimum, with arbitrary quaternion signs.
+    poses = g.poses.copy()
+    poses[:, :3] += rng.normal(size=(g.num_nodes, 3))
+    poses[:, 3:] *= np.where(rng.uniform(size=(g.num_nodes, 1)) < 0.5, -1.0, 1.0)
+    want, e = _reference_cost(g, poses)
+    assert abs(g.cost(poses) - want) <= 1e-10 * want
+    # The information really is non-diagonal, and whitening with L instead of L^T would give another cost.
+    assert np.abs(g.information - np.einsum("mii->mi", g.information)[:, :, None] * np.eye(6)).max() > 1.0
+    low = np.linalg.cholesky(g.information)
+    per_edge = 0.5 * np.einsum("mi,mij,mj->m", e, g.information, e)
+    wrong = 0.5 * (np.einsum("mij,mj->mi", low, e) ** 2).sum(1)
+    assert np.max(np.abs(wrong - per_edge) / per_edge) > 0.05
+    np.testing.assert_allclose(0.5 * (g.residuals(poses) ** 2).sum(1), per_edge, rtol=1e-10)
+
+
+@needs_ceres
+def test_ceres_residuals_and_cost_match_torch_on_random_graphs():
+    nat = _backend.native_module()
+    for seed in range(3):
+        g, _ = noisy_loop(seed=10 + seed)
+        rng = np.random.default_rng(seed)
+        poses = g.poses + np.concatenate([rng.normal(size=(g.num_nodes, 3)), np.zeros((g.num_nodes, 4))], 1)
+        poses[:, 3:] *= np.where(rng.uniform(size=(g.num_nodes, 1)) < 0.5, -1.0, 1.0)  # q and -q: one rotation
+        cost, res = nat.posegraph_evaluate(poses, g.edge_i, g.edge_j, g.measurements, g.information, g.kinds)
+        np.testing.assert_allclose(res, g.residuals(poses), rtol=1e-10, atol=1e-10)
+        want, _ = _reference_cost(g, poses)
+        assert abs(cost - want) <= 1e-10 * want
+        for robust in ("huber", "cauchy"):
+            c, _ = nat.posegraph_evaluate(poses, g.edge_i, g.edge_j, g.measurements, g.information, g.kinds,
+                                          robust=robust, robust_scale=0.5)
+            assert abs(c - g.cost(poses, robust, 0.5)) <= 1e-10 * c
+            assert c < cost  # the loss does act on the loop edges
+
+
+@needs_ceres
+def test_ceres_analytic_jacobians_match_autodiff_on_random_poses():
+    nat = _backend.native_module()
+    rng = np.random.default_rng(21)
+    for seed in range(3):
+        g, _ = grid_with_loops(seed=seed)
+        q = rng.normal(size=(g.num_nodes, 4))  # arbitrary rotations and signs, far from the optimum
+        poses = np.concatenate([rng.normal(size=(g.num_nodes, 3)) * 3, q / np.linalg.norm(q, axis=1, keepdims=True)], 1)
+        worst, scale = nat.posegraph_jacobian_check(poses, g.edge_i, g.edge_j, g.measurements, g.information, g.kinds)
+        assert scale > 1.0 and worst <= 1e-10 * scale
+
+
+def test_torch_jacobians_match_finite_differences():
+    g, _ = noisy_loop(seed=6, n=6)
+    x = torch.as_tensor(g.poses)
+    x = torch.cat([x[:, :3], x[:, 3:] / x[:, 3:].norm(dim=-1, keepdim=True)], 1)
+    args = (torch.as_tensor(g.edge_i), torch.as_tensor(g.edge_j), torch.as_tensor(g.measurements),
+            torch.as_tensor(g.sqrt_information()))
+    r, ji, jj = edge_residuals(x, *args, jacobians=True)
+    eps = 1e-6
+    for node_side, jac in (("i", ji), ("j", jj)):
+        for k in range(6):
+            num = torch.zeros_like(r)
+            for sgn in (1, -1):
+                dx = torch.zeros(g.num_nodes, 6, dtype=torch.float64)
+                idx = torch.as_tensor(g.edge_i if node_side == "i" else g.edge_j)
+                # Perturb each edge's node separately (edges of the loop share nodes).
+                for m in range(g.num_edges):
+                    dx.zero_()
+                    dx[idx[m], k] = sgn * eps
+                    rm, _, _ = edge_residuals(retract(x, torch.arange(g.num_nodes), dx), *args)
+                    num[m] += sgn * rm[m] / (2 * eps)
+            np.testing.assert_allclose(jac[:, :, k].numpy(), num.numpy(), atol=1e-6, rtol=1e-6)
+
+
+# ---- backends reach one optimum ---------------------------------------------------------------------------
+@pytest.mark.parametrize("make", [noisy_loop, grid_with_loops, lambda: noisy_loop(seed=7, diag=True)],
+                         ids=["noisy_loop", "grid_loops", "diag_info"])
+def test_backends_agree_and_recover_ground_truth(make):
+    g, gt = make()
+    results = {}
+    for b in _backends():
+        if b == "pypose" and g.num_nodes > 12:
+            continue  # dense Jacobian: kept to the small graphs
+        results[b] = optimize(g, backend=b, options=TIGHT)
+    costs = {b: r.final_cost for b, r in results.items()}
+    ref = results["torch"]
+    assert ref.converged and ref.final_cost < 0.1 * ref.initial_cost
+    for b, r in results.items():
+        assert abs(r.final_cost - ref.final_cost) <= 1e-6 * ref.final_cost, costs
+        assert abs(g.cost(r.poses) - r.final_cost) <= 1e-9 * r.final_cost
+        np.testing.assert_allclose(pose_from_tq(r.poses[:, :3], r.poses[:, 3:]),
+                                   pose_from_tq(ref.poses[:, :3], ref.poses[:, 3:]), atol=1e-5)
+    # Ground truth within the noise (0.01 m per edge), far better than the drifting initial guess.
+    assert _pose_err(ref.poses, gt) < 0.08
+    assert _pose_err(ref.poses, gt) < 0.25 * _pose_err(g.poses, gt)
+
+
+@needs_ceres
+def test_ceres_analytic_and_autodiff_jacobians_agree():
+    g, _ = grid_with_loops()
+    a = optimize(g, backend="ceres", options=TIGHT)
+    b = optimize(g, backend="ceres", options=SolverOptions(**{**TIGHT.__dict__, "jacobian": "autodiff"}))
+    assert abs(a.final_cost - b.final_cost) <= 1e-9 * a.final_cost
+    np.testing.assert_allclose(a.poses[:, :3], b.poses[:, :3], atol=1e-7)
+
+
+@pytest.mark.parametrize("robust", ["huber", "cauchy"])
+def test_robust_loss_on_loop_edges_backends_agree(robust):
+    g, gt = noisy_loop(seed=8, n=10)
+    # Corrupt one loop closure badly: the robust loss must keep the trajectory near ground truth.
+    k = int(np.flatnonzero(g.kinds == 1)[-1])
+    g.measurements[k, :3] += np.array([2.0, -1.5, 1.0])
+    plain = optimize(g, backend="torch", options=TIGHT)
+    res = {b: optimize(g, backend=b, robust=robust, robust_scale=1.0, options=TIGHT) for b in _backends()}
+    ref = res["torch"]
+    assert _pose_err(ref.poses, gt) < {"huber": 0.7, "cauchy": 0.5}[robust] * _pose_err(plain.poses, gt)
+    for b, r in res.items():
+        assert abs(r.final_cost - ref.final_cost) <= 1e-6 * ref.final_cost, (b, r.final_cost, ref.final_cost)
+        assert abs(g.cost(r.poses, robust, 1.0) - r.final_cost) <= 1e-9 * r.final_cost
+
+
+# ---- gauge, tiny graphs, validation -----------------------------------------------------------------------
+@pytest.mark.parametrize("backend", _backends())
+def test_gauge_fixing(backend):
+    g, _ = noisy_loop(seed=9, n=8)
+    a = optimize(g, backend=backend, options=TIGHT)
+    np.testing.assert_array_equal(a.poses[0], g.poses[0] / np.r_[1, 1, 1, [np.linalg.norm(g.poses[0, 3:])] * 4])
+    b = optimize(g, backend=backend, fixed=[3], options=TIGHT)
+    assert np.allclose(b.poses[3, :3], g.poses[3, :3], atol=0)
+    # Another gauge: the same cost, and the solutions differ by one rigid motion.
+    assert abs(a.final_cost - b.final_cost) <= 1e-6 * a.final_cost
+    ta, tb = a.c2w(), b.c2w()
+    motion = tb[0] @ invert_pose(ta[0])
+    np.testing.assert_allclose(np.einsum("ij,njk->nik", motion, ta), tb, atol=1e-6)
+    c = optimize(g, backend=backend, fixed=[0, 4], options=TIGHT)
+    np.testing.assert_allclose(c.poses[[0, 4], :3], g.poses[[0, 4], :3], atol=0)
+    assert c.final_cost >= a.final_cost * (1 - 1e-9)
+
+
+@pytest.mark.parametrize("backend", _backends())
+def test_single_edge_graph(backend):
+    rng = np.random.default_rng(11)
+    z = _noise_pose(rng, 1, 0.5, 0.5)[0]
+    g = PoseGraph.from_edges(np.stack([np.eye(4), np.eye(4)]), [[0, 1]], z[None], _rand_spd(rng, 1))
+    r = optimize(g, backend=backend, options=TIGHT)
+    assert r.initial_cost > 1.0 and r.final_cost < 1e-12
+    np.testing.assert_allclose(r.c2w()[1], z, atol=1e-7)
+
+
+def test_graph_without_edges_and_fixed_everything():
+    g = PoseGraph(np.array([[0, 0, 0, 0, 0, 0, 1.0]]))
+    g2, _ = noisy_loop(n=5)
+    for b in _backends():
+        r = optimize(g, backend=b)
+        assert r.final_cost == 0.0 and r.converged
+        r2 = optimize(g2, backend=b, fixed=range(5))
+        np.testing.assert_allclose(r2.poses[:, :3], g2.poses[:, :3])
+        assert abs(r2.final_cost - g2.cost()) <= 1e-10 * g2.cost()
+
+
+def test_disconnected_graph_is_a_clear_error():
+    g, _ = noisy_loop(seed=12, n=6)
+    keep = (g.edge_i < 3) == (g.edge_j < 3)  # cut every edge between {0,1,2} and {3,4,5}
+    cut = PoseGraph(g.poses, g.edge_i[keep], g.edge_j[keep], g.measurements[keep], g.information[keep],
+                    g.kinds[keep])
+    for b in _backends():
+        with pytest.raises(ValueError, match="disconnected.*2 connected components"):
+            optimize(cut, backend=b)
+    # Fixing a node in each component makes it well posed.
+    r = optimize(cut, backend="torch", fixed=[0, 3])
+    assert r.converged
+
+
+def test_validation_errors_name_the_problem():
+    g, _ = noisy_loop(seed=13, n=5)
+
+    def variant(**kw):
+        f = dict(poses=g.poses.copy(), edge_i=g.edge_i.copy(), edge_j=g.edge_j.copy(),
+                 measurements=g.measurements.copy(), information=g.information.copy(), kinds=g.kinds.copy())
+        f.update(kw)
+        return PoseGraph(**f)
+
+    bad_i = g.edge_i.copy()
+    bad_i[2] = 7
+    with pytest.raises(ValueError, match="edge 2 has node index i=7 outside"):
+        optimize(variant(edge_i=bad_i), backend="torch")
+    info = g.information.copy()
+    info[1] = -np.eye(6)
+    with pytest.raises(ValueError, match="edge 1 .*not positive definite"):
+        optimize(variant(information=info), backend="torch")
+    info = g.information.copy()
+    info[3, 0, 1] += 5.0
+    with pytest.raises(ValueError, match="edge 3 has a non-symmetric"):
+        optimize(variant(information=info), backend="torch")
+    poses = g.poses.copy()
+    poses[4, 1] = np.nan
+    with pytest.raises(ValueError, match="node 4 has a NaN"):
+        optimize(variant(poses=poses), backend="torch")
+    meas = g.measurements.copy()
+    meas[0, 0] = np.inf
+    with pytest.raises(ValueError, match="edge 0 has a NaN/inf measurement"):
+        optimize(variant(measurements=meas), backend="torch")
+    loop_i = g.edge_i.copy()
+    loop_i[0] = g.edge_j[0]
+    with pytest.raises(ValueError, match="edge 0 connects node 1 to itself"):
+        optimize(variant(edge_i=loop_i), backend="torch")
+    with pytest.raises(ValueError, match="fixed node"):
+        optimize(g, backend="torch", fixed=[9])
+    with pytest.raises(ValueError, match="at least one node must be fixed"):
+        optimize(g, backend="torch", fixed=[])
+    with pytest.raises(ValueError, match="unknown edge kind 'closure'"):
+        PoseGraph.from_edges(g.poses, [[0, 1]], g.measurements[:1], kinds=["closure"])
+    with pytest.raises(ValueError, match="poses: expected shape"):
+        PoseGraph(np.zeros((3, 6)))
+    with pytest.raises(ValueError, match="robust: unknown loss 'tukey'"):
+        optimize(g, backend="torch", robust="tukey")
+    with pytest.raises(ValueError, match="backend 'nope' is not available"):
+        optimize(g, backend="nope")
+
+
+def test_from_matrices_and_torch_inputs():
+    g, gt = noisy_loop(seed=14, n=6)
+    h = PoseGraph.from_edges(torch.as_tensor(g.c2w()), np.stack([g.edge_i, g.edge_j], 1),
+                             pose_from_tq(g.measurements[:, :3], g.measurements[:, 3:]), g.information,
+                             ["loop" if k else "odometry" for k in g.kinds])
+    assert abs(h.cost() - g.cost()) <= 1e-10 * g.cost()
+    with pytest.raises(ValueError, match="not orthonormal"):
+        PoseGraph(np.tile(np.diag([2.0, 1, 1, 1]), (2, 1, 1)))
+
+
+@needs_pypose
+def test_pypose_refuses_big_graphs():
+    g, _ = grid_with_loops()
+    with pytest.raises(ValueError, match="dense Jacobian.*pypose_max_memory_mb"):
+        optimize(g, backend="pypose", options=SolverOptions(pypose_max_memory_mb=0.1))
+    assert pypose_memory_mb(1661, 6275) > 20000  # parking-garage: far beyond this machine
+
+
+# ---- real benchmark graphs ---------------------------------------------------------------------------------
+@needs_ceres
+@pytest.mark.parametrize("name", ["tinyGrid3D", "smallGrid3D"])
+def test_ceres_and_torch_agree_on_benchmark_graphs(posegraph_dir, name):
+    g = PoseGraph.from_g2o(posegraph_dir / f"{name}.g2o")
+    c = optimize(g, backend="ceres", options=TIGHT)
+    t = optimize(g, backend="torch", options=TIGHT)
+    assert c.converged and t.converged
+    assert c.final_cost < 0.1 * c.initial_cost
+    assert abs(c.initial_cost - t.initial_cost) <= 1e-10 * c.initial_cost
+    assert abs(c.final_cost - t.final_cost) <= 1e-6 * c.final_cost
+    np.testing.assert_allclose(c.poses[:, :3], t.poses[:, :3], atol=1e-5)
+
+
+def test_torch_solves_small_grid(posegraph_dir):
+    # Runs without the native module too (the fallback on its own); 512.70 is the README's reference.
+    g = PoseGraph.from_g2o(posegraph_dir / "smallGrid3D.g2o")
+    r = optimize(g, backend="torch")
+    assert r.converged and abs(r.final_cost - 512.70) < 0.01
+
+
+# ---- CLI ----------------------------------------------------------------------------------------------
+def test_cli_pgo_json(tmp_path, capsys):
+    from slc2.cli import main
+    from slc2.data.g2o import read_g2o
+
+    g, _ = grid_with_loops()
+    src = tmp_path / "grid.g2o"
+    g.to_g2o(src)
+    out = tmp_path / "opt.g2o"
+    assert main(["pgo", str(src), "--backend", "torch", "--json", "--out", str(out), "--max-iters", "50"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert {"backend", "nodes", "edges", "initial_cost", "final_cost", "iterations", "seconds"} <= set(rep)
+    assert rep["backend"] == "torch" and rep["nodes"] == g.num_nodes and rep["edges"] == g.num_edges
+    assert rep["final_cost"] < rep["initial_cost"]
+    back = PoseGraph.from_g2o(out)
+    assert abs(back.cost() - rep["final_cost"]) <= 1e-9 * rep["final_cost"]
+    assert read_g2o(out).num_edges == g.num_edges
+    # User errors: one line, exit status 2, nothing written.
+    bad = tmp_path / "bad.g2o"
+    bad.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 1 oops\n")
+    assert main(["pgo", str(bad), "--out", str(tmp_path / "never.g2o")]) == 2
+    assert "bad.g2o:2" in capsys.readouterr().err
+    assert not (tmp_path / "never.g2o").exists()
