@@ -1,0 +1,488 @@
+"""Ray generation and depth-guided sampling: native kernels against the pure-torch twin, the sampling rule,
+gradients to the pose, argument checks, the camera helpers, and a compile check of the CUDA kernel."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from slc2 import _backend
+from slc2.geometry import camera
+from slc2.geometry.se3 import quat_to_rotmat
+from slc2.ops import raysample as rs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+needs_native = pytest.mark.skipif(
+    not _backend.has_native("raysample"),
+    reason=f"native raysample kernels not loaded ({_backend.native().error or 'module built without raysample'})",
+)
+needs_cuda = pytest.mark.skipif(
+    not _backend.cuda_usable(), reason="needs a CUDA build of slc2._native and a CUDA device visible to torch"
+)
+
+NATIVE = [
+    pytest.param("cpu", marks=needs_native),
+    pytest.param("cuda", marks=[pytest.mark.cuda, needs_native, needs_cuda]),
+]
+NEAR, FAR, RANGE = 0.1, 4.0, 0.15
+
+
+def random_camera(rng: np.random.Generator, n_poses: int, dtype=torch.float64):
+    """Intrinsics (fx, fy, cx, cy) of a 640x480 camera and ``n_poses`` random c2w [n, 4, 4]."""
+    intr = (rng.uniform(400, 600), rng.uniform(400, 600), rng.uniform(300, 340), rng.uniform(220, 260))
+    poses = np.tile(np.eye(4), (n_poses, 1, 1))
+    poses[:, :3, :3] = quat_to_rotmat(rng.normal(size=(n_poses, 4)))
+    poses[:, :3, 3] = rng.uniform(-3, 3, size=(n_poses, 3))
+    return intr, torch.tensor(poses, dtype=dtype)
+
+
+def holey_depth(rng: np.random.Generator, n: int, dtype=torch.float64) -> torch.Tensor:
+    """Depth in (0, 1.2 far) with holes: 0, NaN, negative, +inf and beyond-far readings."""
+    d = rng.uniform(0.0, 1.2 * FAR, size=n)
+    holes = rng.choice(n, size=n // 4, replace=False)
+    d[holes[0::4]] = 0.0
+    d[holes[1::4]] = np.nan
+    d[holes[2::4]] = -0.5
+    d[holes[3::4]] = np.inf
+    return torch.tensor(d, dtype=dtype)
+
+
+def random_pixels(rng: np.random.Generator, n: int, dtype=torch.float64) -> torch.Tensor:
+    return torch.tensor(rng.uniform(0, 1, size=(n, 2)) * [640, 480], dtype=dtype)
+
+
+def case(seed: int, n: int, per_ray: bool, dtype, device="cpu"):
+    rng = np.random.default_rng(seed)
+    intr, poses = random_camera(rng, n if per_ray else 1, dtype)
+    c2w = poses if per_ray else poses[0]
+    return (random_pixels(rng, n, dtype).to(device), intr, c2w.to(device), holey_depth(rng, n, dtype).to(device))
+
+
+def assert_same(a: torch.Tensor, b: torch.Tensor, what: str):
+    assert a.shape == b.shape and a.dtype == b.dtype, f"{what}: {a.shape}/{a.dtype} vs {b.shape}/{b.dtype}"
+    a, b = a.cpu(), b.cpu()
+    same = (a == b) | (torch.isnan(a) & torch.isnan(b))
+    assert bool(same.all()), f"{what}: {int((~same).sum())} entries differ, max |diff| {float((a - b).abs().nanmax())}"
+
+
+# ---- native vs twin ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", NATIVE)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("per_ray", [False, True])
+@pytest.mark.parametrize("n", [37, 5000])  # below and above the OpenMP threshold
+def test_fused_matches_twin_exactly_unperturbed(backend, dtype, per_ray, n):
+    pix, intr, c2w, depth = case(1 + n + per_ray, n, per_ray, dtype, backend)
+    kw = dict(n_uniform=32, n_surface=11, near=NEAR, far=FAR, surface_range=RANGE)
+    ref = rs.rays_and_samples(pix, intr, c2w, depth, backend="torch", **kw)
+    got = rs.rays_and_samples(pix, intr, c2w, depth, backend=backend, **kw)
+    for name, a, b in zip(rs.RaySamples._fields, got, ref):
+        assert_same(a, b, name)
+    # The separate ops give the same bits as the fused one.
+    o, d = rs.pixel_rays(pix, intr, c2w, backend=backend)
+    t = rs.depth_guided_samples(depth, backend=backend, **kw)
+    assert_same(o, ref.origins, "pixel_rays origins")
+    assert_same(d, ref.dirs, "pixel_rays dirs")
+    assert_same(t, ref.t, "depth_guided_samples")
+    assert_same(rs.sample_points(o, d, t), ref.points, "sample_points")
+
+
+@pytest.mark.parametrize("backend", NATIVE)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_matches_twin_with_the_same_random_stream(backend, dtype):
+    pix, intr, c2w, depth = case(7, 3000, True, dtype, backend)
+    kw = dict(n_uniform=32, n_surface=11, near=NEAR, far=FAR, surface_range=RANGE, perturb=True)
+    g = torch.Generator(device=backend)
+    g.manual_seed(1234)
+    ref = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend="torch", **kw)
+    g.manual_seed(1234)
+    got = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend=backend, **kw)
+    for name, a, b in zip(rs.RaySamples._fields, got, ref):
+        assert_same(a, b, name)
+    g.manual_seed(1234)
+    assert_same(rs.depth_guided_samples(depth, generator=g, backend=backend, **kw), ref.t, "depth_guided_samples")
+    # A different stream gives different samples (the jitter is really used).
+    g.manual_seed(99)
+    other = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend=backend, **kw)
+    assert not torch.equal(other.t, ref.t)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+def test_deterministic_given_the_generator(backend):
+    depth = holey_depth(np.random.default_rng(3), 500)
+    kw = dict(near=NEAR, far=FAR, surface_range=RANGE, backend=backend)
+    a = rs.depth_guided_samples(depth, perturb=True, generator=torch.Generator().manual_seed(5), **kw)
+    b = rs.depth_guided_samples(depth, perturb=True, generator=torch.Generator().manual_seed(5), **kw)
+    assert torch.equal(a, b)
+    # Without perturbation the generator is not consumed and the result is the same every time.
+    g = torch.Generator().manual_seed(5)
+    state = g.get_state()
+    c = rs.depth_guided_samples(depth, perturb=False, generator=g, **kw)
+    assert torch.equal(g.get_state(), state)
+    assert torch.equal(c, rs.depth_guided_samples(depth, perturb=False, **kw))
+
+
+@needs_native
+def test_native_accepts_non_contiguous_and_flat_index_inputs():
+    rng = np.random.default_rng(11)
+    intr, poses = random_camera(rng, 1, torch.float32)
+    K = torch.tensor(camera.intrinsics_matrix(*intr), dtype=torch.float32)
+    idx = torch.tensor(rng.integers(0, 480 * 640, size=2000))
+    pix_t = camera.flat_to_pixels(idx, 640).T.contiguous().T  # [N, 2], column-major
+    depth = torch.tensor(rng.uniform(0.2, 3.0, size=(2000, 2)), dtype=torch.float32)[:, 1]  # strided
+    c2w = poses[0].T.contiguous().T  # non-contiguous [4, 4]
+    ref = rs.rays_and_samples(pix_t, K, c2w, depth, near=NEAR, far=FAR, backend="torch")
+    got = rs.rays_and_samples(idx, K, c2w, depth, near=NEAR, far=FAR, image_size=(480, 640), backend="cpu")
+    for name, a, b in zip(rs.RaySamples._fields, got, ref):
+        assert_same(a, b, name)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+def test_empty_batch(backend):
+    out = rs.rays_and_samples(
+        torch.zeros(0, 2), (500.0, 500.0, 320.0, 240.0), torch.eye(4), torch.zeros(0), backend=backend
+    )
+    assert out.points.shape == (0, 43, 3) and out.t.shape == (0, 43)
+
+
+# ---- the sampling rule -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+@pytest.mark.parametrize("perturb", [False, True])
+def test_samples_sorted_inside_near_far(backend, perturb):
+    depth = holey_depth(np.random.default_rng(4), 4000, torch.float32)
+    t = rs.depth_guided_samples(
+        depth, 32, 11, NEAR, FAR, RANGE, perturb=perturb, generator=torch.Generator().manual_seed(0), backend=backend
+    )
+    assert t.shape == (4000, 43) and t.dtype == torch.float32
+    assert bool(torch.isfinite(t).all())
+    assert bool((t[:, 1:] >= t[:, :-1]).all()), "samples not sorted"
+    assert float(t.min()) >= NEAR and float(t.max()) <= FAR
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+def test_surface_samples_centred_on_measured_depth(backend):
+    rng = np.random.default_rng(8)
+    d = torch.tensor(rng.uniform(NEAR + RANGE, FAR - RANGE, size=3000))
+    # Surface samples alone (n_uniform = 0): the band [d - r, d + r], centred on d.
+    t = rs.depth_guided_samples(d, 0, 11, NEAR, FAR, RANGE, backend=backend)
+    assert bool((t >= d[:, None] - RANGE - 1e-12).all() and (t <= d[:, None] + RANGE + 1e-12).all())
+    torch.testing.assert_close(t.mean(1), d, rtol=0, atol=1e-12)
+    torch.testing.assert_close(t[:, 5], d, rtol=0, atol=1e-12)  # odd count: the middle sample sits on d
+    # Stratum centres 2r/11 apart, as documented.
+    expect = d[:, None] - RANGE + 2 * RANGE * (torch.arange(11, dtype=d.dtype) + 0.5) / 11
+    torch.testing.assert_close(t, expect, rtol=0, atol=1e-12)
+    # Perturbed: still inside the band, one sample per stratum, mean offset ~ 0 over many rays.
+    tp = rs.depth_guided_samples(
+        d, 0, 11, NEAR, FAR, RANGE, perturb=True, generator=torch.Generator().manual_seed(2), backend=backend
+    )
+    off = (tp - d[:, None]) / (2 * RANGE) * 11 + 5.5  # stratum coordinate in [0, 11)
+    assert bool(((off >= -1e-9) & (off < 11 + 1e-9)).all())
+    assert bool((off.floor().clamp(0, 10) == torch.arange(11, dtype=d.dtype)).float().mean() > 0.999)
+    assert abs(float((tp - d[:, None]).mean())) < 3 * RANGE / math.sqrt(3 * tp.numel())
+    # With the uniform samples merged in, every valid ray keeps its 11 samples in the band.
+    tm = rs.depth_guided_samples(d, 32, 11, NEAR, FAR, RANGE, backend=backend)
+    in_band = ((tm >= d[:, None] - RANGE) & (tm <= d[:, None] + RANGE)).sum(1)
+    assert bool((in_band >= 11).all())
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+def test_invalid_depth_gets_uniform_samples_only(backend):
+    bad = torch.tensor([0.0, float("nan"), -1.0, float("inf"), float("-inf"), FAR * 1.01], dtype=torch.float64)
+    t = rs.depth_guided_samples(bad, 32, 11, NEAR, FAR, RANGE, backend=backend)
+    k_u = (np.arange(32) + 0.5) / 32
+    k_s = (np.arange(11) + 0.5) / 11
+    expect = np.sort(NEAR + (FAR - NEAR) * np.concatenate([k_u, k_s]))
+    for row in t:
+        np.testing.assert_allclose(row.numpy(), expect, rtol=0, atol=1e-12)
+    # Depth exactly at far is still a surface: its band (clamped at far) replaces the extra uniform ones.
+    at_far = rs.depth_guided_samples(torch.tensor([FAR], dtype=torch.float64), 32, 11, NEAR, FAR, RANGE, backend=backend)
+    assert int((at_far >= FAR - RANGE).sum()) >= 11
+    # Perturbed invalid rays: one sample in each of the 32 and each of the 11 strata of [near, far].
+    tp = rs.depth_guided_samples(
+        bad.repeat(50), 32, 11, NEAR, FAR, RANGE, perturb=True, generator=torch.Generator().manual_seed(1),
+        backend=backend,
+    )
+    x = ((tp - NEAR) / (FAR - NEAR)).numpy()
+    for row in x:
+        cu = np.bincount(np.minimum((row * 32).astype(int), 31), minlength=32)
+        cs = np.bincount(np.minimum((row * 11).astype(int), 10), minlength=11)
+        assert cu.min() >= 1 and cs.min() >= 1
+
+
+def test_sampling_config_checks_and_kwargs():
+    cfg = rs.DepthSampling(n_uniform=8, n_surface=3, near=0.2, far=2.0, surface_range=0.05, perturb=True)
+    t = rs.depth_guided_samples(torch.tensor([1.0, 0.0]), generator=torch.Generator().manual_seed(0), **cfg.kwargs())
+    assert t.shape == (2, 11)
+    with pytest.raises(ValueError, match="near, far"):
+        rs.DepthSampling(near=2.0, far=1.0)
+    with pytest.raises(ValueError, match="n_uniform"):
+        rs.DepthSampling(n_uniform=-1)
+
+
+# ---- gradients --------------------------------------------------------------------------------------------
+
+
+def _loss(out: rs.RaySamples, w: dict[str, torch.Tensor]) -> torch.Tensor:
+    return (out.origins * w["o"]).sum() + (out.dirs * w["d"]).sum() + (out.points * w["p"]).sum()
+
+
+@pytest.mark.parametrize("backend", NATIVE)
+@pytest.mark.parametrize("per_ray", [False, True])
+@pytest.mark.parametrize("shape34", [False, True])
+def test_pose_gradient_matches_twin(backend, per_ray, shape34):
+    n = 2500
+    pix, intr, c2w, depth = case(21, n, per_ray, torch.float32, backend)
+    if shape34:
+        c2w = c2w[..., :3, :].contiguous()
+    gen = torch.Generator().manual_seed(0)
+    w = {k: torch.randn(s, generator=gen).to(backend) for k, s in (("o", (n, 3)), ("d", (n, 3)), ("p", (n, 43, 3)))}
+    grads = {}
+    for be in ("torch", backend):
+        pose = c2w.clone().requires_grad_(True)
+        out = rs.rays_and_samples(pix, intr, pose, depth, near=NEAR, far=FAR, surface_range=RANGE, backend=be)
+        _loss(out, w).backward()
+        grads[be] = pose.grad
+        # pixel_rays alone
+        pose2 = c2w.clone().requires_grad_(True)
+        o, d = rs.pixel_rays(pix, intr, pose2, backend=be)
+        ((o * w["o"]).sum() + (d * w["d"]).sum()).backward()
+        grads[be + "_rays"] = pose2.grad
+    scale = float(grads["torch"].abs().max())
+    torch.testing.assert_close(grads[backend], grads["torch"], rtol=1e-4, atol=1e-5 * scale)
+    torch.testing.assert_close(grads[backend + "_rays"], grads["torch_rays"], rtol=1e-4, atol=1e-5 * scale)
+    if not shape34:
+        assert bool((grads[backend][..., 3, :] == 0).all())  # the constant last row gets no gradient
+
+
+@pytest.mark.parametrize("backend", NATIVE)
+@pytest.mark.parametrize("per_ray", [False, True])
+@pytest.mark.parametrize("used", ["points", "dirs", "origins"])
+def test_pose_gradient_through_one_output(backend, per_ray, used):
+    """Only one output in the loss: the others' gradients are absent (None) in the native backward."""
+    pix, intr, c2w, depth = case(23, 3000, per_ray, torch.float64, backend)
+    grads = []
+    for be in ("torch", backend):
+        pose = c2w.clone().requires_grad_(True)
+        out = rs.rays_and_samples(pix, intr, pose, depth, near=NEAR, far=FAR, surface_range=RANGE, backend=be)
+        x = getattr(out, used)
+        (x * torch.linspace(-1, 1, x.numel(), dtype=x.dtype, device=x.device).reshape(x.shape)).sum().backward()
+        grads.append(pose.grad)
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-9, atol=1e-9 * float(grads[0].abs().max()))
+    assert float(grads[0].abs().max()) > 0
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+@pytest.mark.parametrize("per_ray", [False, True])
+def test_gradcheck_float64(backend, per_ray):
+    pix, intr, c2w, depth = case(5, 12, per_ray, torch.float64)
+    c2w = c2w[..., :3, :].contiguous().requires_grad_(True)
+
+    def fn(pose):
+        out = rs.rays_and_samples(pix, intr, pose, depth, 4, 3, NEAR, FAR, RANGE, backend=backend)
+        return out.origins, out.dirs, out.points
+
+    assert torch.autograd.gradcheck(fn, (c2w,), eps=1e-6, atol=1e-6)
+
+    def fn_sp(o, d):
+        t = rs.depth_guided_samples(depth, 4, 3, NEAR, FAR, RANGE, backend=backend)
+        return rs.sample_points(o, d, t)
+
+    o, d = rs.pixel_rays(pix, intr, c2w.detach(), backend=backend)
+    assert torch.autograd.gradcheck(fn_sp, (o.requires_grad_(True), d.requires_grad_(True)), eps=1e-6, atol=1e-6)
+
+
+# ---- bad input --------------------------------------------------------------------------------------------
+
+K0 = (500.0, 500.0, 320.0, 240.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, exc, match",
+    [
+        (dict(pixels=torch.zeros(5, 3)), ValueError, r"pixels: expected shape \[N, 2\]"),
+        (dict(pixels=torch.zeros(5, 2, dtype=torch.bool)), TypeError, "pixels: expected float"),
+        (dict(pixels=torch.zeros(5)), TypeError, "pixels: flat indices"),
+        (dict(pixels=torch.zeros(5, dtype=torch.long)), ValueError, "image_size: needed"),
+        (dict(pixels=torch.tensor([0, 10**7]), image_size=(480, 640)), ValueError, r"pixels: flat indices must lie"),
+        (dict(pixels=np.zeros((5, 2))), TypeError, "pixels: expected a torch.Tensor"),
+        (dict(c2w=torch.eye(4, dtype=torch.int64)), TypeError, "c2w: expected float32 or float64"),
+        (dict(c2w=torch.zeros(4, 3)), ValueError, r"c2w: expected shape"),
+        (dict(c2w=torch.eye(4).repeat(3, 1, 1)), ValueError, "c2w: expected 1 pose or one per ray"),
+        (dict(K=[[500.0, 1.0, 320.0], [0, 500, 240], [0, 0, 1]]), ValueError, "K: expected .*no skew"),
+        (dict(K=(500.0, 500.0, 320.0)), ValueError, r"K: expected shape \[3, 3\] or \[4\]"),
+        (dict(K=(0.0, 500.0, 320.0, 240.0)), ValueError, "K: focal lengths must be positive"),
+        (dict(K=(float("nan"), 500.0, 320.0, 240.0)), ValueError, "K: intrinsics must be finite"),
+        (dict(depth=torch.zeros(5, dtype=torch.int32)), TypeError, "depth: expected float32/float64"),
+        (dict(depth=torch.zeros(6)), ValueError, r"depth: expected shape \[5\]"),
+        (dict(depth=torch.zeros(5, 1)), ValueError, r"depth: expected shape \[5\]"),
+        (dict(near=2.0, far=1.0), ValueError, "near, far: need 0 <= near < far"),
+        (dict(far=float("nan")), ValueError, "far: expected a finite number"),
+        (dict(surface_range=-0.1), ValueError, "surface_range: need >= 0"),
+        (dict(n_uniform=0, n_surface=0), ValueError, "at least one sample"),
+        (dict(n_surface=2.5), ValueError, "n_surface: expected a non-negative int"),
+        (dict(backend="warp"), ValueError, "backend 'warp' is not available for raysample"),
+    ],
+)
+def test_bad_input_is_named(kwargs, exc, match):
+    args = dict(pixels=torch.zeros(5, 2), K=K0, c2w=torch.eye(4), depth=torch.ones(5))
+    args.update(kwargs)
+    with pytest.raises(exc, match=match):
+        rs.rays_and_samples(args.pop("pixels"), args.pop("K"), args.pop("c2w"), args.pop("depth"), **args)
+
+
+def test_bad_sample_points_input_is_named():
+    o, d, t = torch.zeros(4, 3), torch.zeros(4, 3), torch.zeros(4, 7)
+    with pytest.raises(ValueError, match=r"dirs: expected shape \[4, 3\]"):
+        rs.sample_points(o, torch.zeros(3, 3), t)
+    with pytest.raises(ValueError, match=r"t: expected shape \[4, S\]"):
+        rs.sample_points(o, d, torch.zeros(7))
+    with pytest.raises(TypeError, match="t: expected a floating-point"):
+        rs.sample_points(o, d, torch.zeros(4, 7, dtype=torch.long))
+
+
+def test_cuda_backend_on_cpu_tensors_is_refused():
+    if "cuda" in _backend.available("raysample"):
+        with pytest.raises(ValueError, match="backend: 'cuda' needs CUDA tensors"):
+            rs.pixel_rays(torch.zeros(3, 2), K0, torch.eye(4), backend="cuda")
+    else:
+        with pytest.raises(ValueError, match="backend 'cuda' is not available for raysample"):
+            rs.pixel_rays(torch.zeros(3, 2), K0, torch.eye(4), backend="cuda")
+
+
+@needs_native
+def test_native_binding_names_bad_buffers():
+    mod = _backend.native_module()
+    with pytest.raises(ValueError, match=r"c2w: expected shape \[\*, 3, 4\]"):
+        mod.raysample_pixel_rays_cpu(np.zeros((3, 2), np.float32), *K0, np.zeros((1, 4, 4), np.float32))
+    with pytest.raises(ValueError, match=r"jitter: expected shape \[3, 5\]"):
+        mod.raysample_depth_samples_cpu(np.ones(3), np.zeros((3, 4)), 3, 2, 0.0, 1.0, 0.1)
+
+
+def test_slc2_backend_torch_hides_native():
+    code = (
+        "import torch; from slc2 import _backend; from slc2.ops import raysample as rs, _torch_ref as ref\n"
+        "assert _backend.available('raysample') == ['torch'], _backend.available('raysample')\n"
+        "assert _backend.default('raysample', 'cpu') == 'torch'\n"
+        "try:\n    rs.pixel_rays(torch.zeros(2, 2), (1., 1., 0., 0.), torch.eye(4), backend='cpu')\n"
+        "except ValueError as e:\n    assert 'SLC2_BACKEND=torch' in str(e), e\n"
+        "else:\n    raise SystemExit('cpu backend not refused')\n"
+        "pix = torch.rand(50, 2) * 100; d = torch.rand(50) * 3; c2w = torch.eye(4); c2w[:3, 3] = 1.0\n"
+        "out = rs.rays_and_samples(pix, (90., 95., 50., 40.), c2w, d, near=0.1, far=3.0)\n"
+        "exp = ref.raysample_rays_and_samples(pix, (90., 95., 50., 40.), c2w[None, :3], d, None, 32, 11, 0.1, 3.0, 0.1)\n"
+        "assert all(torch.equal(a, b) for a, b in zip(out, exp))\n"
+        "print('ok')\n"
+    )
+    env = dict(os.environ, SLC2_BACKEND="torch", PYTHONPATH=str(ROOT / "python"))
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
+
+
+# ---- camera helpers agree with the rays -------------------------------------------------------------------
+
+
+def test_backprojected_depth_lies_on_the_cast_rays():
+    rng = np.random.default_rng(13)
+    intr, poses = random_camera(rng, 1)
+    K = camera.intrinsics_matrix(*intr)
+    H, W = 48, 64
+    depth = rng.uniform(0.3, 3.0, size=(H, W))
+    depth[rng.random((H, W)) < 0.1] = 0.0
+    pts_cam = camera.backproject_depth(depth, K)  # numpy [H, W, 3]
+    assert pts_cam.shape == (H, W, 3)
+    np.testing.assert_allclose(pts_cam[..., 2], depth)
+    c2w = poses[0]
+    # Rays through every pixel (by flat index), evaluated at t = depth, land on the back-projected points.
+    idx = torch.arange(H * W)
+    o, d = rs.pixel_rays(idx, K, c2w, image_size=(H, W), backend="torch")
+    world_from_rays = (o + d * torch.tensor(depth).reshape(-1, 1)).reshape(H, W, 3).numpy()
+    world_from_depth = camera.transform_points(pts_cam, c2w.numpy())
+    np.testing.assert_allclose(world_from_rays, world_from_depth, atol=1e-10)
+    # The torch path of the camera helpers gives the same points.
+    pts_t = camera.backproject_depth(torch.tensor(depth), torch.tensor(K))
+    np.testing.assert_allclose(pts_t.numpy(), pts_cam, atol=1e-12)
+    # Camera-frame direction has z = 1 (t is z-depth): rotate back and check.
+    d_cam = d @ c2w[:3, :3]
+    torch.testing.assert_close(d_cam[:, 2], torch.ones(H * W, dtype=d.dtype))
+    # Projection inverts back-projection for points in front of the camera, on pixel centres (u, v).
+    uv, z = camera.project_points(pts_cam, K)
+    ok = depth > 0
+    np.testing.assert_allclose(uv[ok], camera.pixel_grid(H, W)[ok], atol=1e-9)
+    np.testing.assert_allclose(z, depth)
+
+
+def test_pixel_grid_and_flat_indices():
+    g = camera.pixel_grid(3, 4)
+    assert g.shape == (3, 4, 2) and tuple(g[2, 1]) == (1.0, 2.0)  # grid[v, u] == (u, v)
+    gt = camera.pixel_grid(3, 4, like=torch.zeros(1, dtype=torch.float32))
+    assert gt.dtype == torch.float32 and torch.equal(gt, torch.tensor(g, dtype=torch.float32))
+    idx = torch.arange(12)
+    uv = camera.flat_to_pixels(idx, 4)
+    assert torch.equal(uv.float(), gt.reshape(-1, 2))
+    assert torch.equal(camera.pixels_to_flat(uv, 4), idx)
+    m = camera.valid_depth_mask(np.array([0.0, np.nan, 1.0, 6.0, -1.0]), far=5.0)
+    assert m.tolist() == [False, False, True, False, False]
+    with pytest.raises(ValueError, match="depth: expected shape"):
+        camera.backproject_depth(np.zeros(5), np.eye(3))
+    with pytest.raises(ValueError, match="depth: expected a floating-point"):
+        camera.backproject_depth(np.zeros((2, 2), np.uint16), camera.intrinsics_matrix(1, 1, 0, 0))
+
+
+# ---- CUDA compile check -----------------------------------------------------------------------------------
+
+
+def _nvcc() -> str | None:
+    for cand in (os.environ.get("CUDACXX"), shutil.which("nvcc"), "/usr/local/cuda/bin/nvcc", "/usr/local/bin/nvcc"):
+        if cand and os.path.exists(cand):
+            return cand
+    return None
+
+
+@pytest.mark.skipif(_nvcc() is None, reason="no nvcc on this machine: the raysample CUDA kernel cannot be compile-checked")
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not found")
+def test_cuda_kernel_compiles(tmp_path):
+    """Compile-only (no GPU needed): the raysample CUDA kernel builds for sm_75."""
+    pybind11_dir = subprocess.check_output([sys.executable, "-m", "pybind11", "--cmakedir"], text=True).strip()
+    build = tmp_path / "cuda"
+    cfg = [
+        "cmake", "-S", str(ROOT), "-B", str(build), f"-DPython_EXECUTABLE={sys.executable}",
+        f"-Dpybind11_DIR={pybind11_dir}", "-DSLC2_CUDA=ON", "-DCMAKE_CUDA_ARCHITECTURES=75",
+        f"-DCMAKE_CUDA_COMPILER={_nvcc()}", "-DSLC2_PARTS=raysample",
+    ]
+    if shutil.which("ninja"):
+        cfg += ["-G", "Ninja"]
+    env = {k: v for k, v in os.environ.items() if k not in ("SLC2_CUDA", "SLC2_CERES")}
+    out = subprocess.run(cfg, capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "cuda=ON" in out.stdout
+    built = subprocess.run(
+        ["cmake", "--build", str(build), "-j", "2", "--target", "slc2_cuda"], capture_output=True, text=True, timeout=900
+    )
+    assert built.returncode == 0, built.stdout + built.stderr
+    assert any(p.name == "raysample_cuda.cu.o" for p in build.rglob("*.o")), "raysample_cuda.cu was not compiled"
+
+
+# ---- CUDA against the CPU twin ------------------------------------------------------------------------------
+
+
+@pytest.mark.cuda
+@needs_native
+@needs_cuda
+def test_cuda_matches_cpu_twin_unperturbed():
+    pix, intr, c2w, depth = case(31, 4000, True, torch.float32)
+    kw = dict(near=NEAR, far=FAR, surface_range=RANGE)
+    ref = rs.rays_and_samples(pix, intr, c2w, depth, backend="torch", **kw)
+    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), backend="cuda", **kw)
+    for name, a, b in zip(rs.RaySamples._fields, got, ref):
+        assert_same(a, b, name)
