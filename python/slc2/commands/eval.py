@@ -1,0 +1,162 @@
+"""``slc2 eval``: trajectory (ATE/RPE), mesh (accuracy/completion) and loop-detection metrics."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate trajectories, meshes and loop detection")
+    esub = p.add_subparsers(dest="eval_command", metavar="WHAT", required=True)
+
+    t = esub.add_parser("traj", help="ATE and RPE of an estimated trajectory (TUM file)")
+    t.add_argument("est", help="estimated trajectory, TUM format (timestamp tx ty tz qx qy qz qw)")
+    t.add_argument("gt", help="ground truth: a TUM file or a dataset folder")
+    g = t.add_mutually_exclusive_group()
+    g.add_argument("--sim3", action="store_true", help="align with scale (Sim(3)) instead of SE(3)")
+    g.add_argument("--no-align", action="store_true", help="compare in the given frames, no alignment")
+    t.add_argument("--assoc", choices=["timestamp", "index"], default="timestamp",
+                   help="pair poses by nearest timestamp (default) or by row index")
+    t.add_argument("--max-diff", type=float, default=0.02, help="timestamp association tolerance, s (0.02)")
+    t.add_argument("--delta", type=int, default=1, help="RPE frame step (1)")
+    t.add_argument("--plot", metavar="FILE.png", help="draw trajectories and the error over time")
+    t.add_argument("--up-axis", choices=["x", "y", "z"], default="y", help="vertical world axis for --plot (y)")
+    t.add_argument("--json", action="store_true", help="print one JSON object")
+    t.set_defaults(func=run_traj)
+
+    m = esub.add_parser("mesh", help="accuracy, completion and completion ratio of a reconstructed mesh")
+    m.add_argument("rec", help="reconstructed mesh (ply/obj/...)")
+    m.add_argument("gt", help="ground-truth mesh")
+    m.add_argument("--dataset", metavar="PATH",
+                   help="cull the reconstruction to what this dataset's cameras saw (frustum + occlusion)")
+    m.add_argument("--samples", type=int, default=200_000, help="points sampled per mesh (200000)")
+    m.add_argument("--seed", type=int, default=0, help="sampling seed (0)")
+    m.add_argument("--threshold", type=float, default=0.05, help="completion-ratio distance, m (0.05)")
+    m.add_argument("--cull-stride", type=int, default=10, help="use every N-th dataset camera for culling (10)")
+    m.add_argument("--no-occlusion", action="store_true", help="cull by frustum only")
+    m.add_argument("--json", action="store_true", help="print one JSON object")
+    m.set_defaults(func=run_mesh)
+
+    lp = esub.add_parser("loops", help="loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol)")
+    lp.add_argument("dataset", help="dataset folder with depth and ground-truth poses")
+    lp.add_argument("--method", default="all", help="random, hsv, orb-bow or all; comma-separated list allowed")
+    lp.add_argument("--true-dist", type=float, default=1.0, help="a retrieval is correct within this many m (1.0)")
+    lp.add_argument("--true-angle", type=float, default=35.0, help="... and this many degrees (35)")
+    lp.add_argument("--keyframe-every", type=int, default=5, help="keyframe spacing in frames (5)")
+    lp.add_argument("--exclude-window", type=int, default=30, help="ignore places within N frames of a query (30)")
+    lp.add_argument("--place-overlap", type=float, default=0.3,
+                    help="a keyframe is a new place when its overlap with every earlier place is below this (0.3)")
+    lp.add_argument("--vocab", type=int, default=2000, help="ORB-BoW vocabulary size (2000)")
+    lp.add_argument("--seed", type=int, default=0, help="seed for k-means and random (0)")
+    lp.add_argument("--stride", type=int, default=1,
+                    help="read every N-th dataset frame (1); keyframe spacing and window then count read frames")
+    lp.add_argument("--max-frames", type=int, default=None, help="read at most N frames")
+    lp.add_argument("--json", action="store_true", help="print one JSON object")
+    lp.set_defaults(func=run_loops)
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _user_errors():
+    """The exceptions that mean bad input (files, values), turned into one-line CLI errors."""
+    return (ValueError, FileNotFoundError, OSError, KeyError)
+
+
+def load_ground_truth(path: str):
+    """A TUM file (invalid rows allowed, excluded later) or a dataset folder read with ``open_dataset``."""
+    from ..eval.trajectory import read_tum
+
+    p = Path(path)
+    if p.is_dir():
+        from ..eval.datasets import dataset_trajectory
+
+        return dataset_trajectory(p)
+    return read_tum(p, allow_invalid=True)
+
+
+def run_traj(args) -> int:
+    from ..cli import CLIError
+    from ..eval.trajectory import evaluate_trajectory, plot_trajectory, read_tum
+
+    align = "sim3" if args.sim3 else ("none" if args.no_align else "se3")
+    try:
+        est = read_tum(args.est)
+        gt = load_ground_truth(args.gt)
+        ev = evaluate_trajectory(est, gt, align=align, assoc=args.assoc, max_diff=args.max_diff, delta=args.delta)
+        if args.plot:
+            plot_trajectory(ev, args.plot, up_axis="xyz".index(args.up_axis), title=Path(args.est).name)
+    except _user_errors() as exc:
+        raise CLIError(str(exc)) from None
+    r = ev.result
+    if args.json:
+        print(json.dumps(r.to_json(), indent=2))
+        return 0
+    print(f"pairs {r.pairs} (excluded {r.excluded} with invalid ground truth), alignment {align}"
+          + (f", scale {ev.scale:.4f}" if align == "sim3" else ""))
+    print(f"ATE  rmse {r.ate_rmse_m*100:.3f} cm  mean {r.ate_mean_m*100:.3f}  median {r.ate_median_m*100:.3f}"
+          f"  max {r.ate_max_m*100:.3f}")
+    print(f"RPE  (delta {args.delta}) trans {r.rpe_trans_m*100:.3f} cm  rot {r.rpe_rot_deg:.3f} deg")
+    return 0
+
+
+def run_mesh(args) -> int:
+    from ..cli import CLIError
+    from ..eval.mesh import CullConfig, evaluate_mesh
+
+    try:
+        cull = None
+        if args.dataset:
+            from ..eval.datasets import dataset_cameras
+
+            _progress(f"reading cameras of {args.dataset} ...")
+            cull = CullConfig(cameras=dataset_cameras(Path(args.dataset), stride=args.cull_stride),
+                              occlusion=not args.no_occlusion)
+        res = evaluate_mesh(args.rec, args.gt, n_samples=args.samples, seed=args.seed,
+                            threshold=args.threshold, cull=cull, progress=_progress)
+    except _user_errors() as exc:
+        raise CLIError(str(exc)) from None
+    if args.json:
+        print(json.dumps(res.to_json(), indent=2))
+        return 0
+    print(f"accuracy {res.accuracy_cm:.3f} cm  completion {res.completion_cm:.3f} cm  "
+          f"completion ratio (< {args.threshold*100:g} cm) {res.completion_ratio_pct:.2f} %")
+    return 0
+
+
+def run_loops(args) -> int:
+    from ..cli import CLIError
+    from ..eval.baselines import METHOD_NAMES
+    from ..eval.loops import LoopProtocol, run_loop_benchmark
+
+    names = METHOD_NAMES if args.method == "all" else [m.strip() for m in args.method.split(",") if m.strip()]
+    unknown = [m for m in names if m not in METHOD_NAMES]
+    if unknown or not names:
+        raise CLIError(f"--method: unknown method {', '.join(unknown) or repr(args.method)} "
+                       f"(choose from {', '.join(METHOD_NAMES)}, all)")
+    try:
+        proto = LoopProtocol(
+            keyframe_every=args.keyframe_every,
+            place_overlap=args.place_overlap,
+            exclude_window=args.exclude_window,
+            true_dist_m=args.true_dist,
+            true_angle_deg=args.true_angle,
+        )
+        out = run_loop_benchmark(Path(args.dataset), names, proto, vocab_size=args.vocab, seed=args.seed,
+                                 stride=args.stride, max_frames=args.max_frames, progress=_progress)
+    except _user_errors() as exc:
+        raise CLIError(str(exc)) from None
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"places {out['places']}  queries {out['queries']}  positives {out['positives']}  "
+          f"(true within {args.true_dist:g} m / {args.true_angle:g} deg)")
+    print(f"{'method':10s} {'prec':>6s} {'recall':>6s} {'F1':>6s} {'R@1':>6s} {'R@2':>6s} {'R@3':>6s} {'ms/q':>8s}")
+    for name, m in out["methods"].items():
+        r = m["recall_at"]
+        print(f"{name:10s} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
+              f"{r[0]:6.3f} {r[1]:6.3f} {r[2]:6.3f} {m['ms_per_query']:8.2f}")
+    return 0

@@ -1,0 +1,158 @@
+"""Mesh metrics: known answers on planes and boxes, culling, file errors, the CLI."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from slc2.cli import main as cli_main
+from slc2.eval.mesh import CullConfig, MeshData, evaluate_mesh, load_mesh, sample_surface
+
+N = 20_000  # enough for the known answers below; the default 200k is exercised once in the CLI test
+
+
+def _plane(x0, x1, y0, y1, z, n=1):
+    """An axis-aligned square at depth z, split into 2 n^2 triangles."""
+    xs, ys = np.linspace(x0, x1, n + 1), np.linspace(y0, y1, n + 1)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    v = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)], 1)
+    tris = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = i * (n + 1) + j, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1, i * (n + 1) + j + 1
+            tris += [[a, b, c], [a, c, d]]
+    return MeshData(v, np.array(tris))
+
+
+def _concat(*ms):
+    vs, ts, off = [], [], 0
+    for m in ms:
+        vs.append(m.vertices)
+        ts.append(m.triangles + off)
+        off += len(m.vertices)
+    return MeshData(np.concatenate(vs), np.concatenate(ts))
+
+
+def _write(mesh: MeshData, path):
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.triangles))
+    assert o3d.io.write_triangle_mesh(str(path), m)
+    return path
+
+
+def test_sampling_is_uniform_and_seeded():
+    m = _concat(_plane(0, 1, 0, 1, 0), _plane(0, 2, 0, 1, 1))  # areas 1 and 2
+    p = sample_surface(m, 30_000, np.random.default_rng(3))
+    assert abs((p[:, 2] > 0.5).mean() - 2 / 3) < 0.01
+    assert abs(p[p[:, 2] < 0.5, 0].mean() - 0.5) < 0.01
+    np.testing.assert_array_equal(p, sample_surface(m, 30_000, np.random.default_rng(3)))
+
+
+def test_mesh_against_itself(tmp_path):
+    m = _concat(_plane(0, 1, 0, 1, 0, n=3), _plane(0, 1, 0, 1, 0.5))
+    r = evaluate_mesh(m, m, n_samples=N)
+    assert r.accuracy_cm == 0.0 and r.completion_cm == 0.0
+    assert r.completion_ratio_pct == 100.0
+
+
+def test_one_centimetre_shift():
+    gt = _plane(0, 1, 0, 1, 0.0)
+    rec = _plane(0, 1, 0, 1, 0.01)
+    r = evaluate_mesh(rec, gt, n_samples=N)
+    # Every point is 1 cm off the GT plane; sampling adds a small in-plane offset to the nearest sample.
+    assert 1.0 <= r.accuracy_cm < 1.15
+    assert 1.0 <= r.completion_cm < 1.15
+    assert r.completion_ratio_pct == 100.0
+    r = evaluate_mesh(_plane(0, 1, 0, 1, 0.07), gt, n_samples=N)
+    assert r.completion_ratio_pct == 0.0 and r.accuracy_cm == pytest.approx(7.0, abs=0.2)
+
+
+def test_half_reconstruction_completion():
+    gt = _plane(0, 1, 0, 1, 0.0)
+    rec = _plane(0, 0.5, 0, 1, 0.0)
+    r = evaluate_mesh(rec, gt, n_samples=N)
+    assert r.accuracy_cm < 0.5  # everything reconstructed is right (sample spacing ~7 mm at 20k per m^2)
+    # GT points with x < 0.55 are within 5 cm of the reconstruction: 55 %.
+    assert r.completion_ratio_pct == pytest.approx(55.0, abs=1.5)
+    # Mean distance of the missing half: 0.5 * 25 cm (+ ~0 for the present half) = 12.5 cm.
+    assert r.completion_cm == pytest.approx(12.5, abs=0.6)
+
+
+def _camera_at_origin():
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    return SimpleNamespace(K=K, c2w=np.eye(4), size=(100, 100))
+
+
+def test_culling_frustum_and_occlusion():
+    # The camera at the origin looks down +z at a wall at z = 2 (it sees x, y in [-1, 1]).
+    wall = _plane(-4, 4, -4, 4, 2.0, n=4)
+    hidden = _plane(-0.5, 0.5, -0.5, 0.5, 3.0)  # behind the wall, inside the frustum
+    behind_cam = _plane(-0.5, 0.5, -0.5, 0.5, -1.0)  # outside the frustum
+    rec = _concat(wall, hidden, behind_cam)
+    cams = [_camera_at_origin()]
+
+    plain = evaluate_mesh(rec, wall, n_samples=N)
+    frustum = evaluate_mesh(rec, wall, n_samples=N, cull=CullConfig(cams, occlusion=False))
+    full = evaluate_mesh(rec, wall, n_samples=N, cull=CullConfig(cams, occlusion=True))
+    assert plain.accuracy_cm > 1.0  # the extra pieces count
+    # Frustum culling removes the piece behind the camera; the seen wall is 4 m^2 and the hidden piece 1 m^2
+    # at 1 m from it: accuracy about 1/5 m = 20 cm.
+    assert frustum.accuracy_cm == pytest.approx(20.0, abs=2.0)
+    # Occlusion also removes the hidden piece: only the seen wall remains.
+    assert full.rec_to_gt_m.max() < 0.05 and full.accuracy_cm < 1.0
+    assert frustum.rec_to_gt_m.max() > 0.9
+    assert full.completion_ratio_pct == pytest.approx(100.0, abs=0.1)
+    # Without culling the GT, the unseen wall (60 of 64 m^2) counts as incomplete.
+    nogt = evaluate_mesh(rec, wall, n_samples=N, cull=CullConfig(cams, cull_gt=False))
+    assert nogt.completion_ratio_pct < 15.0
+
+
+def test_rendered_depth_is_z_depth():
+    from slc2.eval.mesh import _Visibility
+
+    cam = SimpleNamespace(K=np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]), c2w=np.eye(4), size=(100, 100))
+    vis = _Visibility(CullConfig([cam], render_scale=0.5), _plane(-5, 5, -5, 5, 2.0))
+    depth = vis.cams[0][4]
+    np.testing.assert_allclose(depth, 2.0, rtol=1e-5)  # a fronto-parallel plane has constant z-depth
+
+
+def test_mesh_file_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.ply"):
+        load_mesh(tmp_path / "nope.ply")
+    junk = tmp_path / "junk.ply"
+    junk.write_text("this is not a mesh\n")
+    with pytest.raises(ValueError, match="junk.ply"):
+        load_mesh(junk)
+    with pytest.raises(ValueError, match="n_samples"):
+        evaluate_mesh(_plane(0, 1, 0, 1, 0), _plane(0, 1, 0, 1, 0), n_samples=0)
+
+
+def test_cli_mesh(tmp_path, capsys):
+    gt = _write(_plane(0, 1, 0, 1, 0.0, n=2), tmp_path / "gt.ply")
+    rec = _write(_plane(0, 1, 0, 1, 0.01, n=2), tmp_path / "rec.ply")
+    assert cli_main(["eval", "mesh", str(rec), str(gt), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["samples"] == 200_000 and out["culled"] is False
+    assert 1.0 <= out["accuracy_cm"] < 1.05 and out["completion_ratio_pct"] == 100.0
+    assert cli_main(["eval", "mesh", str(tmp_path / "missing.ply"), str(gt)]) == 2
+    assert "missing.ply" in capsys.readouterr().err
+
+
+def test_cli_mesh_cull_with_dataset(redkitchen, capsys, tmp_path):
+    # A box around the kitchen's camera path: culling keeps what the cameras saw.
+    from slc2.eval.datasets import dataset_cameras
+
+    cams = dataset_cameras(redkitchen, stride=100)
+    assert 5 <= len(cams) <= 10
+    c = np.stack([cm.c2w[:3, 3] for cm in cams]).mean(0)
+    walls = [_plane(c[0] - 3, c[0] + 3, c[1] - 3, c[1] + 3, c[2] + dz, n=2) for dz in (-3.0, 3.0)]
+    box = _write(_concat(*walls), tmp_path / "box.ply")
+    rc = cli_main(["eval", "mesh", str(box), str(box), "--dataset", str(redkitchen), "--cull-stride", "100",
+                   "--samples", "5000", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["culled"] is True and out["accuracy_cm"] < 1.0 and out["completion_ratio_pct"] > 99.0
