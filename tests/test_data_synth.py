@@ -234,6 +234,9 @@ def test_bad_config_rejected(tmp_path):
         synthesize(tmp_path / "x", SynthConfig(noise="loud"))
     with pytest.raises(ValueError, match="rooms >= 1"):
         synthesize(tmp_path / "x", SynthConfig(rooms=0))
+    # Depth past the 16-bit range (10 m at 6553.5 units per metre) would be stored clipped, i.e. wrong.
+    with pytest.raises(ValueError, match="max_depth must be in"):
+        synthesize(tmp_path / "x", SynthConfig(noise=SensorNoise(max_depth=20.0)))
     assert not (tmp_path / "x").exists()
 
 
@@ -256,3 +259,6 @@ def test_cli(tmp_path, capsys):
     assert "--size" in capsys.readouterr().err
     assert main(["synth", "--out", str(tmp_path / "y"), "--noise", "wobble=3"]) == 2
     assert "unknown key 'wobble'" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "y"), "--noise", "max_depth=0"]) == 2
+    assert "max_depth" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()

@@ -37,6 +37,7 @@ def test_reads_fixture(tmp_path):
     root = make_tum(tmp_path / "rgbd_dataset_freiburg1_desk")
     ds = open_dataset(root)
     assert isinstance(ds, TUMDataset) and len(ds) == 5
+    assert ds.info.extra["unmatched_rgb_lines"] == [9]  # rgb/lonely.png: left out, but on record
     np.testing.assert_allclose(ds.K, [[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
     f = ds[2]
     assert f.timestamp == pytest.approx(100.0 + 2 / 30.0)

@@ -46,6 +46,7 @@ def test_round_trip_is_exact(tmp_path):
     write_g2o(back, tmp_path / "h.g2o")
     assert (tmp_path / "h.g2o").read_bytes() == path.read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.g2o", "h.g2o"]
+    assert path.stat().st_mode & 0o777 == 0o644  # not the private mode of the temp file
 
 
 def test_information_layout_translation_first(tmp_path):
@@ -85,6 +86,14 @@ def test_malformed_lines_name_file_and_line(tmp_path, line, match):
     with pytest.raises(G2OFormatError, match=match) as info:
         read_g2o(path)
     assert f"{path}:5:" in str(info.value)
+
+
+def test_binary_line_names_file_and_line(tmp_path):
+    path = tmp_path / "binary.g2o"
+    path.write_bytes(f"{V} 0 0 0 0 0 0 0 1\n{V} 1 1 0 0 0 0 0 1\n".encode() + b"\xff\xfe\x00junk\n")
+    with pytest.raises(G2OFormatError, match="not UTF-8 text") as info:
+        read_g2o(path)
+    assert f"{path}:3:" in str(info.value)
 
 
 def test_unknown_tags_are_reported_never_skipped(tmp_path):

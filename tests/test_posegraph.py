@@ -295,8 +295,9 @@ def test_graph_without_edges_and_fixed_everything():
     g2, _ = noisy_loop(n=5)
     for b in _backends():
         r = optimize(g, backend=b)
-        assert r.final_cost == 0.0 and r.converged
+        assert r.final_cost == 0.0 and r.converged and r.iterations == 0
         r2 = optimize(g2, backend=b, fixed=range(5))
+        assert r2.iterations == 0, (b, r2.iterations)
         np.testing.assert_allclose(r2.poses[:, :3], g2.poses[:, :3])
         assert abs(r2.final_cost - g2.cost()) <= 1e-10 * g2.cost()
 
@@ -423,3 +424,7 @@ def test_cli_pgo_json(tmp_path, capsys):
     assert main(["pgo", str(bad), "--out", str(tmp_path / "never.g2o")]) == 2
     assert "bad.g2o:2" in capsys.readouterr().err
     assert not (tmp_path / "never.g2o").exists()
+    # An --out folder that does not exist is refused before solving, with the folder named.
+    assert main(["pgo", str(src), "--backend", "torch", "--out", str(tmp_path / "missing" / "o.g2o")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert not (tmp_path / "missing").exists()

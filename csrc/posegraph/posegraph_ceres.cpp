@@ -277,8 +277,9 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   SolveSummary out;
   out.initial_cost = sum.initial_cost;
   out.final_cost = sum.final_cost;
-  out.iterations = sum.num_successful_steps + sum.num_unsuccessful_steps;
-  out.successful_steps = sum.num_successful_steps;
+  // Ceres reports -1 steps when it has nothing to optimise (no edges, or every node fixed).
+  out.successful_steps = std::max(0, sum.num_successful_steps);
+  out.iterations = out.successful_steps + std::max(0, sum.num_unsuccessful_steps);
   out.seconds = sum.total_time_in_seconds;
   out.linear_solver_seconds = sum.linear_solver_time_in_seconds;
   out.jacobian_seconds = sum.jacobian_evaluation_time_in_seconds + sum.residual_evaluation_time_in_seconds;

@@ -99,8 +99,13 @@ def read_g2o(path: str | os.PathLike, unknown: str = "error") -> G2OGraph:
             raise fail(lineno, f"{tag}: non-finite number")
         return vals
 
-    with open(path, encoding="utf-8", errors="strict") as fh:
-        for lineno, line in enumerate(fh, start=1):
+    with open(path, "rb") as fh:
+        for lineno, raw in enumerate(fh, start=1):
+            # Decoded per line so that a binary or mis-encoded file is reported with its line number.
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise fail(lineno, f"not UTF-8 text ({exc.reason} at byte {exc.start} of the line)") from None
             tok = line.split()
             if not tok or tok[0].startswith("#"):
                 continue
@@ -196,6 +201,7 @@ def write_g2o(graph, path: str | os.PathLike, fixed: bool = True) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write("\n".join(lines) + "\n")
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private (0600); the output is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

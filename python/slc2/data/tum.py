@@ -3,7 +3,8 @@
 Layout: ``rgb.txt`` and ``depth.txt`` (``timestamp path`` per line, ``#`` comments), ``groundtruth.txt``
 (``timestamp tx ty tz qx qy qz qw``, the colour camera's optical centre in the mocap world, OpenCV camera
 axes), depth PNGs with 5000 units per metre. Colour and depth are associated by nearest timestamp within
-``max_dt``; the ground truth (100 Hz or more) is interpolated at the colour timestamp (linear translation,
+``max_dt`` (colour frames without a depth frame are left out of the sequence; their ``rgb.txt`` line numbers
+are in ``info.extra["unmatched_rgb_lines"]``); the ground truth (100 Hz or more) is interpolated at the colour timestamp (linear translation,
 slerp rotation) when both neighbours are within ``max_dt``, else the pose is None.
 """
 
@@ -127,12 +128,14 @@ class TUMDataset(RGBDDataset):
                     gt_pose.append((None, f"line {n}: {exc}"))
         files = []
         used_depth: set[int] = set()
+        unmatched: list[int] = []
         for t, f, n in rgb:
             if d_t.size == 0:
                 break
             j = int(np.argmin(np.abs(d_t - t)))
             if abs(d_t[j] - t) > max_dt or j in used_depth:
-                continue  # unmatched colour frames are not part of the RGB-D sequence
+                unmatched.append(n)  # not part of the RGB-D sequence; counted in info.extra, not dropped unseen
+                continue
             used_depth.add(j)
             pose, err = (None, None)
             if gt_t.size:
@@ -143,5 +146,6 @@ class TUMDataset(RGBDDataset):
             ))
         if not files and rgb and depth:
             raise DatasetError(root / "rgb.txt", f"no colour frame has a depth frame within max_dt={max_dt} s")
-        info = DatasetInfo(name=f"tum/{root.name}", root=root)
+        info = DatasetInfo(name=f"tum/{root.name}", root=root,
+                           extra={"unmatched_rgb_lines": unmatched})
         super().__init__(info, files, K, depth_scale=5000.0, **options)

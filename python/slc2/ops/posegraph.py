@@ -267,9 +267,9 @@ class PoseGraph:
 
         p = self.poses if poses is None else _poses7(poses, "poses")
         p = torch.as_tensor(p)
-        p = torch.cat([p[:, :3], p[:, 3:] / p[:, 3:].norm(dim=-1, keepdim=True)], 1)
+        p = _unit_quat7(p)
         z = torch.as_tensor(self.measurements)
-        z = torch.cat([z[:, :3], z[:, 3:] / z[:, 3:].norm(dim=-1, keepdim=True)], 1)
+        z = _unit_quat7(z)
         r, _, _ = edge_residuals(p, torch.as_tensor(self.edge_i), torch.as_tensor(self.edge_j), z,
                                  torch.as_tensor(self.sqrt_information()))
         return r.numpy()
@@ -285,6 +285,15 @@ class PoseGraph:
         rho, _ = robust_rho(s, robust, robust_scale)
         rho = torch.where(torch.as_tensor(self.kinds == 1), rho, s)
         return 0.5 * float(rho.sum())
+
+
+def _unit_quat7(p):
+    """``[K, 7]`` torch poses with unit quaternions (the graph is validated: no zero quaternion)."""
+    import torch
+
+    from ..geometry.lie import quat_normalize
+
+    return torch.cat([p[:, :3], quat_normalize(p[:, 3:])], 1)
 
 
 def _kind_code(k, n: int) -> int:
@@ -480,7 +489,7 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
     f64 = torch.float64
     n = graph.num_nodes
     p = torch.as_tensor(graph.poses, dtype=f64)
-    p = torch.cat([p[:, :3], p[:, 3:] / p[:, 3:].norm(dim=-1, keepdim=True)], 1)
+    p = _unit_quat7(p)
     fixed_idx = np.asarray(sorted(set(fixed)), dtype=np.int64)
     free_idx = np.setdiff1d(np.arange(n), fixed_idx)
     # Position of each node in cat([free, fixed]).
@@ -488,7 +497,7 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
     where[free_idx] = np.arange(free_idx.size)
     where[fixed_idx] = free_idx.size + np.arange(fixed_idx.size)
     z = torch.as_tensor(graph.measurements, dtype=f64)
-    z = pp.SE3(torch.cat([z[:, :3], z[:, 3:] / z[:, 3:].norm(dim=-1, keepdim=True)], 1))
+    z = pp.SE3(_unit_quat7(z))
     u = torch.as_tensor(graph.sqrt_information(), dtype=f64)
     ii = torch.as_tensor(where[graph.edge_i])
     jj = torch.as_tensor(where[graph.edge_j])

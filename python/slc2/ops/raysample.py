@@ -166,6 +166,16 @@ def _check_pixels(pixels: Any, image_size: Any, dtype: torch.dtype, device: torc
     return pixels.detach().to(dtype).contiguous()
 
 
+def _check_rays(pixels: Any, K: Any, c2w: Any, image_size: Any):
+    """The checked ``(pose [P, 3, 4], (fx, fy, cx, cy), pixels [N, 2])`` of a ray batch, ``P`` 1 or ``N``."""
+    pose = _check_pose(c2w)
+    intr = intrinsics_params(K)
+    pix = _check_pixels(pixels, image_size, pose.dtype, pose.device)
+    if pose.shape[0] not in (1, pix.shape[0]):
+        raise ValueError(f"c2w: expected 1 pose or one per ray ({pix.shape[0]}), got {pose.shape[0]}")
+    return pose, intr, pix
+
+
 def _check_depth(depth: Any, n: int | None, dtype: torch.dtype | None, device: torch.device | None) -> torch.Tensor:
     depth = _check_tensor(depth, "depth")
     if not depth.is_floating_point():
@@ -352,11 +362,7 @@ def pixel_rays(
         (v - cy) / fy, 1)``: camera-frame z = 1, so ``origins + t * dirs`` sits at z-depth ``t``.
         Both are differentiable w.r.t. ``c2w``.
     """
-    pose = _check_pose(c2w)
-    intr = intrinsics_params(K)
-    pix = _check_pixels(pixels, image_size, pose.dtype, pose.device)
-    if pose.shape[0] not in (1, pix.shape[0]):
-        raise ValueError(f"c2w: expected 1 pose or one per ray ({pix.shape[0]}), got {pose.shape[0]}")
+    pose, intr, pix = _check_rays(pixels, K, c2w, image_size)
     impl = _impl(backend, pose.device)
     if impl == "torch":
         return _torch_ref.raysample_pixel_rays(pix, intr, pose)
@@ -464,12 +470,8 @@ def rays_and_samples(
         ``dirs`` and ``points`` are differentiable w.r.t. ``c2w``.
     """
     _check_sampling(n_uniform, n_surface, near, far, surface_range)
-    pose = _check_pose(c2w)
-    intr = intrinsics_params(K)
-    pix = _check_pixels(pixels, image_size, pose.dtype, pose.device)
+    pose, intr, pix = _check_rays(pixels, K, c2w, image_size)
     n = pix.shape[0]
-    if pose.shape[0] not in (1, n):
-        raise ValueError(f"c2w: expected 1 pose or one per ray ({n}), got {pose.shape[0]}")
     depth = _check_depth(depth, n, pose.dtype, pose.device)
     impl = _impl(backend, pose.device)
     jitter = _draw_jitter(n, n_uniform + n_surface, perturb, generator, depth)

@@ -27,7 +27,8 @@ class SensorNoise:
         holes: fraction of pixels dropped in small blobs (depth 0).
         grazing_deg: drop depth where the surface is seen more obliquely than this (0 = off).
         color_sigma: std of additive Gaussian colour noise, in 0..255 units.
-        max_depth: farther hits read as 0 (no measurement).
+        max_depth: farther hits read as 0 (no measurement); :func:`synthesize` needs it in ``(0, 10]`` m, the
+            range of its 16-bit depth files.
     """
 
     depth_sigma: float = 0.0

@@ -78,7 +78,13 @@ class SynthConfig:
         if (not (20.0 <= self.hfov_deg <= 120.0) or self.ssaa < 1 or self.blur_sigma < 0
                 or not (1 <= self.jpeg_quality <= 100)):
             raise ValueError("need 20 <= hfov_deg <= 120, ssaa >= 1, blur_sigma >= 0, 1 <= jpeg_quality <= 100")
-        self.resolved_noise()
+        # Depth is stored as uint16 at DEPTH_SCALE units per metre: farther readings would be clipped to the
+        # largest code and come back as a wrong (too near) depth instead of "no measurement".
+        top = 65535 / DEPTH_SCALE
+        max_depth = self.resolved_noise().max_depth
+        if not 0.0 < max_depth <= top:
+            raise ValueError(f"noise max_depth must be in (0, {top:g}] m (16-bit depth at {DEPTH_SCALE} units "
+                             f"per metre), got {max_depth}")
 
     def intrinsics(self) -> np.ndarray:
         fx = 0.5 * self.width / np.tan(np.radians(self.hfov_deg) / 2)
