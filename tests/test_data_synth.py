@@ -262,3 +262,15 @@ def test_cli(tmp_path, capsys):
     assert main(["synth", "--out", str(tmp_path / "y"), "--noise", "max_depth=0"]) == 2
     assert "max_depth" in capsys.readouterr().err
     assert not (tmp_path / "y").exists()
+
+
+def test_cli_unwritable_output_is_one_line_error(tmp_path):
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    out = subprocess.run([sys.executable, "-m", "slc2", "synth", "--out", str(blocker / "scene"), "--frames", "5",
+                          "--quiet"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2
+    assert out.stderr.startswith("slc2 synth: error: cannot write") and "Traceback" not in out.stderr

@@ -43,7 +43,7 @@ def run(args) -> int:
         graph = PoseGraph.from_g2o(args.input)
         result = optimize(graph, backend=args.backend, max_iters=args.max_iters, robust=args.robust,
                           robust_scale=args.robust_scale)
-    except (G2OFormatError, ValueError) as exc:
+    except (G2OFormatError, ValueError, OSError, RuntimeError) as exc:
         raise CLIError(str(exc)) from None
     if args.out:
         graph.with_poses(result.poses).to_g2o(args.out)

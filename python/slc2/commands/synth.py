@@ -75,7 +75,10 @@ def run(args) -> int:
     if out.exists() and not args.force:
         raise CLIError(f"--out {out} already exists (use --force to replace it)")
     t0 = time.perf_counter()
-    synthesize(out, cfg, overwrite=args.force, quiet=args.quiet)
+    try:
+        synthesize(out, cfg, overwrite=args.force, quiet=args.quiet)
+    except OSError as exc:
+        raise CLIError(f"cannot write {out}: {exc}") from None
     if not args.quiet:
         print(f"slc2 synth: wrote {cfg.frames} frames to {out} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0

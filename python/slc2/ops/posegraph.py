@@ -427,6 +427,9 @@ def _solve_ceres(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGra
         function_tolerance=opts.function_tolerance, gradient_tolerance=opts.gradient_tolerance,
         parameter_tolerance=opts.parameter_tolerance, verbose=opts.verbose,
     )
+    if not s["usable"]:
+        # Ceres hands back its last iterate even on FAILURE; those poses must not reach a map or a file.
+        raise RuntimeError(f"ceres pose-graph solve failed ({s['termination']}): {s['message']}")
     return PoseGraphResult(poses, s["initial_cost"], s["final_cost"], s["iterations"], s["seconds"],
                            s["termination"], "ceres", s["message"])
 
