@@ -94,13 +94,20 @@ def test_module_without_ceres_builds_and_reports_it(tmp_path):
     assert "built without Ceres" in text.stdout
 
 
+def _nvcc() -> str | None:
+    for cand in (os.environ.get("CUDACXX"), shutil.which("nvcc"), "/usr/local/cuda/bin/nvcc", "/usr/local/bin/nvcc"):
+        if cand and os.path.exists(cand):
+            return cand
+    return None
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("nvcc") is None and not os.path.exists("/usr/local/cuda/bin/nvcc"),
-                    reason="no nvcc on this machine: the CUDA kernels cannot be compile-checked")
+@pytest.mark.skipif(_nvcc() is None, reason="no nvcc on this machine: the CUDA kernels cannot be compile-checked")
 def test_cuda_kernels_compile(tmp_path):
     """Compile-only: every CUDA kernel builds for one architecture (no GPU is needed to compile)."""
     build = tmp_path / "cuda"
-    out = cmake_configure(build, "-DSLC2_CUDA=ON", "-DCMAKE_CUDA_ARCHITECTURES=75", "-DSLC2_CERES=OFF")
+    out = cmake_configure(build, "-DSLC2_CUDA=ON", "-DCMAKE_CUDA_ARCHITECTURES=75", "-DSLC2_CERES=OFF",
+                          f"-DCMAKE_CUDA_COMPILER={_nvcc()}")
     assert out.returncode == 0, out.stderr
     assert "cuda=ON" in out.stdout
     built = cmake_build(build, "slc2_cuda")
@@ -109,5 +116,5 @@ def test_cuda_kernels_compile(tmp_path):
     names = {o.name for o in objs}
     assert "cuda_probe.cu.o" in names
     for family in ("hashgrid", "raysample"):
-        if list((ROOT / "csrc" / family).glob("*.cu")):
-            assert any(n.startswith(family) for n in names), names
+        for cu in (ROOT / "csrc" / family).glob("*.cu"):
+            assert f"{cu.name}.o" in names, f"{cu.name} was not compiled: {sorted(names)}"

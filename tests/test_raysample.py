@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -437,40 +436,6 @@ def test_pixel_grid_and_flat_indices():
         camera.backproject_depth(np.zeros(5), np.eye(3))
     with pytest.raises(ValueError, match="depth: expected a floating-point"):
         camera.backproject_depth(np.zeros((2, 2), np.uint16), camera.intrinsics_matrix(1, 1, 0, 0))
-
-
-# ---- CUDA compile check -----------------------------------------------------------------------------------
-
-
-def _nvcc() -> str | None:
-    for cand in (os.environ.get("CUDACXX"), shutil.which("nvcc"), "/usr/local/cuda/bin/nvcc", "/usr/local/bin/nvcc"):
-        if cand and os.path.exists(cand):
-            return cand
-    return None
-
-
-@pytest.mark.skipif(_nvcc() is None, reason="no nvcc on this machine: the raysample CUDA kernel cannot be compile-checked")
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not found")
-def test_cuda_kernel_compiles(tmp_path):
-    """Compile-only (no GPU needed): the raysample CUDA kernel builds for sm_75."""
-    pybind11_dir = subprocess.check_output([sys.executable, "-m", "pybind11", "--cmakedir"], text=True).strip()
-    build = tmp_path / "cuda"
-    cfg = [
-        "cmake", "-S", str(ROOT), "-B", str(build), f"-DPython_EXECUTABLE={sys.executable}",
-        f"-Dpybind11_DIR={pybind11_dir}", "-DSLC2_CUDA=ON", "-DCMAKE_CUDA_ARCHITECTURES=75",
-        f"-DCMAKE_CUDA_COMPILER={_nvcc()}", "-DSLC2_PARTS=raysample",
-    ]
-    if shutil.which("ninja"):
-        cfg += ["-G", "Ninja"]
-    env = {k: v for k, v in os.environ.items() if k not in ("SLC2_CUDA", "SLC2_CERES")}
-    out = subprocess.run(cfg, capture_output=True, text=True, env=env, timeout=600)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "cuda=ON" in out.stdout
-    built = subprocess.run(
-        ["cmake", "--build", str(build), "-j", "2", "--target", "slc2_cuda"], capture_output=True, text=True, timeout=900
-    )
-    assert built.returncode == 0, built.stdout + built.stderr
-    assert any(p.name == "raysample_cuda.cu.o" for p in build.rglob("*.o")), "raysample_cuda.cu was not compiled"
 
 
 # ---- CUDA against the CPU twin ------------------------------------------------------------------------------
