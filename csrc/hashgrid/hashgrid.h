@@ -1,0 +1,93 @@
+// Multi-resolution hash-grid encoding (Mueller et al., "Instant Neural Graphics Primitives with a
+// Multiresolution Hash Encoding", SIGGRAPH 2022), following tiny-cuda-nn's index math exactly.
+//
+// The level layout (scale, vertices per axis, table offset and size) is computed once on the Python side
+// (slc2.ops.hashgrid.level_layout) and handed to the kernels, so the twin and every kernel agree by
+// construction. The kernels only trust it after `check_layout` has validated it against the table size.
+//
+// Shapes: x [N, 3] float32 (normalised scene coordinates, clamped to [0, 1]); params [E, F] float32,
+// level-major (level l owns rows offset[l] .. offset[l] + size[l]); out [N, L*F] with column l*F + f.
+#pragma once
+#include <cstdint>
+#include <string>
+
+#if defined(__CUDACC__)
+#define SLC2_HD __host__ __device__ __forceinline__
+#define SLC2_UNROLL _Pragma("unroll")
+#else
+#define SLC2_HD inline
+#define SLC2_UNROLL _Pragma("GCC unroll 8")
+#endif
+
+namespace slc2 {
+namespace hashgrid {
+
+// Kernel launch parameters travel by value; 32 levels keep the struct well under CUDA's 4 KiB limit.
+constexpr int kMaxLevels = 32;
+
+// tiny-cuda-nn's coherent prime hash: primes for x, y, z.
+constexpr uint32_t kPrime1 = 2654435761u;
+constexpr uint32_t kPrime2 = 805459861u;
+
+struct Layout {
+  int n_levels = 0;
+  int n_features = 0;       // F, one of 1, 2, 4, 8
+  int64_t n_entries = 0;    // E, rows of the parameter table
+  float scale[kMaxLevels];  // exp2(l * log2(per_level_scale)) * base_resolution - 1
+  uint32_t res[kMaxLevels];     // vertices per axis of the dense indexing, ceil(scale) + 1
+  uint32_t offset[kMaxLevels];  // first row of the level
+  uint32_t size[kMaxLevels];    // rows of the level (a power of two when hashed)
+  uint8_t hashed[kMaxLevels];   // res^3 > size: XOR hash instead of dense indexing
+};
+
+// Fills `layout` from the per-level arrays; returns an empty string or the reason the layout is unusable
+// (which would let a kernel read or write outside the table).
+std::string make_layout(int n_levels, int n_features, int64_t n_entries, const float* scale, const uint32_t* res,
+                        const uint32_t* offset, const uint32_t* size, Layout* layout);
+
+// Clamp to [0, 1]; NaN maps to 0 (every comparison with it is false), so no input indexes out of range.
+// Written with comparisons: fminf/fmaxf are libm calls on x86-64 without -ffast-math.
+SLC2_HD float clamp01(float v) { return v > 0.0f ? (v < 1.0f ? v : 1.0f) : 0.0f; }
+
+// The eight corner rows of the cell holding `pos_grid` inside one level, in tcnn's order: corner c takes
+// the +1 vertex along axis d when bit d of c is set. `% size` keeps every row inside the level; for dense
+// levels it only changes the indices of vertices past the last one (tcnn's behaviour at x == 1).
+SLC2_HD void corner_rows(uint32_t gx, uint32_t gy, uint32_t gz, uint32_t res, uint32_t size, bool hashed,
+                         uint32_t rows[8]) {
+  if (hashed) {
+    const uint32_t mask = size - 1;  // hashed levels have 2^k rows
+    const uint32_t hx[2] = {gx, gx + 1};
+    const uint32_t hy[2] = {gy * kPrime1, (gy + 1) * kPrime1};
+    const uint32_t hz[2] = {gz * kPrime2, (gz + 1) * kPrime2};
+SLC2_UNROLL
+    for (int c = 0; c < 8; ++c) rows[c] = (hx[c & 1] ^ hy[(c >> 1) & 1] ^ hz[(c >> 2) & 1]) & mask;
+  } else {
+    const uint32_t sy = res, sz = res * res;
+    const uint32_t base = gx + gy * sy + gz * sz;
+SLC2_UNROLL
+    for (int c = 0; c < 8; ++c) {
+      const uint32_t r = base + (c & 1) + ((c >> 1) & 1) * sy + ((c >> 2) & 1) * sz;
+      rows[c] = r < size ? r : r % size;
+    }
+  }
+}
+
+// ---- CPU (OpenMP) -------------------------------------------------------------------------------------
+// out: [N, L*F], fully written.
+void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out);
+// grad_params: [E, F] or nullptr, accumulated into (the caller zeroes it). grad_x: [N, 3] or nullptr,
+// overwritten. Tracking with a frozen map needs only grad_x, mapping only grad_params.
+void backward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, const float* grad_out,
+                  float* grad_params, float* grad_x);
+
+// ---- CUDA ----------------------------------------------------------------------------------------------
+// Raw device pointers; `stream` is a cudaStream_t. Return an empty string or the CUDA error text.
+std::string forward_cuda(const Layout& lay, const float* x, int64_t n, const float* params, float* out,
+                         void* stream);
+// grad_params and grad_x (either may be nullptr) are accumulated into with fp32 atomics: the caller zeroes
+// them.
+std::string backward_cuda(const Layout& lay, const float* x, int64_t n, const float* params,
+                          const float* grad_out, float* grad_params, float* grad_x, void* stream);
+
+}  // namespace hashgrid
+}  // namespace slc2
