@@ -22,7 +22,8 @@ log() { printf '[slc2 setup] %s\n' "$*" >&2; }
 have_gpu() { command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; }
 
 # ---- Debian packages --------------------------------------------------------------------------------
-apt_pkgs=(libceres-dev libeigen3-dev libusb-1.0-0 libgomp1 g++ cmake)
+# libusb, libgl1 and libegl1 are what open3d needs to import on a minimal system.
+apt_pkgs=(libceres-dev libeigen3-dev libusb-1.0-0 libgl1 libegl1 libgomp1 g++ cmake)
 if ! "$PY" -c 'import ensurepip' >/dev/null 2>&1; then apt_pkgs+=(python3-venv); fi
 if ! "$PY" -c 'import sysconfig, os, sys; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))'; then
   apt_pkgs+=(python3-dev)

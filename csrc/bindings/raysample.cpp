@@ -40,11 +40,20 @@ int64_t check_rays(const carray<T>& pixels, const carray<T>& c2w) {
   return n;
 }
 
+// The jitter seed of a perturbed call (None: no perturbation), as the wrapper draws it from the generator.
+uint64_t check_seed(const std::optional<int64_t>& seed) {
+  if (seed && *seed < 0) {
+    throw std::invalid_argument("seed: expected None or 0 <= seed < 2**63, got " + std::to_string(*seed));
+  }
+  return seed ? static_cast<uint64_t>(*seed) : 0;
+}
+
 template <typename T>
-const T* check_jitter(const std::optional<carray<T>>& jitter, int64_t n, int64_t S) {
-  if (!jitter) return nullptr;
-  check_shape(*jitter, "jitter", {n, S});
-  return jitter->data();
+SampleParams<T> params_of(int n_uniform, int n_surface, double near, double far, double range,
+                          const std::optional<int64_t>& seed) {
+  check_counts(n_uniform, n_surface, near, far, range);
+  const uint64_t s = check_seed(seed);
+  return raysample::make_params<T>(n_uniform, n_surface, near, far, range, seed.has_value(), s);
 }
 
 template <typename T>
@@ -69,50 +78,46 @@ void bind_cpu(py::module_& m) {
 
   m.def(
       "raysample_depth_samples_cpu",
-      [](const carray<T>& depth, const std::optional<carray<T>>& jitter, int n_uniform, int n_surface, double near,
+      [](const carray<T>& depth, const std::optional<int64_t>& seed, int n_uniform, int n_surface, double near,
          double far, double surface_range) {
         check_shape(depth, "depth", {-1});
-        check_counts(n_uniform, n_surface, near, far, surface_range);
+        const auto p = params_of<T>(n_uniform, n_surface, near, far, surface_range, seed);
         const int64_t n = depth.shape(0), S = n_uniform + n_surface;
-        const T* pj = check_jitter(jitter, n, S);
         carray<T> t({n, S});
-        const auto p = raysample::make_params<T>(n_uniform, n_surface, near, far, surface_range);
         const T* pdep = depth.data();
         T* pt = t.mutable_data();
         {
           py::gil_scoped_release nogil;
-          raysample::depth_samples_cpu<T>(n, pdep, pj, p, pt);
+          raysample::depth_samples_cpu<T>(n, pdep, p, pt);
         }
         return t;
       },
-      py::arg("depth"), py::arg("jitter"), py::arg("n_uniform"), py::arg("n_surface"), py::arg("near"),
+      py::arg("depth"), py::arg("seed"), py::arg("n_uniform"), py::arg("n_surface"), py::arg("near"),
       py::arg("far"), py::arg("surface_range"),
-      "Sorted depth-guided samples t [N, n_uniform + n_surface] of depth [N]; jitter [N, S] or None.");
+      "Sorted depth-guided samples t [N, n_uniform + n_surface] of depth [N]; jitter seed, or None for none.");
 
   m.def(
       "raysample_rays_and_samples_cpu",
       [](const carray<T>& pixels, double fx, double fy, double cx, double cy, const carray<T>& c2w,
-         const carray<T>& depth, const std::optional<carray<T>>& jitter, int n_uniform, int n_surface, double near,
+         const carray<T>& depth, const std::optional<int64_t>& seed, int n_uniform, int n_surface, double near,
          double far, double surface_range) {
         const int64_t n = check_rays(pixels, c2w);
         check_shape(depth, "depth", {n});
-        check_counts(n_uniform, n_surface, near, far, surface_range);
+        const auto p = params_of<T>(n_uniform, n_surface, near, far, surface_range, seed);
         const int64_t S = n_uniform + n_surface;
-        const T* pj = check_jitter(jitter, n, S);
         carray<T> origins({n, int64_t(3)}), dirs({n, int64_t(3)}), t({n, S}), points({n, S, int64_t(3)});
         const Intrinsics<T> k{T(fx), T(fy), T(cx), T(cy)};
-        const auto p = raysample::make_params<T>(n_uniform, n_surface, near, far, surface_range);
         const T *pp = pixels.data(), *pc = c2w.data(), *pdep = depth.data();
         T *po = origins.mutable_data(), *pd = dirs.mutable_data(), *pt = t.mutable_data(), *ppt = points.mutable_data();
         const int64_t np = c2w.shape(0);
         {
           py::gil_scoped_release nogil;
-          raysample::rays_and_samples_cpu<T>(n, pp, k, pc, np, pdep, pj, p, po, pd, pt, ppt);
+          raysample::rays_and_samples_cpu<T>(n, pp, k, pc, np, pdep, p, po, pd, pt, ppt);
         }
         return py::make_tuple(origins, dirs, t, points);
       },
       py::arg("pixels"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"), py::arg("c2w"), py::arg("depth"),
-      py::arg("jitter"), py::arg("n_uniform"), py::arg("n_surface"), py::arg("near"), py::arg("far"),
+      py::arg("seed"), py::arg("n_uniform"), py::arg("n_surface"), py::arg("near"), py::arg("far"),
       py::arg("surface_range"),
       "Fused rays + samples: (origins [N, 3], dirs [N, 3], t [N, S], points [N, S, 3]).");
 
@@ -196,54 +201,51 @@ void bind_cuda(py::module_& m) {
 
   m.def(
       "raysample_depth_samples_cuda",
-      [](int element_size, int64_t n, uintptr_t depth, uintptr_t jitter, int n_uniform, int n_surface, double near,
-         double far, double surface_range, uintptr_t t, uintptr_t stream) {
+      [](int element_size, int64_t n, uintptr_t depth, const std::optional<int64_t>& seed, int n_uniform, int n_surface,
+         double near, double far, double surface_range, uintptr_t t, uintptr_t stream) {
         check_elem(element_size);
-        check_counts(n_uniform, n_surface, near, far, surface_range);
+        const auto pf = params_of<float>(n_uniform, n_surface, near, far, surface_range, seed);
+        const auto pd = params_of<double>(n_uniform, n_surface, near, far, surface_range, seed);
         void* s = reinterpret_cast<void*>(stream);
         py::gil_scoped_release nogil;
         if (element_size == 4) {
-          raysample::depth_samples_cuda<float>(n, dptr<float>(depth), dptr<float>(jitter),
-                                               raysample::make_params<float>(n_uniform, n_surface, near, far, surface_range),
-                                               dptr<float>(t), s);
+          raysample::depth_samples_cuda<float>(n, dptr<float>(depth), pf, dptr<float>(t), s);
         } else {
-          raysample::depth_samples_cuda<double>(n, dptr<double>(depth), dptr<double>(jitter),
-                                                raysample::make_params<double>(n_uniform, n_surface, near, far, surface_range),
-                                                dptr<double>(t), s);
+          raysample::depth_samples_cuda<double>(n, dptr<double>(depth), pd, dptr<double>(t), s);
         }
       },
-      py::arg("element_size"), py::arg("n"), py::arg("depth"), py::arg("jitter"), py::arg("n_uniform"),
+      py::arg("element_size"), py::arg("n"), py::arg("depth"), py::arg("seed"), py::arg("n_uniform"),
       py::arg("n_surface"), py::arg("near"), py::arg("far"), py::arg("surface_range"), py::arg("t"), py::arg("stream"),
-      "CUDA depth_guided_samples on device buffers; jitter 0 means no perturbation.");
+      "CUDA depth_guided_samples on device buffers; jitter seed, or None for none.");
 
   m.def(
       "raysample_rays_and_samples_cuda",
       [](int element_size, int64_t n, uintptr_t pixels, double fx, double fy, double cx, double cy, uintptr_t c2w,
-         int64_t n_poses, uintptr_t depth, uintptr_t jitter, int n_uniform, int n_surface, double near, double far,
-         double surface_range, uintptr_t origins, uintptr_t dirs, uintptr_t t, uintptr_t points, uintptr_t stream) {
+         int64_t n_poses, uintptr_t depth, const std::optional<int64_t>& seed, int n_uniform, int n_surface, double near,
+         double far, double surface_range, uintptr_t origins, uintptr_t dirs, uintptr_t t, uintptr_t points,
+         uintptr_t stream) {
         check_elem(element_size);
-        check_counts(n_uniform, n_surface, near, far, surface_range);
+        const auto pf = params_of<float>(n_uniform, n_surface, near, far, surface_range, seed);
+        const auto pd = params_of<double>(n_uniform, n_surface, near, far, surface_range, seed);
         void* s = reinterpret_cast<void*>(stream);
         py::gil_scoped_release nogil;
         if (element_size == 4) {
           raysample::rays_and_samples_cuda<float>(
               n, dptr<float>(pixels), Intrinsics<float>{float(fx), float(fy), float(cx), float(cy)}, dptr<float>(c2w),
-              n_poses, dptr<float>(depth), dptr<float>(jitter),
-              raysample::make_params<float>(n_uniform, n_surface, near, far, surface_range), dptr<float>(origins),
+              n_poses, dptr<float>(depth), pf, dptr<float>(origins),
               dptr<float>(dirs), dptr<float>(t), dptr<float>(points), s);
         } else {
           raysample::rays_and_samples_cuda<double>(
               n, dptr<double>(pixels), Intrinsics<double>{fx, fy, cx, cy}, dptr<double>(c2w), n_poses,
-              dptr<double>(depth), dptr<double>(jitter),
-              raysample::make_params<double>(n_uniform, n_surface, near, far, surface_range), dptr<double>(origins),
+              dptr<double>(depth), pd, dptr<double>(origins),
               dptr<double>(dirs), dptr<double>(t), dptr<double>(points), s);
         }
       },
       py::arg("element_size"), py::arg("n"), py::arg("pixels"), py::arg("fx"), py::arg("fy"), py::arg("cx"),
-      py::arg("cy"), py::arg("c2w"), py::arg("n_poses"), py::arg("depth"), py::arg("jitter"), py::arg("n_uniform"),
+      py::arg("cy"), py::arg("c2w"), py::arg("n_poses"), py::arg("depth"), py::arg("seed"), py::arg("n_uniform"),
       py::arg("n_surface"), py::arg("near"), py::arg("far"), py::arg("surface_range"), py::arg("origins"),
       py::arg("dirs"), py::arg("t"), py::arg("points"), py::arg("stream"),
-      "CUDA fused rays + samples on device buffers; jitter 0 means no perturbation.");
+      "CUDA fused rays + samples on device buffers; jitter seed, or None for none.");
 }
 #endif
 

@@ -86,15 +86,55 @@ struct Intrinsics {
 
 // Depth-guided sampling parameters. inv_u / inv_s are 1 / n_uniform and 1 / n_surface rounded in T
 // (computed by the caller exactly as the twin computes them), so a sample costs a multiply, not a divide.
+// With perturb, key0 / key1 are the jitter keys derived from the call's seed (jitter_keys below).
 template <typename T>
 struct SampleParams {
   int n_uniform, n_surface;
   T near, far, range;
   T inv_u, inv_s;
+  bool perturb;
+  uint32_t key0, key1;
 };
 
+// ---- jitter: a counter-based hash RNG --------------------------------------------------------------------
+// The jitter of slot j (uniform slots first) of ray r is a pure function of (seed, r, j), so the kernels make
+// it on the fly instead of reading an [N, S] array drawn in torch (that draw cost more than the sampling).
+// The twin (_torch_ref.raysample_jitter) evaluates the same 32-bit integer arithmetic on int64 tensors; the
+// multipliers are below 2^31 so that every product of a 32-bit value stays below 2^63 there (no overflow).
+//   hash32: x ^= x >> 16; x *= 0x21f0aaad; x ^= x >> 15; x *= 0x735a2d97; x ^= x >> 15   (mod 2^32; a
+//           two-round multiply-xorshift permutation of Wellons' hash-prospector family)
+//   keys:   key0 = hash32(lo32(seed) ^ 0x6a09e667), key1 = hash32(hi32(seed) ^ key0)
+//   ray:    k_r = hash32(hash32(lo32(r) ^ key0) ^ hi32(r) ^ key1)
+//   slot:   u = (hash32(k_r ^ (j * 0x9e3779b9 mod 2^32)) >> 8) * 2^-24, exact in float32, in [0, 1).
+SLC2_HD uint32_t hash32(uint32_t x) {
+  x ^= x >> 16;
+  x *= 0x21f0aaadu;
+  x ^= x >> 15;
+  x *= 0x735a2d97u;
+  x ^= x >> 15;
+  return x;
+}
+
+inline void jitter_keys(uint64_t seed, uint32_t& key0, uint32_t& key1) {
+  key0 = hash32(static_cast<uint32_t>(seed) ^ 0x6a09e667u);
+  key1 = hash32(static_cast<uint32_t>(seed >> 32) ^ key0);
+}
+
+SLC2_HD uint32_t ray_key(int64_t r, uint32_t key0, uint32_t key1) {
+  const uint64_t ur = static_cast<uint64_t>(r);
+  return hash32(hash32(static_cast<uint32_t>(ur) ^ key0) ^ static_cast<uint32_t>(ur >> 32) ^ key1);
+}
+
 template <typename T>
-SampleParams<T> make_params(int n_uniform, int n_surface, double near, double far, double range) {
+SLC2_HD T slot_jitter(uint32_t ray, int slot) {
+  const uint32_t h = hash32(ray ^ (static_cast<uint32_t>(slot) * 0x9e3779b9u));
+  return mul(static_cast<T>(h >> 8), static_cast<T>(1.0 / 16777216.0));  // 24 bits: exact in float32
+}
+
+// seed: the call's 63-bit seed, used only with perturb.
+template <typename T>
+SampleParams<T> make_params(int n_uniform, int n_surface, double near, double far, double range, bool perturb,
+                            uint64_t seed) {
   SampleParams<T> p;
   p.n_uniform = n_uniform;
   p.n_surface = n_surface;
@@ -103,6 +143,9 @@ SampleParams<T> make_params(int n_uniform, int n_surface, double near, double fa
   p.range = static_cast<T>(range);
   p.inv_u = n_uniform > 0 ? T(1) / static_cast<T>(n_uniform) : T(0);
   p.inv_s = n_surface > 0 ? T(1) / static_cast<T>(n_surface) : T(0);
+  p.perturb = perturb;
+  p.key0 = p.key1 = 0;
+  if (perturb) jitter_keys(seed, p.key0, p.key1);
   return p;
 }
 
@@ -151,29 +194,31 @@ SLC2_HD void surface_band(T depth, const SampleParams<T>& p, T& lo, T& span) {
   }
 }
 
-// The sorted t values of one ray, handed to emit(slot, t) in increasing order. n_uniform stratified
-// samples on [near, far] plus n_surface stratified samples on [d - range, d + range]; a ray without valid
-// depth gets n_surface further stratified samples on [near, far] instead. jitter: the ray's
-// n_uniform + n_surface values in [0, 1) (uniform slots first), or nullptr for bin centres. Both sets are
+// The sorted t values of ray r, handed to emit(slot, t) in increasing order. n_uniform stratified samples on
+// [near, far] plus n_surface stratified samples on [d - range, d + range]; a ray without valid depth gets
+// n_surface further stratified samples on [near, far] instead. The jitter is slot_jitter() of the ray's key
+// with p.perturb (slots 0..n_uniform-1 uniform, then surface), else 0.5, the bin centre. Both sets are
 // sorted, so a two-pointer merge replaces the sort the twin does; ties emit equal values either way.
 template <typename T, typename Emit>
-SLC2_HD void ray_samples(T depth, const T* jitter, const SampleParams<T>& p, Emit emit) {
+SLC2_HD void ray_samples(int64_t r, T depth, const SampleParams<T>& p, Emit emit) {
   const T span_u = sub(p.far, p.near);
   T lo_s, span_s;
   surface_band(depth, p, lo_s, span_s);
   const int nu = p.n_uniform, ns = p.n_surface;
+  const bool jit = p.perturb;
+  const uint32_t key = jit ? ray_key(r, p.key0, p.key1) : 0u;
   const T half = T(0.5);
   int i = 0, j = 0;
   T a = T(0), b = T(0);
-  if (nu > 0) a = stratified(0, jitter ? jitter[0] : half, p.near, span_u, p.inv_u, p.near, p.far);
-  if (ns > 0) b = stratified(0, jitter ? jitter[nu] : half, lo_s, span_s, p.inv_s, p.near, p.far);
+  if (nu > 0) a = stratified(0, jit ? slot_jitter<T>(key, 0) : half, p.near, span_u, p.inv_u, p.near, p.far);
+  if (ns > 0) b = stratified(0, jit ? slot_jitter<T>(key, nu) : half, lo_s, span_s, p.inv_s, p.near, p.far);
   for (int k = 0; k < nu + ns; ++k) {
     if (j >= ns || (i < nu && a <= b)) {
       emit(k, a);
-      if (++i < nu) a = stratified(i, jitter ? jitter[i] : half, p.near, span_u, p.inv_u, p.near, p.far);
+      if (++i < nu) a = stratified(i, jit ? slot_jitter<T>(key, i) : half, p.near, span_u, p.inv_u, p.near, p.far);
     } else {
       emit(k, b);
-      if (++j < ns) b = stratified(j, jitter ? jitter[nu + j] : half, lo_s, span_s, p.inv_s, p.near, p.far);
+      if (++j < ns) b = stratified(j, jit ? slot_jitter<T>(key, nu + j) : half, lo_s, span_s, p.inv_s, p.near, p.far);
     }
   }
 }
@@ -184,14 +229,14 @@ template <typename T>
 void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses, T* origins,
                     T* dirs);
 
-// depth [n]; jitter [n, S] or nullptr; t [n, S] with S = n_uniform + n_surface.
+// depth [n]; t [n, S] with S = n_uniform + n_surface.
 template <typename T>
-void depth_samples_cpu(int64_t n, const T* depth, const T* jitter, SampleParams<T> p, T* t);
+void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t);
 
 // The fused step: rays, sorted samples and points [n, S, 3] = origin + dir * t in one pass.
 template <typename T>
 void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
-                          const T* depth, const T* jitter, SampleParams<T> p, T* origins, T* dirs, T* t,
+                          const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
                           T* points);
 
 // Gradient of a loss w.r.t. the c2w blocks [n_poses, 3, 4] given its gradients w.r.t. origins, dirs [n, 3]
@@ -208,10 +253,10 @@ template <typename T>
 void pixel_rays_cuda(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses, T* origins,
                      T* dirs, void* stream);
 template <typename T>
-void depth_samples_cuda(int64_t n, const T* depth, const T* jitter, SampleParams<T> p, T* t, void* stream);
+void depth_samples_cuda(int64_t n, const T* depth, SampleParams<T> p, T* t, void* stream);
 template <typename T>
 void rays_and_samples_cuda(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
-                           const T* depth, const T* jitter, SampleParams<T> p, T* origins, T* dirs, T* t,
+                           const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
                            T* points, void* stream);
 
 }  // namespace raysample

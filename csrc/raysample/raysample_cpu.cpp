@@ -32,18 +32,18 @@ void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, i
 }
 
 template <typename T>
-void depth_samples_cpu(int64_t n, const T* depth, const T* jitter, SampleParams<T> p, T* t) {
+void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t) {
   const int64_t S = p.n_uniform + p.n_surface;
 #pragma omp parallel for schedule(static) if (n >= kParallelMin)
   for (int64_t r = 0; r < n; ++r) {
     T* tr = t + S * r;
-    ray_samples(depth[r], jitter ? jitter + S * r : nullptr, p, [tr](int s, T z) { tr[s] = z; });
+    ray_samples(r, depth[r], p, [tr](int s, T z) { tr[s] = z; });
   }
 }
 
 template <typename T>
 void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
-                          const T* depth, const T* jitter, SampleParams<T> p, T* origins, T* dirs, T* t,
+                          const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
                           T* points) {
   const bool per_ray = n_poses > 1;
   const int64_t S = p.n_uniform + p.n_surface;
@@ -58,7 +58,7 @@ void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* 
     }
     T* tr = t + S * r;
     T* pr = points + 3 * S * r;
-    ray_samples(depth[r], jitter ? jitter + S * r : nullptr, p, [&](int s, T z) {
+    ray_samples(r, depth[r], p, [&](int s, T z) {
       tr[s] = z;
       for (int i = 0; i < 3; ++i) pr[3 * s + i] = add(o[i], mul(d[i], z));
     });
@@ -136,9 +136,9 @@ void pose_grad_cpu(int64_t n, const T* pixels, Intrinsics<T> k, int64_t n_poses,
 
 #define SLC2_RAYSAMPLE_INSTANTIATE(T)                                                                     \
   template void pixel_rays_cpu<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, T*, T*);           \
-  template void depth_samples_cpu<T>(int64_t, const T*, const T*, SampleParams<T>, T*);                  \
+  template void depth_samples_cpu<T>(int64_t, const T*, SampleParams<T>, T*);                            \
   template void rays_and_samples_cpu<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, const T*,   \
-                                        const T*, SampleParams<T>, T*, T*, T*, T*);                     \
+                                        SampleParams<T>, T*, T*, T*, T*);                               \
   template void pose_grad_cpu<T>(int64_t, const T*, Intrinsics<T>, int64_t, int64_t, const T*, const T*, \
                                  const T*, const T*, T*);
 SLC2_RAYSAMPLE_INSTANTIATE(float)

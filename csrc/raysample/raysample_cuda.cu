@@ -38,20 +38,20 @@ __global__ void pixel_rays_kernel(int64_t n, const T* __restrict__ pixels, Intri
 }
 
 template <typename T>
-__global__ void depth_samples_kernel(int64_t n, const T* __restrict__ depth, const T* __restrict__ jitter,
-                                     SampleParams<T> p, T* __restrict__ t) {
+__global__ void depth_samples_kernel(int64_t n, const T* __restrict__ depth, SampleParams<T> p,
+                                     T* __restrict__ t) {
   const int64_t S = p.n_uniform + p.n_surface;
   for (int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; r < n;
        r += static_cast<int64_t>(gridDim.x) * blockDim.x) {
     T* tr = t + S * r;
-    ray_samples(depth[r], jitter ? jitter + S * r : nullptr, p, [tr](int s, T z) { tr[s] = z; });
+    ray_samples(r, depth[r], p, [tr](int s, T z) { tr[s] = z; });
   }
 }
 
 template <typename T>
 __global__ void rays_and_samples_kernel(int64_t n, const T* __restrict__ pixels, Intrinsics<T> k,
                                         const T* __restrict__ c2w, bool per_ray, const T* __restrict__ depth,
-                                        const T* __restrict__ jitter, SampleParams<T> p, T* __restrict__ origins,
+                                        SampleParams<T> p, T* __restrict__ origins,
                                         T* __restrict__ dirs, T* __restrict__ t, T* __restrict__ points) {
   const int64_t S = p.n_uniform + p.n_surface;
   for (int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; r < n;
@@ -64,7 +64,7 @@ __global__ void rays_and_samples_kernel(int64_t n, const T* __restrict__ pixels,
     }
     T* tr = t + S * r;
     T* pr = points + 3 * S * r;
-    ray_samples(depth[r], jitter ? jitter + S * r : nullptr, p, [&](int s, T z) {
+    ray_samples(r, depth[r], p, [&](int s, T z) {
       tr[s] = z;
       for (int i = 0; i < 3; ++i) pr[3 * s + i] = add(o[i], mul(d[i], z));
     });
@@ -83,27 +83,27 @@ void pixel_rays_cuda(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, 
 }
 
 template <typename T>
-void depth_samples_cuda(int64_t n, const T* depth, const T* jitter, SampleParams<T> p, T* t, void* stream) {
+void depth_samples_cuda(int64_t n, const T* depth, SampleParams<T> p, T* t, void* stream) {
   if (n <= 0 || p.n_uniform + p.n_surface <= 0) return;
-  depth_samples_kernel<T><<<grid_for(n), kBlock, 0, static_cast<cudaStream_t>(stream)>>>(n, depth, jitter, p, t);
+  depth_samples_kernel<T><<<grid_for(n), kBlock, 0, static_cast<cudaStream_t>(stream)>>>(n, depth, p, t);
   check_launch("depth_samples");
 }
 
 template <typename T>
 void rays_and_samples_cuda(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
-                           const T* depth, const T* jitter, SampleParams<T> p, T* origins, T* dirs, T* t,
+                           const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
                            T* points, void* stream) {
   if (n <= 0) return;
   rays_and_samples_kernel<T><<<grid_for(n), kBlock, 0, static_cast<cudaStream_t>(stream)>>>(
-      n, pixels, k, c2w, n_poses > 1, depth, jitter, p, origins, dirs, t, points);
+      n, pixels, k, c2w, n_poses > 1, depth, p, origins, dirs, t, points);
   check_launch("rays_and_samples");
 }
 
 #define SLC2_RAYSAMPLE_INSTANTIATE(T)                                                                        \
   template void pixel_rays_cuda<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, T*, T*, void*);      \
-  template void depth_samples_cuda<T>(int64_t, const T*, const T*, SampleParams<T>, T*, void*);             \
+  template void depth_samples_cuda<T>(int64_t, const T*, SampleParams<T>, T*, void*);                       \
   template void rays_and_samples_cuda<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, const T*,     \
-                                         const T*, SampleParams<T>, T*, T*, T*, T*, void*);
+                                         SampleParams<T>, T*, T*, T*, T*, void*);
 SLC2_RAYSAMPLE_INSTANTIATE(float)
 SLC2_RAYSAMPLE_INSTANTIATE(double)
 #undef SLC2_RAYSAMPLE_INSTANTIATE

@@ -78,6 +78,52 @@ def _raysample_scalars(ref: torch.Tensor, *values: float) -> list[torch.Tensor]:
     return list(torch.tensor(values, dtype=ref.dtype, device=ref.device).unbind(0))
 
 
+# The jitter RNG of csrc/raysample/raysample.h (see there): 32-bit integer hashing, evaluated here on int64
+# tensors (or Python ints) holding values in [0, 2^32). Both multipliers are below 2^31, so every product
+# stays below 2^63 and int64 never overflows; right shifts of non-negative values are logical.
+_RS_M32 = 0xFFFFFFFF
+
+
+def _raysample_hash32(x):
+    """The kernels' ``hash32`` on a Python int or an int64 tensor of values in ``[0, 2^32)``."""
+    x = x ^ (x >> 16)
+    x = (x * 0x21F0AAAD) & _RS_M32
+    x = x ^ (x >> 15)
+    x = (x * 0x735A2D97) & _RS_M32
+    return x ^ (x >> 15)
+
+
+def _raysample_hash32_(x: torch.Tensor, tmp: torch.Tensor) -> torch.Tensor:
+    """``_raysample_hash32`` in place on an int64 tensor, ``tmp`` (same shape) as scratch: the [N, S] pass
+    allocates nothing, which halves its time on the CPU."""
+    torch.bitwise_right_shift(x, 16, out=tmp)
+    x.bitwise_xor_(tmp).mul_(0x21F0AAAD).bitwise_and_(_RS_M32)
+    torch.bitwise_right_shift(x, 15, out=tmp)
+    x.bitwise_xor_(tmp).mul_(0x735A2D97).bitwise_and_(_RS_M32)
+    torch.bitwise_right_shift(x, 15, out=tmp)
+    return x.bitwise_xor_(tmp)
+
+
+def raysample_jitter(n: int, s: int, seed: int, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
+    """The jitter ``[n, s]`` in ``[0, 1)`` that the kernels derive from ``seed`` (``0 <= seed < 2^63``).
+
+    Entry ``[r, j]`` (slot ``j``, uniform slots first) is ``(hash32(k_r ^ (j * 0x9E3779B9 mod 2^32)) >> 8)
+    * 2^-24`` with ray key ``k_r = hash32(hash32(lo32(r) ^ key0) ^ hi32(r) ^ key1)`` and ``key0 =
+    hash32(lo32(seed) ^ 0x6A09E667)``, ``key1 = hash32(hi32(seed) ^ key0)``: 24-bit values, exact in float32.
+    """
+    if not 0 <= seed < 2**63:
+        raise ValueError(f"seed: expected 0 <= seed < 2**63, got {seed}")
+    key0 = _raysample_hash32((seed & _RS_M32) ^ 0x6A09E667)
+    key1 = _raysample_hash32((seed >> 32) ^ key0)
+    r = torch.arange(n, dtype=torch.int64, device=device)
+    ray = _raysample_hash32(_raysample_hash32((r & _RS_M32) ^ key0) ^ (r >> 32) ^ key1)
+    slot = torch.tensor([(j * 0x9E3779B9) & _RS_M32 for j in range(s)], dtype=torch.int64, device=device)
+    h = ray[:, None] ^ slot[None, :]
+    tmp = torch.empty_like(h)
+    _raysample_hash32_(h, tmp)
+    return torch.bitwise_right_shift(h, 8, out=tmp).to(dtype).mul_(2.0**-24)
+
+
 def raysample_pixel_rays(
     pixels: torch.Tensor, intrinsics: tuple[float, float, float, float], c2w: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -102,7 +148,7 @@ def raysample_pixel_rays(
 
 def raysample_depth_samples(
     depth: torch.Tensor,
-    jitter: torch.Tensor | None,
+    seed: int | None,
     n_uniform: int,
     n_surface: int,
     near: float,
@@ -111,15 +157,17 @@ def raysample_depth_samples(
 ) -> torch.Tensor:
     """Sorted depth-guided samples ``t [N, n_uniform + n_surface]`` of per-ray depth ``[N]``.
 
-    ``jitter [N, S]`` in ``[0, 1)`` (uniform slots first) or None for bin centres; see
+    ``seed``: the jitter seed (:func:`raysample_jitter`), or None for bin centres; see
     ``slc2.ops.raysample.depth_guided_samples`` for the sampling rule.
     """
     n = depth.shape[0]
     near_t, far_t, range_t, one, nu_t, ns_t = _raysample_scalars(
         depth, near, far, surface_range, 1.0, max(n_uniform, 1), max(n_surface, 1)
     )
-    if jitter is None:
+    if seed is None:
         jitter = torch.full((n, n_uniform + n_surface), 0.5, dtype=depth.dtype, device=depth.device)
+    else:
+        jitter = raysample_jitter(n, n_uniform + n_surface, seed, depth.dtype, depth.device)
     valid = torch.isfinite(depth) & (depth > 0) & (depth <= far_t)
     span_u = far_t - near_t
     lo_d = depth - range_t
@@ -143,7 +191,7 @@ def raysample_rays_and_samples(
     intrinsics: tuple[float, float, float, float],
     c2w: torch.Tensor,
     depth: torch.Tensor,
-    jitter: torch.Tensor | None,
+    seed: int | None,
     n_uniform: int,
     n_surface: int,
     near: float,
@@ -152,5 +200,5 @@ def raysample_rays_and_samples(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The fused step: ``origins [N, 3]``, ``dirs [N, 3]``, ``t [N, S]``, ``points [N, S, 3]``."""
     origins, dirs = raysample_pixel_rays(pixels, intrinsics, c2w)
-    t = raysample_depth_samples(depth, jitter, n_uniform, n_surface, near, far, surface_range)
+    t = raysample_depth_samples(depth, seed, n_uniform, n_surface, near, far, surface_range)
     return origins, dirs, t, raysample_sample_points(origins, dirs, t)

@@ -16,8 +16,10 @@ the native kernels of ``csrc/raysample``, "torch" the pure-torch twin in :mod:`s
 gradients come from autograd). The native forward comes with an analytic backward to the pose (a native
 kernel on the CPU, a few torch ops on CUDA), so tracking can differentiate through it; intrinsics, pixels
 and depth get no gradient.
-Unperturbed results of every backend agree bit for bit; with ``perturb=True`` the jitter is drawn once in
-torch from ``generator`` and handed to whichever backend runs, so they agree given the generator state too.
+Unperturbed results of every backend agree bit for bit. With ``perturb=True`` each call draws one seed from
+``generator`` (``torch.randint(0, 2**62, (1,))``) and every backend derives the same jitter from it with one
+counter-based hash (:func:`slc2.ops._torch_ref.raysample_jitter`, ``csrc/raysample/raysample.h``), computed
+inside the kernels; so backends agree bit for bit given the generator state too.
 
 Example::
 
@@ -197,11 +199,12 @@ def _impl(backend: str | None, device: torch.device) -> str:
     return impl
 
 
-def _draw_jitter(n: int, s: int, perturb: bool, generator: torch.Generator | None, like: torch.Tensor):
-    # Drawn once in torch so that every backend consumes the same random stream.
+def _draw_seed(perturb: bool, generator: torch.Generator | None, device: torch.device) -> int | None:
+    # One draw per call instead of an [N, S] torch.rand: the kernels hash (seed, ray, slot) into the jitter,
+    # which is cheaper than the draw was, and every backend gets the same jitter from the same seed.
     if not perturb:
         return None
-    return torch.rand((n, s), generator=generator, dtype=like.dtype, device=like.device)
+    return int(torch.randint(0, 2**62, (1,), generator=generator, device=device).item())
 
 
 def _cuda_stream(device: torch.device) -> int:
@@ -261,27 +264,23 @@ def _native_pixel_rays(impl: str, pixels: torch.Tensor, intr, c2w: torch.Tensor)
     return o, d
 
 
-def _native_depth_samples(impl: str, depth: torch.Tensor, jitter, nu: int, ns: int, near, far, rng):
+def _native_depth_samples(impl: str, depth: torch.Tensor, seed, nu: int, ns: int, near, far, rng):
     if impl == "cpu":
-        t = _native().raysample_depth_samples_cpu(
-            depth.numpy(), None if jitter is None else jitter.numpy(), nu, ns, near, far, rng
-        )
+        t = _native().raysample_depth_samples_cpu(depth.numpy(), seed, nu, ns, near, far, rng)
         return torch.from_numpy(t)
     t = torch.empty((depth.shape[0], nu + ns), dtype=depth.dtype, device=depth.device)
     with torch.cuda.device(depth.device):
         _native().raysample_depth_samples_cuda(
-            depth.element_size(), depth.shape[0], depth.data_ptr(), 0 if jitter is None else jitter.data_ptr(),
-            nu, ns, near, far, rng, t.data_ptr(), _cuda_stream(depth.device),
+            depth.element_size(), depth.shape[0], depth.data_ptr(), seed, nu, ns, near, far, rng, t.data_ptr(), _cuda_stream(depth.device),
         )
     return t
 
 
-def _native_fused(impl: str, pixels, intr, c2w, depth, jitter, nu, ns, near, far, rng):
+def _native_fused(impl: str, pixels, intr, c2w, depth, seed, nu, ns, near, far, rng):
     n, s = pixels.shape[0], nu + ns
     if impl == "cpu":
         out = _native().raysample_rays_and_samples_cpu(
-            pixels.numpy(), *intr, c2w.numpy(), depth.numpy(), None if jitter is None else jitter.numpy(),
-            nu, ns, near, far, rng,
+            pixels.numpy(), *intr, c2w.numpy(), depth.numpy(), seed, nu, ns, near, far, rng,
         )
         return tuple(torch.from_numpy(a) for a in out)
     kw = dict(dtype=c2w.dtype, device=c2w.device)
@@ -290,7 +289,7 @@ def _native_fused(impl: str, pixels, intr, c2w, depth, jitter, nu, ns, near, far
     with torch.cuda.device(c2w.device):
         _native().raysample_rays_and_samples_cuda(
             c2w.element_size(), n, pixels.data_ptr(), *intr, c2w.data_ptr(), c2w.shape[0], depth.data_ptr(),
-            0 if jitter is None else jitter.data_ptr(), nu, ns, near, far, rng,
+            seed, nu, ns, near, far, rng,
             o.data_ptr(), d.data_ptr(), t.data_ptr(), p.data_ptr(), _cuda_stream(c2w.device),
         )
     return o, d, t, p
@@ -316,8 +315,8 @@ class _PixelRaysFn(torch.autograd.Function):
 
 class _RaysAndSamplesFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, c2w, pixels, depth, jitter, intr, sampling, impl):
-        o, d, t, p = _native_fused(impl, pixels, intr, c2w.detach().contiguous(), depth, jitter, *sampling)
+    def forward(ctx, c2w, pixels, depth, seed, intr, sampling, impl):
+        o, d, t, p = _native_fused(impl, pixels, intr, c2w.detach().contiguous(), depth, seed, *sampling)
         ctx.mark_non_differentiable(t)
         ctx.save_for_backward(pixels, t)
         ctx.intr, ctx.n_poses, ctx.impl = intr, c2w.shape[0], impl
@@ -387,7 +386,12 @@ def depth_guided_samples(
     (sample ``k`` at ``near + (far - near) * (k + u_k) / U``) plus ``M`` stratified samples on
     ``[d - surface_range, d + surface_range]`` (sample ``j`` at ``d - r + 2r * (j + u_j) / M``), merged and
     sorted, every value clamped to ``[near, far]``. ``u`` is 0.5 (stratum centres, so an odd ``M`` puts a
-    sample on ``d``) unless ``perturb``, then i.i.d. uniform in ``[0, 1)`` drawn from ``generator``.
+    sample on ``d``) unless ``perturb``, then uniform in ``[0, 1)`` (24-bit steps), independent across
+    samples and rays: the call draws one seed ``torch.randint(0, 2**62, (1,), generator=generator)`` and
+    the jitter of slot ``j`` of ray ``n`` (slots ``0..U-1`` the uniform samples ``k = j``, then the surface
+    samples ``j = U + k``) is a counter-based hash of ``(seed, n, j)``, computed inside the kernels
+    (definition: :func:`slc2.ops._torch_ref.raysample_jitter`). So the jitter of a ray depends on its
+    position in the batch, not on the other rays, and every backend gives the same bits.
     Co-SLAM spaces the surface samples with ``linspace`` and never jitters them; here they are stratified
     like the uniform ones, which keeps the band centred on ``d`` and avoids a fixed sampling lattice.
 
@@ -403,8 +407,9 @@ def depth_guided_samples(
         near, far: sampling interval, ``0 <= near < far``.
         surface_range: half-width ``r`` of the surface band, ``>= 0``.
         perturb: jitter the samples inside their strata.
-        generator: torch generator on ``depth``'s device for the jitter (default: torch's global one).
-            The result is a deterministic function of its state; without ``perturb`` it is not used.
+        generator: torch generator on ``depth``'s device for the seed (default: torch's global one); each
+            perturbed call advances it by one ``randint`` draw (on CUDA, reading the seed back syncs the
+            stream). The result is a deterministic function of its state; without ``perturb`` it is not used.
         backend: None/"auto", "torch", "cpu" or "cuda".
 
     Returns:
@@ -414,10 +419,10 @@ def depth_guided_samples(
     _check_sampling(n_uniform, n_surface, near, far, surface_range)
     depth = _check_depth(depth, None, None, None)
     impl = _impl(backend, depth.device)
-    jitter = _draw_jitter(depth.shape[0], n_uniform + n_surface, perturb, generator, depth)
+    seed = _draw_seed(perturb, generator, depth.device)
     if impl == "torch":
-        return _torch_ref.raysample_depth_samples(depth, jitter, n_uniform, n_surface, near, far, surface_range)
-    return _native_depth_samples(impl, depth, jitter, n_uniform, n_surface, float(near), float(far), float(surface_range))
+        return _torch_ref.raysample_depth_samples(depth, seed, n_uniform, n_surface, near, far, surface_range)
+    return _native_depth_samples(impl, depth, seed, n_uniform, n_surface, float(near), float(far), float(surface_range))
 
 
 def sample_points(origins: torch.Tensor, dirs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -463,6 +468,8 @@ def rays_and_samples(
     """Fused :func:`pixel_rays` + :func:`depth_guided_samples` + :func:`sample_points` in one kernel pass.
 
     Equal (bit for bit, same generator state) to calling the three in turn; see them for the arguments.
+    With ``perturb`` it draws the one seed from ``generator`` as :func:`depth_guided_samples` does, and ray
+    ``n`` of the batch gets the same jitter as row ``n`` there.
     ``depth`` is ``[N]``, the measured depth of each ray's pixel (e.g. ``depth_map.view(-1)[flat_index]``).
 
     Returns:
@@ -474,12 +481,12 @@ def rays_and_samples(
     n = pix.shape[0]
     depth = _check_depth(depth, n, pose.dtype, pose.device)
     impl = _impl(backend, pose.device)
-    jitter = _draw_jitter(n, n_uniform + n_surface, perturb, generator, depth)
+    seed = _draw_seed(perturb, generator, pose.device)
     if impl == "torch":
         return RaySamples(
             *_torch_ref.raysample_rays_and_samples(
-                pix, intr, pose, depth, jitter, n_uniform, n_surface, near, far, surface_range
+                pix, intr, pose, depth, seed, n_uniform, n_surface, near, far, surface_range
             )
         )
     sampling = (n_uniform, n_surface, float(near), float(far), float(surface_range))
-    return RaySamples(*_RaysAndSamplesFn.apply(pose, pix, depth, jitter, intr, sampling, impl))
+    return RaySamples(*_RaysAndSamplesFn.apply(pose, pix, depth, seed, intr, sampling, impl))
