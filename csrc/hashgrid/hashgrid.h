@@ -72,6 +72,19 @@ SLC2_UNROLL
   }
 }
 
+// dL/dt of the trilinear interpolation inside one cell: s[c] = <dL/dy, value of corner c>, t the cell
+// weights. Each component is the differences of s along one axis, weighted by the bilinear weights of the
+// other two (shared by the CPU and CUDA backward so both differentiate the same formula).
+SLC2_HD void trilinear_dt(const float s[8], const float t[3], float dt[3]) {
+  const float ux = 1.0f - t[0], uy = 1.0f - t[1], uz = 1.0f - t[2];
+  dt[0] = uy * uz * (s[1] - s[0]) + t[1] * uz * (s[3] - s[2]) + uy * t[2] * (s[5] - s[4]) +
+          t[1] * t[2] * (s[7] - s[6]);
+  dt[1] = ux * uz * (s[2] - s[0]) + t[0] * uz * (s[3] - s[1]) + ux * t[2] * (s[6] - s[4]) +
+          t[0] * t[2] * (s[7] - s[5]);
+  dt[2] = ux * uy * (s[4] - s[0]) + t[0] * uy * (s[5] - s[1]) + ux * t[1] * (s[6] - s[2]) +
+          t[0] * t[1] * (s[7] - s[3]);
+}
+
 // ---- CPU (OpenMP) -------------------------------------------------------------------------------------
 // out: [N, L*F], fully written.
 void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out);

@@ -169,19 +169,12 @@ void backward_level(const Layout& lay, int l, const float* __restrict__ x, int64
           for (int f = 0; f < F; ++f) gtable[r + f] += w[c] * g[f];
         s[c] = a;
       }
-      const float* t = cell.t;
-      const float ux = 1.0f - t[0], uy = 1.0f - t[1], uz = 1.0f - t[2];
-      // Differences of s along one axis, weighted by the bilinear weights of the other two.
-      const float ddx = uy * uz * (s[1] - s[0]) + t[1] * uz * (s[3] - s[2]) + uy * t[2] * (s[5] - s[4]) +
-                        t[1] * t[2] * (s[7] - s[6]);
-      const float ddy = ux * uz * (s[2] - s[0]) + t[0] * uz * (s[3] - s[1]) + ux * t[2] * (s[6] - s[4]) +
-                        t[0] * t[2] * (s[7] - s[5]);
-      const float ddz = ux * uy * (s[4] - s[0]) + t[0] * uy * (s[5] - s[1]) + ux * t[1] * (s[6] - s[2]) +
-                        t[0] * t[1] * (s[7] - s[3]);
+      float dt[3];
+      trilinear_dt(s, cell.t, dt);
       float* d = dx + 3 * i;
-      if (cell.inside[0]) d[0] += scale * ddx;
-      if (cell.inside[1]) d[1] += scale * ddy;
-      if (cell.inside[2]) d[2] += scale * ddz;
+      if (cell.inside[0]) d[0] += scale * dt[0];
+      if (cell.inside[1]) d[1] += scale * dt[1];
+      if (cell.inside[2]) d[2] += scale * dt[2];
     }
   }
 }

@@ -97,19 +97,13 @@ __global__ void backward_kernel(const Layout lay, const float* __restrict__ x, i
     }
   }
   if (grad_x == nullptr) return;
-  const float* t = cell.t;
-  const float ux = 1.0f - t[0], uy = 1.0f - t[1], uz = 1.0f - t[2];
-  const float ddx = uy * uz * (s[1] - s[0]) + t[1] * uz * (s[3] - s[2]) + uy * t[2] * (s[5] - s[4]) +
-                    t[1] * t[2] * (s[7] - s[6]);
-  const float ddy = ux * uz * (s[2] - s[0]) + t[0] * uz * (s[3] - s[1]) + ux * t[2] * (s[6] - s[4]) +
-                    t[0] * t[2] * (s[7] - s[5]);
-  const float ddz = ux * uy * (s[4] - s[0]) + t[0] * uy * (s[5] - s[1]) + ux * t[1] * (s[6] - s[2]) +
-                    t[0] * t[1] * (s[7] - s[3]);
+  float dt[3];
+  trilinear_dt(s, cell.t, dt);
   const float scale = lay.scale[l];
   float* d = grad_x + 3 * i;
-  if (cell.inside[0]) atomicAdd(d + 0, scale * ddx);
-  if (cell.inside[1]) atomicAdd(d + 1, scale * ddy);
-  if (cell.inside[2]) atomicAdd(d + 2, scale * ddz);
+  if (cell.inside[0]) atomicAdd(d + 0, scale * dt[0]);
+  if (cell.inside[1]) atomicAdd(d + 1, scale * dt[1]);
+  if (cell.inside[2]) atomicAdd(d + 2, scale * dt[2]);
 }
 
 dim3 grid_for(int64_t n, int n_levels) {
