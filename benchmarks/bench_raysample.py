@@ -6,7 +6,8 @@ outputs are compared with the twin's (max |difference|; 0 means bit-identical).
 Cases: 4096 and 65536 rays, 32 uniform + 11 surface samples, one shared pose (tracking) and one pose per
 ray (mapping), depth with ~20% holes. Operations:
 
-* ``fwd``: forward with ``perturb=True`` (the training setting; the jitter draw is part of both timings).
+* ``fwd``: forward with ``perturb=True`` (the training setting): both draw one seed from the generator; the
+  kernels hash the jitter from it inline, the twin evaluates the same hash with int64 tensor ops.
 * ``fwd_unperturbed``: forward without jitter.
 * ``fwd_bwd``: forward + backward of a dense gradient on the points to the pose.
 
@@ -14,9 +15,9 @@ Times are best-of-N wall milliseconds with the backends run in alternation (``ms
 ``ms_median``; best-of-N process CPU time, all threads, in ``process_cpu_ms``), so that load from other
 processes on a shared machine affects them alike.
 ``summary.cpu_speedup`` is torch ms / native-CPU ms for ``fwd_unperturbed`` at 65536 rays with one pose:
-the kernel against its twin on identical inputs. ``summary.cpu_speedup_perturbed`` is the same for ``fwd``,
-where both paths also make the identical ``torch.rand`` jitter draw (the stream they share), which bounds
-that ratio; ``summary.cpu_speedup_by_op`` lists every operation (``cuda_*`` likewise where a GPU is used).
+the kernel against its twin on identical inputs. ``summary.cpu_speedup_perturbed`` is the same for ``fwd``
+(outputs bit-identical too, the jitter coming from the same seed); ``summary.cpu_speedup_by_op`` lists every
+operation (``cuda_*`` likewise where a GPU is used).
 
 Usage::
 

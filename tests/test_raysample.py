@@ -98,8 +98,11 @@ def test_fused_matches_twin_exactly_unperturbed(backend, dtype, per_ray, n):
 
 @pytest.mark.parametrize("backend", NATIVE)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_fused_matches_twin_with_the_same_random_stream(backend, dtype):
-    pix, intr, c2w, depth = case(7, 3000, True, dtype, backend)
+@pytest.mark.parametrize("per_ray", [False, True])
+@pytest.mark.parametrize("n", [37, 3000])  # below and above the OpenMP threshold
+def test_fused_matches_twin_exactly_perturbed(backend, dtype, per_ray, n):
+    """The kernels hash the jitter from the seed exactly as the twin does: same bits given the generator."""
+    pix, intr, c2w, depth = case(7 + n + per_ray, n, per_ray, dtype, backend)
     kw = dict(n_uniform=32, n_surface=11, near=NEAR, far=FAR, surface_range=RANGE, perturb=True)
     g = torch.Generator(device=backend)
     g.manual_seed(1234)
@@ -110,10 +113,81 @@ def test_fused_matches_twin_with_the_same_random_stream(backend, dtype):
         assert_same(a, b, name)
     g.manual_seed(1234)
     assert_same(rs.depth_guided_samples(depth, generator=g, backend=backend, **kw), ref.t, "depth_guided_samples")
-    # A different stream gives different samples (the jitter is really used).
+    # The jitter is really used: it moves the samples off the stratum centres, and another seed moves them
+    # elsewhere.
+    plain = rs.rays_and_samples(pix, intr, c2w, depth, backend=backend, **dict(kw, perturb=False))
+    assert float((ref.t != plain.t).double().mean()) > 0.99
     g.manual_seed(99)
     other = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend=backend, **kw)
-    assert not torch.equal(other.t, ref.t)
+    assert float((other.t != ref.t).double().mean()) > 0.99
+
+
+def _hash32_np(x: np.ndarray) -> np.ndarray:
+    """The documented hash32 in plain uint32 arithmetic (numpy wraps uint32 products modulo 2^32)."""
+    x = x.astype(np.uint32)
+    with np.errstate(over="ignore"):
+        x ^= x >> np.uint32(16)
+        x *= np.uint32(0x21F0AAAD)
+        x ^= x >> np.uint32(15)
+        x *= np.uint32(0x735A2D97)
+        x ^= x >> np.uint32(15)
+    return x
+
+
+def _jitter_np(n: int, s: int, seed: int) -> np.ndarray:
+    """The documented jitter [n, s] in uint32 arithmetic, independently of the twin's int64 evaluation."""
+    key0 = _hash32_np(np.array([(seed & 0xFFFFFFFF) ^ 0x6A09E667]))
+    key1 = _hash32_np(np.array([seed >> 32], dtype=np.uint32) ^ key0)
+    r = np.arange(n, dtype=np.uint64)
+    lo, hi = (r & np.uint64(0xFFFFFFFF)).astype(np.uint32), (r >> np.uint64(32)).astype(np.uint32)
+    ray = _hash32_np(_hash32_np(lo ^ key0) ^ hi ^ key1)
+    with np.errstate(over="ignore"):
+        slot = np.arange(s, dtype=np.uint32) * np.uint32(0x9E3779B9)
+    return (_hash32_np(ray[:, None] ^ slot[None, :]) >> np.uint32(8)).astype(np.float64) / 2**24
+
+
+def test_jitter_is_the_documented_hash():
+    """The twin's int64 evaluation equals the 32-bit definition (no int64 overflow, logical shifts), for
+    seeds with high bits set and hash inputs at the top of the 32-bit range."""
+    from slc2.ops import _torch_ref as ref
+
+    for seed in (0, 1, 2**32 - 1, 2**32, 2**62 - 1, 0x5DEECE66D1234567):
+        got = ref.raysample_jitter(300, 43, seed, torch.float64, "cpu").numpy()
+        np.testing.assert_array_equal(got, _jitter_np(300, 43, seed))
+    x = np.array([0, 1, 2**31 - 1, 2**31, 2**32 - 2, 2**32 - 1], dtype=np.uint64)
+    got = ref._raysample_hash32(torch.tensor(x.astype(np.int64)))
+    assert int(got.min()) >= 0 and int(got.max()) < 2**32
+    np.testing.assert_array_equal(got.numpy().astype(np.uint32), _hash32_np(x))
+    # float32 holds the 24-bit values exactly.
+    j32 = ref.raysample_jitter(300, 43, 7, torch.float32, "cpu")
+    assert torch.equal(j32.double(), ref.raysample_jitter(300, 43, 7, torch.float64, "cpu"))
+    with pytest.raises(ValueError, match="seed: expected 0 <= seed < 2"):
+        ref.raysample_jitter(3, 4, -1, torch.float32, "cpu")
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
+def test_jitter_statistics(backend):
+    """Recovered from the samples themselves (43 disjoint uniform strata, no surface band): the jitter is
+    uniform on [0, 1) and uncorrelated between adjacent samples, adjacent rays and successive calls."""
+    n, s = 20000, 43
+    g = torch.Generator().manual_seed(17)
+    depth = torch.zeros(n, dtype=torch.float64)
+    kw = dict(n_uniform=s, n_surface=0, near=0.0, far=float(s), surface_range=0.1, perturb=True, generator=g)
+    k = torch.arange(s, dtype=torch.float64)
+    u1 = (rs.depth_guided_samples(depth, backend=backend, **kw) - k).numpy()
+    u2 = (rs.depth_guided_samples(depth, backend=backend, **kw) - k).numpy()
+    for u in (u1, u2):
+        assert u.min() >= -1e-12 and u.max() < 1.0  # t - k rounds: a jitter of 0 may read as -1e-14
+        m = u.size
+        assert abs(u.mean() - 0.5) < 4 * math.sqrt(1 / 12 / m)
+        assert abs(u.var() - 1 / 12) < 4 * math.sqrt(1 / 180 / m)
+        counts = np.bincount((u * 64).astype(int).ravel(), minlength=64)
+        chi2 = float((((counts - m / 64) ** 2) / (m / 64)).sum())
+        assert chi2 < 63 + 6 * math.sqrt(2 * 63)  # ~6 sigma of chi^2 with 63 degrees of freedom
+        # Correlations ~ N(0, 1/m): adjacent samples of a ray, the same sample of adjacent rays.
+        for a, b in ((u[:, :-1], u[:, 1:]), (u[:-1], u[1:])):
+            assert abs(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 5 / math.sqrt(a.size)
+    assert abs(np.corrcoef(u1.ravel(), u2.ravel())[0, 1]) < 5 / math.sqrt(u1.size)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
@@ -123,6 +197,16 @@ def test_deterministic_given_the_generator(backend):
     a = rs.depth_guided_samples(depth, perturb=True, generator=torch.Generator().manual_seed(5), **kw)
     b = rs.depth_guided_samples(depth, perturb=True, generator=torch.Generator().manual_seed(5), **kw)
     assert torch.equal(a, b)
+    # A perturbed call advances the generator by one randint draw (the seed), whatever the batch size, so a
+    # caller's later draws do not depend on how many rays it sampled.
+    g, ref_g = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    rs.depth_guided_samples(holey_depth(np.random.default_rng(4), 7000), perturb=True, generator=g, **kw)
+    torch.randint(0, 2**62, (1,), generator=ref_g)
+    assert torch.equal(g.get_state(), ref_g.get_state())
+    # A ray's jitter depends on its row, not on the rest of the batch: a prefix of the batch gets the
+    # prefix of the samples.
+    head = rs.depth_guided_samples(depth[:100], perturb=True, generator=torch.Generator().manual_seed(5), **kw)
+    assert torch.equal(head, a[:100])
     # Without perturbation the generator is not consumed and the result is the same every time.
     g = torch.Generator().manual_seed(5)
     state = g.get_state()
@@ -365,8 +449,8 @@ def test_native_binding_names_bad_buffers():
     mod = _backend.native_module()
     with pytest.raises(ValueError, match=r"c2w: expected shape \[\*, 3, 4\]"):
         mod.raysample_pixel_rays_cpu(np.zeros((3, 2), np.float32), *K0, np.zeros((1, 4, 4), np.float32))
-    with pytest.raises(ValueError, match=r"jitter: expected shape \[3, 5\]"):
-        mod.raysample_depth_samples_cpu(np.ones(3), np.zeros((3, 4)), 3, 2, 0.0, 1.0, 0.1)
+    with pytest.raises(ValueError, match=r"seed: expected None or 0 <= seed < 2\*\*63, got -1"):
+        mod.raysample_depth_samples_cpu(np.ones(3), -1, 3, 2, 0.0, 1.0, 0.1)
 
 
 def test_slc2_backend_torch_hides_native():
@@ -380,6 +464,11 @@ def test_slc2_backend_torch_hides_native():
         "pix = torch.rand(50, 2) * 100; d = torch.rand(50) * 3; c2w = torch.eye(4); c2w[:3, 3] = 1.0\n"
         "out = rs.rays_and_samples(pix, (90., 95., 50., 40.), c2w, d, near=0.1, far=3.0)\n"
         "exp = ref.raysample_rays_and_samples(pix, (90., 95., 50., 40.), c2w[None, :3], d, None, 32, 11, 0.1, 3.0, 0.1)\n"
+        "assert all(torch.equal(a, b) for a, b in zip(out, exp))\n"
+        "g = torch.Generator().manual_seed(3); out = rs.rays_and_samples(pix, (90., 95., 50., 40.), c2w, d, near=0.1,"
+        " far=3.0, perturb=True, generator=g)\n"
+        "seed = int(torch.randint(0, 2**62, (1,), generator=torch.Generator().manual_seed(3)))\n"
+        "exp = ref.raysample_rays_and_samples(pix, (90., 95., 50., 40.), c2w[None, :3], d, seed, 32, 11, 0.1, 3.0, 0.1)\n"
         "assert all(torch.equal(a, b) for a, b in zip(out, exp))\n"
         "print('ok')\n"
     )
@@ -451,3 +540,22 @@ def test_cuda_matches_cpu_twin_unperturbed():
     got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), backend="cuda", **kw)
     for name, a, b in zip(rs.RaySamples._fields, got, ref):
         assert_same(a, b, name)
+
+@pytest.mark.cuda
+@needs_native
+@needs_cuda
+def test_cuda_matches_cpu_twin_perturbed():
+    """The CUDA kernel hashes the same jitter as the twin on the CPU, given the seed its generator yields."""
+    from slc2.ops import _torch_ref as ref
+
+    pix, intr, c2w, depth = case(33, 4000, False, torch.float32)
+    g = torch.Generator(device="cuda")
+    g.manual_seed(8)
+    seed = int(torch.randint(0, 2**62, (1,), generator=g, device="cuda").item())
+    g.manual_seed(8)
+    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), 32, 11, NEAR, FAR, RANGE, perturb=True,
+                              generator=g, backend="cuda")
+    exp = ref.raysample_rays_and_samples(pix, intr, c2w[None, :3], depth, seed, 32, 11, NEAR, FAR, RANGE)
+    for name, a, b in zip(rs.RaySamples._fields, got, exp):
+        assert_same(a, b, name)
+

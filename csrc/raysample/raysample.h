@@ -128,8 +128,20 @@ SLC2_HD uint32_t ray_key(int64_t r, uint32_t key0, uint32_t key1) {
 template <typename T>
 SLC2_HD T slot_jitter(uint32_t ray, int slot) {
   const uint32_t h = hash32(ray ^ (static_cast<uint32_t>(slot) * 0x9e3779b9u));
-  return mul(static_cast<T>(h >> 8), static_cast<T>(1.0 / 16777216.0));  // 24 bits: exact in float32
+  // 24 bits: exact in float32; through int32 so that the CPU's jitter loop vectorises the conversion.
+  return mul(static_cast<T>(static_cast<int32_t>(h >> 8)), static_cast<T>(1.0 / 16777216.0));
 }
+
+// The jitter sources ray_samples() takes: the stratum centre without perturbation, or ray r's hashed jitter.
+template <typename T>
+struct CentreJitter {
+  SLC2_HD T operator()(int) const { return T(0.5); }
+};
+template <typename T>
+struct HashJitter {
+  uint32_t key;
+  SLC2_HD T operator()(int slot) const { return slot_jitter<T>(key, slot); }
+};
 
 // seed: the call's 63-bit seed, used only with perturb.
 template <typename T>
@@ -194,31 +206,29 @@ SLC2_HD void surface_band(T depth, const SampleParams<T>& p, T& lo, T& span) {
   }
 }
 
-// The sorted t values of ray r, handed to emit(slot, t) in increasing order. n_uniform stratified samples on
-// [near, far] plus n_surface stratified samples on [d - range, d + range]; a ray without valid depth gets
-// n_surface further stratified samples on [near, far] instead. The jitter is slot_jitter() of the ray's key
-// with p.perturb (slots 0..n_uniform-1 uniform, then surface), else 0.5, the bin centre. Both sets are
-// sorted, so a two-pointer merge replaces the sort the twin does; ties emit equal values either way.
-template <typename T, typename Emit>
-SLC2_HD void ray_samples(int64_t r, T depth, const SampleParams<T>& p, Emit emit) {
+// The sorted t values of one ray, handed to emit(slot, t) in increasing order. n_uniform stratified samples
+// on [near, far] plus n_surface stratified samples on [d - range, d + range]; a ray without valid depth gets
+// n_surface further stratified samples on [near, far] instead. jitter(slot) gives the offset in [0, 1) of a
+// slot (0..n_uniform-1 uniform, then surface): CentreJitter, or HashJitter{ray_key(r, ...)} with perturb
+// (the CPU kernel reads the same values from a buffer it fills first). Both sets are sorted, so a
+// two-pointer merge replaces the sort the twin does; ties emit equal values either way.
+template <typename T, typename Jitter, typename Emit>
+SLC2_HD void ray_samples(T depth, const SampleParams<T>& p, Jitter jitter, Emit emit) {
   const T span_u = sub(p.far, p.near);
   T lo_s, span_s;
   surface_band(depth, p, lo_s, span_s);
   const int nu = p.n_uniform, ns = p.n_surface;
-  const bool jit = p.perturb;
-  const uint32_t key = jit ? ray_key(r, p.key0, p.key1) : 0u;
-  const T half = T(0.5);
   int i = 0, j = 0;
   T a = T(0), b = T(0);
-  if (nu > 0) a = stratified(0, jit ? slot_jitter<T>(key, 0) : half, p.near, span_u, p.inv_u, p.near, p.far);
-  if (ns > 0) b = stratified(0, jit ? slot_jitter<T>(key, nu) : half, lo_s, span_s, p.inv_s, p.near, p.far);
+  if (nu > 0) a = stratified(0, jitter(0), p.near, span_u, p.inv_u, p.near, p.far);
+  if (ns > 0) b = stratified(0, jitter(nu), lo_s, span_s, p.inv_s, p.near, p.far);
   for (int k = 0; k < nu + ns; ++k) {
     if (j >= ns || (i < nu && a <= b)) {
       emit(k, a);
-      if (++i < nu) a = stratified(i, jit ? slot_jitter<T>(key, i) : half, p.near, span_u, p.inv_u, p.near, p.far);
+      if (++i < nu) a = stratified(i, jitter(i), p.near, span_u, p.inv_u, p.near, p.far);
     } else {
       emit(k, b);
-      if (++j < ns) b = stratified(j, jit ? slot_jitter<T>(key, nu + j) : half, lo_s, span_s, p.inv_s, p.near, p.far);
+      if (++j < ns) b = stratified(j, jitter(nu + j), lo_s, span_s, p.inv_s, p.near, p.far);
     }
   }
 }

@@ -18,6 +18,20 @@ namespace {
 // Rays are independent and cost the same, so a static schedule splits them evenly without bookkeeping.
 // Small batches (tracking uses ~1k rays) are not worth waking the thread team for.
 constexpr int64_t kParallelMin = 2048;
+
+// Runs ray_samples() for ray r. With perturb, the ray's jitter is hashed into buf [S] first: a loop without
+// dependencies that the compiler vectorises, where hashing inside the merge sat on its dependency chain.
+template <typename T, typename Emit>
+inline void ray_samples_at(int64_t r, T depth, const SampleParams<T>& p, T* buf, Emit emit) {
+  if (!p.perturb) {
+    ray_samples(depth, p, CentreJitter<T>{}, emit);
+    return;
+  }
+  const uint32_t key = ray_key(r, p.key0, p.key1);
+  const int S = p.n_uniform + p.n_surface;
+  for (int s = 0; s < S; ++s) buf[s] = slot_jitter<T>(key, s);
+  ray_samples(depth, p, [buf](int s) { return buf[s]; }, emit);
+}
 }  // namespace
 
 template <typename T>
@@ -34,10 +48,14 @@ void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, i
 template <typename T>
 void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t) {
   const int64_t S = p.n_uniform + p.n_surface;
-#pragma omp parallel for schedule(static) if (n >= kParallelMin)
-  for (int64_t r = 0; r < n; ++r) {
-    T* tr = t + S * r;
-    ray_samples(r, depth[r], p, [tr](int s, T z) { tr[s] = z; });
+#pragma omp parallel if (n >= kParallelMin)
+  {
+    std::vector<T> buf(S);
+#pragma omp for schedule(static)
+    for (int64_t r = 0; r < n; ++r) {
+      T* tr = t + S * r;
+      ray_samples_at(r, depth[r], p, buf.data(), [tr](int s, T z) { tr[s] = z; });
+    }
   }
 }
 
@@ -47,21 +65,25 @@ void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* 
                           T* points) {
   const bool per_ray = n_poses > 1;
   const int64_t S = p.n_uniform + p.n_surface;
-#pragma omp parallel for schedule(static) if (n >= kParallelMin)
-  for (int64_t r = 0; r < n; ++r) {
-    const T* P = c2w + (per_ray ? 12 * r : 0);
-    T o[3], d[3];
-    pixel_ray(pixels[2 * r], pixels[2 * r + 1], k, P, o, d);
-    for (int i = 0; i < 3; ++i) {
-      origins[3 * r + i] = o[i];
-      dirs[3 * r + i] = d[i];
+#pragma omp parallel if (n >= kParallelMin)
+  {
+    std::vector<T> buf(S);
+#pragma omp for schedule(static)
+    for (int64_t r = 0; r < n; ++r) {
+      const T* P = c2w + (per_ray ? 12 * r : 0);
+      T o[3], d[3];
+      pixel_ray(pixels[2 * r], pixels[2 * r + 1], k, P, o, d);
+      for (int i = 0; i < 3; ++i) {
+        origins[3 * r + i] = o[i];
+        dirs[3 * r + i] = d[i];
+      }
+      T* tr = t + S * r;
+      T* pr = points + 3 * S * r;
+      ray_samples_at(r, depth[r], p, buf.data(), [&](int s, T z) {
+        tr[s] = z;
+        for (int i = 0; i < 3; ++i) pr[3 * s + i] = add(o[i], mul(d[i], z));
+      });
     }
-    T* tr = t + S * r;
-    T* pr = points + 3 * S * r;
-    ray_samples(r, depth[r], p, [&](int s, T z) {
-      tr[s] = z;
-      for (int i = 0; i < 3; ++i) pr[3 * s + i] = add(o[i], mul(d[i], z));
-    });
   }
 }
 

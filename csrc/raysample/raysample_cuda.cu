@@ -44,7 +44,12 @@ __global__ void depth_samples_kernel(int64_t n, const T* __restrict__ depth, Sam
   for (int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; r < n;
        r += static_cast<int64_t>(gridDim.x) * blockDim.x) {
     T* tr = t + S * r;
-    ray_samples(r, depth[r], p, [tr](int s, T z) { tr[s] = z; });
+    const auto emit = [tr](int s, T z) { tr[s] = z; };
+    if (p.perturb) {
+      ray_samples(depth[r], p, HashJitter<T>{ray_key(r, p.key0, p.key1)}, emit);
+    } else {
+      ray_samples(depth[r], p, CentreJitter<T>{}, emit);
+    }
   }
 }
 
@@ -64,10 +69,16 @@ __global__ void rays_and_samples_kernel(int64_t n, const T* __restrict__ pixels,
     }
     T* tr = t + S * r;
     T* pr = points + 3 * S * r;
-    ray_samples(r, depth[r], p, [&](int s, T z) {
+    const auto emit = [&](int s, T z) {
       tr[s] = z;
       for (int i = 0; i < 3; ++i) pr[3 * s + i] = add(o[i], mul(d[i], z));
-    });
+    };
+    // Hashing inline: a buffer of S jitters per thread would cost registers/local memory, the hash a few ops.
+    if (p.perturb) {
+      ray_samples(depth[r], p, HashJitter<T>{ray_key(r, p.key0, p.key1)}, emit);
+    } else {
+      ray_samples(depth[r], p, CentreJitter<T>{}, emit);
+    }
   }
 }
 
