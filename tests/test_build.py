@@ -19,14 +19,21 @@ def _pybind11_dir() -> str:
     return subprocess.check_output([sys.executable, "-m", "pybind11", "--cmakedir"], text=True).strip()
 
 
+def _ninja() -> str | None:
+    """Ninja from PATH or, on a machine that has only the venv's (scripts/run.sh installs it), from there."""
+    venv_ninja = Path(sys.executable).parent / "ninja"
+    return shutil.which("ninja") or (str(venv_ninja) if venv_ninja.exists() else None)
+
+
 def cmake_configure(build: Path, *defines: str, env: dict | None = None) -> subprocess.CompletedProcess:
     cmd = [
         "cmake", "-S", str(ROOT), "-B", str(build),
         f"-DPython_EXECUTABLE={sys.executable}", f"-Dpybind11_DIR={_pybind11_dir()}",
         *defines,
     ]
-    if shutil.which("ninja"):
-        cmd += ["-G", "Ninja"]
+    ninja = _ninja()
+    if ninja:
+        cmd += ["-G", "Ninja", f"-DCMAKE_MAKE_PROGRAM={ninja}"]
     full_env = {k: v for k, v in os.environ.items() if k not in ("SLC2_CUDA", "SLC2_CERES")}
     full_env.update(env or {})
     return subprocess.run(cmd, capture_output=True, text=True, env=full_env, timeout=600)
