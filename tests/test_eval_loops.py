@@ -73,6 +73,29 @@ def test_place_selection_greedy():
     # overlap with 0: .75 .5 .25 -> new place at 1.5; then with 1.5: .75 .5 .25 -> place at 3.0.
     assert select_places(views, threshold=0.3) == [0, 3, 6]
     assert select_places(views, threshold=0.6) == [0, 2, 4, 6]
+    # A revisit: x = -0.2 overlaps the last place (1.5) by 0.15 but the first (0) by 0.9, so it is not a
+    # place: the test is against every earlier place, not only the latest.
+    revisit = [_wall_view(0.0), _wall_view(1.5), _wall_view(-0.2)]
+    assert frame_overlap(revisit[2], revisit[1]) < 0.3 < frame_overlap(revisit[2], revisit[0])
+    assert select_places(revisit, threshold=0.3) == [0, 1]
+
+
+def test_transform_points_is_r_p_plus_t():
+    from slc2.geometry.camera import transform_points
+
+    rng = np.random.default_rng(3)
+    T = pose_from_tq(rng.normal(size=3), rng.normal(size=4))
+    pts = rng.normal(size=(7, 5, 3))
+    want = np.einsum("ij,abj->abi", T[:3, :3], pts) + T[:3, 3]
+    np.testing.assert_allclose(transform_points(pts, T), want, atol=1e-12)
+    np.testing.assert_allclose(transform_points(pts, T[:3]), want, atol=1e-12)  # 3x4 works too
+    np.testing.assert_allclose(transform_points(pts.astype(np.float32), T), want, atol=1e-5)
+    import torch
+
+    p_t = torch.tensor(pts, requires_grad=True)
+    out = transform_points(p_t, torch.tensor(T))
+    np.testing.assert_allclose(out.detach().numpy(), want, atol=1e-12)
+    assert out.requires_grad
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -108,6 +131,19 @@ def test_hand_made_precision_recall_recall_at_k():
         retrieval_metrics(bad, es)
 
 
+def test_metrics_without_positives_or_queries_are_zero_not_nan():
+    cand = np.ones((3, 2), bool)
+    none_true = LoopEvalSet(np.array([0, 100]), np.array([40, 50, 60]), cand, np.zeros((3, 2), bool))
+    no_queries = LoopEvalSet(np.array([0, 100]), np.zeros(0, np.int64), np.zeros((0, 2), bool),
+                             np.zeros((0, 2), bool))
+    no_cands = LoopEvalSet(np.array([0]), np.array([5, 10]), np.zeros((2, 1), bool), np.zeros((2, 1), bool))
+    for es in (none_true, no_queries, no_cands):
+        scores = np.random.default_rng(0).random(es.candidates.shape)
+        for m in (retrieval_metrics(scores, es), expected_random_metrics(es)):
+            assert (m.precision, m.recall, m.f1) == (0.0, 0.0, 0.0)
+            assert m.recall_at == [0.0, 0.0, 0.0]
+
+
 def test_expected_random_matches_formula_and_sampling():
     es, _ = _hand_made()
     e = expected_random_metrics(es)
@@ -132,6 +168,9 @@ def test_build_eval_set_window_and_truth():
     assert not es.candidates[q[25], 0] and es.candidates[q[35], 0]
     assert not es.candidates[q[80], 1] and es.candidates[q[85], 1]
     assert es.truth[q[90], 0] and not es.truth[q[95], 0]
+    # Exactly 30 frames away is inside the window ("within 30 frames"): excluded; 35 is the first candidate.
+    assert not es.candidates[q[30], 0]
+    assert [int(i) for i in es.query_ids[es.candidates[:, 0]]][:1] == [35]
     tm = true_matches(poses[[18]], poses[[0]], 1.0, 35.0)
     assert tm.tolist() == [[True]]
 

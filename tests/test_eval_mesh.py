@@ -156,3 +156,33 @@ def test_cli_mesh_cull_with_dataset(redkitchen, capsys, tmp_path):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["culled"] is True and out["accuracy_cm"] < 1.0 and out["completion_ratio_pct"] > 99.0
+
+
+def test_culling_a_barely_seen_mesh_draws_bounded_batches_and_reports_its_samples(monkeypatch):
+    import slc2.eval.mesh as mesh_mod
+
+    draws = []
+    real = mesh_mod.sample_surface
+
+    def counting(mesh, n, rng):
+        draws.append(n)
+        return real(mesh, n, rng)
+
+    monkeypatch.setattr(mesh_mod, "sample_surface", counting)
+    cams = [_camera_at_origin()]
+    n = 2000
+    # A 0.04 m^2 patch in view and a 40 m^2 plane behind the camera: about 1 sample in 1000 is seen.
+    rec = _concat(_plane(-0.1, 0.1, -0.1, 0.1, 2.0), _plane(-3.2, 3.2, -3.2, 3.2, -1.0))
+    gt = _plane(-1, 1, -1, 1, 2.0)
+    r = evaluate_mesh(rec, gt, n_samples=n, cull=CullConfig(cams, occlusion=False))
+    # Each resampling draw stays bounded (before: n / 1e-3 points, 220 M at the default 200k samples).
+    assert max(draws) <= mesh_mod._MAX_DRAW_FACTOR * n
+    # Fewer than n seen points exist after the bounded rounds: the result says how many it used.
+    assert 0 < r.samples < n
+    assert r.samples == min(len(r.rec_to_gt_m), len(r.gt_to_rec_m))
+    assert r.rec_to_gt_m.max() < 0.1  # only the seen patch (on the GT wall; the other piece is 3 m away)
+    # A reconstruction entirely out of view is one clear error, after bounded draws.
+    draws.clear()
+    with pytest.raises(ValueError, match="no part of the mesh is seen"):
+        evaluate_mesh(_plane(-0.5, 0.5, -0.5, 0.5, -1.0), gt, n_samples=n, cull=CullConfig(cams, occlusion=False))
+    assert max(draws) <= mesh_mod._MAX_DRAW_FACTOR * n

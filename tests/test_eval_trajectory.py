@@ -213,6 +213,12 @@ def test_association():
         associate(Trajectory([50.0], np.eye(4)[None]), gt, "timestamp")
     with pytest.raises(ValueError, match="unknown association"):
         associate(est, gt, "nearest")
+    # Unsorted stamps (a Trajectory built in memory) would pair the wrong poses: one clear error instead.
+    shuffled = Trajectory(gt.timestamps[[0, 2, 1, 3, 4, 5, 6, 7, 8, 9]], gt.poses, source="shuffled-gt")
+    with pytest.raises(ValueError, match=r"shuffled-gt: timestamps must not decrease \(pose 2"):
+        associate(est, shuffled, "timestamp")
+    with pytest.raises(ValueError, match="shuffled-gt"):
+        evaluate_trajectory(Trajectory(gt.timestamps, gt.poses), shuffled)
 
 
 def test_plot_writes_png(tmp_path):
@@ -248,6 +254,25 @@ def test_cli_traj_json_and_errors(tmp_path, capsys):
     assert "equal lengths" in err and err.count("\n") == 1
     rc = cli_main(["eval", "traj", str(tmp_path / "nope.txt"), str(tmp_path / "gt.txt")])
     assert rc == 2 and "nope.txt" in capsys.readouterr().err
+
+
+def test_cli_sim3_and_no_align(tmp_path, capsys):
+    gt = _random_walk(60, 21)
+    moved = _rigid(22) @ gt.poses
+    moved[:, :3, 3] *= 0.5
+    write_tum(tmp_path / "gt.txt", gt)
+    write_tum(tmp_path / "est.txt", Trajectory(gt.timestamps, moved))
+    args = ["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json"]
+    res = {}
+    for flag in ("", "--sim3", "--no-align"):
+        assert cli_main(args + ([flag] if flag else [])) == 0
+        res[flag] = json.loads(capsys.readouterr().out)
+    assert res["--sim3"]["ate_rmse_m"] < 1e-6 < res[""]["ate_rmse_m"] < res["--no-align"]["ate_rmse_m"]
+    d = np.linalg.norm(moved[:, :3, 3] - gt.positions, axis=1)
+    assert res["--no-align"]["ate_rmse_m"] == pytest.approx(np.sqrt(np.mean(d**2)), rel=1e-6)
+    with pytest.raises(SystemExit) as exc:  # mutually exclusive (argparse)
+        cli_main(args + ["--sim3", "--no-align"])
+    assert exc.value.code == 2 and "not allowed with" in capsys.readouterr().err
 
 
 def test_rpe_without_pairs_is_null_in_json(tmp_path, capsys):

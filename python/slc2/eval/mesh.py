@@ -11,7 +11,8 @@ Optional culling keeps only what the dataset's cameras saw, as Co-SLAM's evaluat
 least one camera, in front of it, and (with ``occlusion``) is not behind the ground-truth surface seen from
 that camera (depth of the GT mesh rendered by ray casting, plus ``occlusion_eps``). The culling is applied
 to the sampled points rather than to whole faces, which equals culling an infinitely subdivided mesh (their
-script subdivides to 1.5 cm edges for the same reason); points are resampled until ``n_samples`` survive.
+script subdivides to 1.5 cm edges for the same reason); points are resampled until ``n_samples`` survive
+(in a few bounded rounds; a mesh the cameras barely see can end with fewer, reported as ``samples``).
 
 Surface sampling is done here in numpy (area-weighted triangle choice, uniform barycentric coordinates,
 ``numpy.random.default_rng(seed)``) instead of Open3D's sampler, which draws from a process-global seed.
@@ -27,6 +28,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+
+from ..geometry.camera import camera_directions, pixel_grid
 
 
 @dataclass
@@ -132,9 +135,8 @@ class _Visibility:
         K_r[1, 1] *= hr / h
         K_r[0, 2] = (K[0, 2] + 0.5) * wr / w - 0.5
         K_r[1, 2] = (K[1, 2] + 0.5) * hr / h - 0.5
-        v, u = np.mgrid[0:hr, 0:wr].astype(np.float64)
         # Camera-frame directions with z = 1, so the hit distance along them is z-depth.
-        d = np.stack([(u - K_r[0, 2]) / K_r[0, 0], (v - K_r[1, 2]) / K_r[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+        d = camera_directions(pixel_grid(hr, wr), K_r).reshape(-1, 3)
         dw = d @ c2w[:3, :3].T
         rays = np.concatenate([np.broadcast_to(c2w[:3, 3], dw.shape), dw], 1).astype(np.float32)
         hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(hr, wr)
@@ -164,20 +166,27 @@ class _Visibility:
         return keep
 
 
+_MAX_DRAW_FACTOR = 10  # largest resampling draw, in multiples of the samples wanted
+
+
 def _sample_seen(mesh: MeshData, n: int, rng: np.random.Generator, vis: _Visibility | None,
                  progress: Callable[[str], None] | None) -> np.ndarray:
     pts = sample_surface(mesh, n, rng)
     if vis is None:
         return pts
     kept = pts[vis.seen(pts)]
+    drawn = len(pts)
     # Draw more until n seen points exist; the surface seen is a fixed fraction, so this converges fast.
+    # Each draw is capped at max_draw_factor * n: a mesh barely seen (say, one in the wrong frame) would
+    # otherwise ask for n / 1e-3 points (220 M for 200k samples, tens of GB) before failing.
     for _ in range(6):
         if len(kept) >= n:
             break
-        frac = max(len(kept) / max(len(pts), 1), 1e-3)
-        extra = sample_surface(mesh, int(math.ceil((n - len(kept)) / frac * 1.1)) + 16, rng)
+        frac = max(len(kept) / drawn, 1e-3)
+        m = min(int(math.ceil((n - len(kept)) / frac * 1.1)) + 16, _MAX_DRAW_FACTOR * n)
+        extra = sample_surface(mesh, m, rng)
+        drawn += m
         kept = np.concatenate([kept, extra[vis.seen(extra)]])
-        pts = extra
     if len(kept) == 0:
         raise ValueError(f"{mesh.source}: no part of the mesh is seen by the dataset's cameras")
     if progress:
@@ -187,7 +196,9 @@ def _sample_seen(mesh: MeshData, n: int, rng: np.random.Generator, vis: _Visibil
 
 @dataclass
 class MeshResult:
-    """Accuracy and completion in cm, completion ratio in percent, from ``samples`` points per mesh."""
+    """Accuracy and completion in cm, completion ratio in percent, from ``samples`` points per mesh
+    (``n_samples``, unless culling left fewer seen points after its resampling rounds: then the smaller
+    of the two meshes' counts)."""
 
     accuracy_cm: float
     completion_cm: float
@@ -248,7 +259,7 @@ def evaluate_mesh(
         accuracy_cm=float(d_acc.mean() * 100.0),
         completion_cm=float(d_comp.mean() * 100.0),
         completion_ratio_pct=float((d_comp < threshold).mean() * 100.0),
-        samples=n_samples,
+        samples=int(min(len(p_rec), len(p_gt))),
         culled=cull is not None,
         rec_to_gt_m=d_acc,
         gt_to_rec_m=d_comp,

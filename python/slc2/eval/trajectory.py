@@ -162,6 +162,13 @@ def associate(
         raise ValueError(f"unknown association mode {mode!r} (index, timestamp)")
     if not max_diff >= 0:
         raise ValueError(f"max_diff must be >= 0, got {max_diff}")
+    # The neighbour search below (searchsorted) silently pairs wrong poses on unsorted stamps; read_tum
+    # guarantees order, a Trajectory built in memory or by a dataset reader may not.
+    for tr in (est, gt):
+        if np.any(np.diff(tr.timestamps) < 0):
+            k = int(np.flatnonzero(np.diff(tr.timestamps) < 0)[0]) + 1
+            raise ValueError(f"{tr.source}: timestamps must not decrease (pose {k}: {tr.timestamps[k]} after "
+                             f"{tr.timestamps[k - 1]}); timestamp association needs them in order")
     # Candidates: for each estimate, the gt stamps on either side (gt is sorted); then greedy by distance
     # so each gt pose is used at most once.
     pos = np.searchsorted(gt.timestamps, est.timestamps)

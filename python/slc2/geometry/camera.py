@@ -160,7 +160,12 @@ def project_points(points: Any, K: Any) -> tuple[Any, Any]:
 def transform_points(points: Any, pose: Any) -> Any:
     """Apply a 4x4 (or 3x4) rigid transform to points ``[..., 3]``: ``R @ p + t`` (e.g. c2w: camera -> world)."""
     R, t = pose[:3, :3], pose[:3, 3]
-    return points @ R.T + t
+    if _is_torch(points) or _is_torch(pose):
+        return points @ R.T + t
+    # numpy's matmul reaches BLAS only with contiguous operands: ``R.T`` of a slice of the 4x4 is strided and
+    # takes a generic loop about 10x slower for ~1e5 points, so hand it a contiguous copy of the 3x3.
+    R = np.asarray(R)
+    return np.asarray(points) @ np.ascontiguousarray(R.T) + np.asarray(t)
 
 
 def valid_depth_mask(depth: Any, far: float = math.inf) -> Any:

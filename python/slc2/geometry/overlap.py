@@ -15,17 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import backproject_depth, intrinsics_params, project_points, valid_depth_mask
+from .camera import backproject_depth, intrinsics_params, project_points, transform_points, valid_depth_mask
 from .se3 import invert_pose
-
-
-def _rigid_apply(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """``R p + t`` for ``[N, 3]`` points, written per coordinate: ``points @ R.T`` with a strided 3x3
-    operand falls back to a path about 10x slower for N ~ 1e5, and this runs thousands of times per
-    sequence in the loop protocol."""
-    r, t = pose[:3, :3], pose[:3, 3]
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    return np.stack([r[i, 0] * x + r[i, 1] * y + r[i, 2] * z + t[i] for i in range(3)], axis=1)
 
 
 @dataclass
@@ -70,7 +61,7 @@ def make_view(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, step: int = 1) 
     clean = np.where(ok, depth, 0).astype(np.float32)
     # Back-project at full resolution, then subsample, so pixel coordinates stay those of the full image.
     cam = backproject_depth(clean.astype(np.float64), K)[::step, ::step]
-    world = _rigid_apply(cam[ok[::step, ::step]], c2w)
+    world = transform_points(cam[ok[::step, ::step]], c2w)
     return DepthView(depth=clean, K=K, c2w=c2w, points=world)
 
 
@@ -82,7 +73,7 @@ def directed_overlap(a: DepthView, b: DepthView, depth_tol: float = 0.05) -> flo
     n = len(a.points)
     if n == 0:
         return 0.0
-    cam = _rigid_apply(a.points, invert_pose(b.c2w))
+    cam = transform_points(a.points, invert_pose(b.c2w))
     front = cam[:, 2] > 1e-6
     uv, z = project_points(cam[front], b.K)
     u = np.rint(uv[:, 0]).astype(np.int64)
