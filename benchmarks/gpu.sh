@@ -8,15 +8,19 @@
 # Debian packages, so no Ceres (SLC2_CERES=OFF). Environment: PYTHON (interpreter, default python3),
 # SLC2_GPU_BUILD (build folder, default build/gpu), CUDA_ARCH (default 90: H100/H200).
 # GPU_SH_BUDGET_S (default 290) bounds the whole run; each step gets what is left.
+# The device tool returns at most 8 files from $OUT, so only the results go there (7 files); configure,
+# build and junit logs stay in $BUILD/logs and their tails go to stderr when a step fails.
 # Exit status: 0 when the build, every test run and every benchmark succeeded.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
 PY=${PYTHON:-python3}
 BUILD=${SLC2_GPU_BUILD:-build/gpu}
+case "$BUILD" in /*) ;; *) BUILD="$PWD/$BUILD" ;; esac
 RESULTS=${OUT:-$BUILD/results}
+LOGS="$BUILD/logs"
 ARCH=${CUDA_ARCH:-90}
-mkdir -p "$RESULTS"
+mkdir -p "$RESULTS" "$LOGS"
 t0=$(date +%s)
 status=0
 DEADLINE=$(( t0 + ${GPU_SH_BUDGET_S:-290} ))
@@ -38,15 +42,15 @@ export CUDACXX
 step "configure ($BUILD, sm_$ARCH)"
 if ! cmake -S . -B "$BUILD" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSLC2_CUDA=ON -DSLC2_CERES=OFF \
     -DCMAKE_CUDA_ARCHITECTURES="$ARCH" -DPython_EXECUTABLE="$(command -v "$PY")" \
-    -Dpybind11_DIR="$("$PY" -m pybind11 --cmakedir)" >"$RESULTS/configure.log" 2>&1; then
-  tail -30 "$RESULTS/configure.log" >&2; echo "gpu.sh: configure failed" >&2; exit 1
+    -Dpybind11_DIR="$("$PY" -m pybind11 --cmakedir)" >"$LOGS/configure.log" 2>&1; then
+  tail -30 "$LOGS/configure.log" >&2; echo "gpu.sh: configure failed" >&2; exit 1
 fi
 step build
-if ! timeout "$(left 180)" cmake --build "$BUILD" -j"$(nproc)" >"$RESULTS/build.log" 2>&1; then
-  tail -40 "$RESULTS/build.log" >&2; echo "gpu.sh: build failed" >&2; exit 1
+if ! timeout "$(left 180)" cmake --build "$BUILD" -j"$(nproc)" >"$LOGS/build.log" 2>&1; then
+  tail -40 "$LOGS/build.log" >&2; echo "gpu.sh: build failed" >&2; exit 1
 fi
 
-export SLC2_NATIVE_DIR="$PWD/$BUILD" PYTHONPATH="$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
+export SLC2_NATIVE_DIR="$BUILD" PYTHONPATH="$PWD/python${PYTHONPATH:+:$PYTHONPATH}"
 "$PY" -c "import json, slc2._backend as b; r = b.report(); print(json.dumps({'native': r['native'], 'backends': r['backends']}))" \
   | tee "$RESULTS/backends.json" >&2
 "$PY" -c "import slc2._backend as b, sys; sys.exit(0 if b.cuda_usable() else 1)" \
@@ -56,7 +60,7 @@ step "CUDA tests"
 tests=()
 for t in tests/test_hashgrid.py tests/test_raysample.py; do [ -f "$t" ] && tests+=("$t"); done
 if "$PY" -c "import pytest" 2>/dev/null; then
-  timeout "$(left 90)" "$PY" -m pytest -q -rs -m cuda "${tests[@]}" --junitxml="$RESULTS/cuda_tests.xml" 2>&1 \
+  timeout "$(left 90)" "$PY" -m pytest -q -rs -m cuda "${tests[@]}" --junitxml="$LOGS/cuda_tests.xml" 2>&1 \
     | tee "$RESULTS/cuda_tests.log" >&2
   [ "${PIPESTATUS[0]}" -eq 0 ] || fail "CUDA tests failed (cuda_tests.log)"
 else

@@ -73,6 +73,30 @@ def test_layout_follows_tcnn_host_rules():
     assert level_layout(cfg3).scale[-1] == pytest.approx(2047, rel=1e-5)
 
 
+def test_layout_of_very_fine_levels_does_not_overflow():
+    # res^3 overflows int64 past res = 2^21 and uint64 past 2^21.3: such levels once got a negative or zero
+    # size (Python) or passed for dense (C++, where (2^22)^3 wraps to 0). They are hashed into 2^12 rows.
+    for cfg in (
+        HashGridConfig(n_levels=2, base_resolution=2**22, per_level_scale=1.5, log2_hashmap_size=12),
+        HashGridConfig(n_levels=1, base_resolution=2**21 + 1, log2_hashmap_size=12),
+        HashGridConfig(n_levels=3, base_resolution=1000, per_level_scale=2.0, log2_hashmap_size=12),
+    ):
+        lay = level_layout(cfg)
+        assert lay.hashed.all(), cfg
+        assert lay.size.tolist() == [2**12] * cfg.n_levels
+        assert lay.n_entries == cfg.n_levels * 2**12
+        assert lay.resolution.tolist() == [int(math.ceil(s)) + 1 for s in lay.scale.tolist()]
+        if _backend.has_native("hashgrid"):
+            gen = torch.Generator().manual_seed(31)
+            x = torch.rand(500, 3, generator=gen)
+            params = random_params(cfg, gen)
+            dy = torch.randn(500, cfg.n_output_dims, generator=gen)
+            ref = run_impl(x, params, cfg, "torch", dy)
+            got = run_impl(x, params, cfg, "cpu", dy)
+            for what, a, b in zip(("forward", "d/dparams", "d/dx"), got, ref):
+                assert rel_err(a, b) < 1e-5, f"{cfg}: {what} rel err {rel_err(a, b):.2e}"
+
+
 def test_level_params_are_views_of_each_level():
     cfg = HashGridConfig(n_levels=3, log2_hashmap_size=10, base_resolution=4, per_level_scale=3.0)
     lay = level_layout(cfg)
@@ -312,6 +336,23 @@ def test_native_rejects_float64_and_accepts_noncontiguous():
     torch.testing.assert_close(got, hash_encode(xt.contiguous(), pt.contiguous(), cfg, backend="torch"), rtol=1e-5, atol=1e-6)
 
 
+@needs_native
+def test_native_backward_takes_noncontiguous_and_broadcast_grads():
+    # Autograd hands the backward expanded (stride 0) or strided gradients; the kernels need dense rows.
+    cfg = HashGridConfig(n_levels=4, features_per_level=2, log2_hashmap_size=9, base_resolution=4)
+    gen = torch.Generator().manual_seed(17)
+    x = torch.rand(300, 3, generator=gen)
+    params = random_params(cfg, gen)
+    for loss in (lambda y: y.sum(), lambda y: y[:, ::2].sum() + 3 * y.t()[1].sum()):
+        grads = []
+        for backend in ("torch", "cpu"):
+            xr, pr = x.clone().requires_grad_(True), params.clone().requires_grad_(True)
+            loss(hash_encode(xr, pr, cfg, backend=backend)).backward()
+            grads.append((pr.grad, xr.grad))
+        for a, b in zip(grads[1], grads[0]):
+            assert rel_err(a, b) < 1e-5
+
+
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="HashGridConfig.features_per_level"):
         HashGridConfig(features_per_level=3)
@@ -436,3 +477,21 @@ def test_cuda_zero_points_module_and_errors():
         hash_encode(torch.rand(3, 3), grid.params, cfg)
     with pytest.raises(ValueError, match="backend 'cpu' needs CPU tensors"):
         hash_encode(x, grid.params, cfg, backend="cpu")
+
+
+@pytest.mark.cuda
+@needs_cuda
+def test_cuda_gradient_for_x_only_or_params_only():
+    # The kernel skips the table scatter (grad_params == 0) or the dL/dx atomics (grad_x == 0).
+    cfg = HashGridConfig(n_levels=6, features_per_level=2, log2_hashmap_size=10, base_resolution=4, per_level_scale=1.8)
+    gen = torch.Generator().manual_seed(23)
+    x = torch.rand(3000, 3, generator=gen).cuda()
+    params = random_params(cfg, gen).cuda()
+    dy = torch.randn(3000, cfg.n_output_dims, generator=gen).cuda()
+    _, ref_p, ref_x = run_impl(x, params, cfg, "torch", dy)
+    xr = x.clone().requires_grad_(True)
+    (hash_encode(xr, params, cfg, backend="cuda") * dy).sum().backward()
+    assert rel_err(xr.grad, ref_x) < 1e-5
+    pr = params.clone().requires_grad_(True)
+    (hash_encode(x, pr, cfg, backend="cuda") * dy).sum().backward()
+    assert rel_err(pr.grad, ref_p) < 1e-5

@@ -3,7 +3,7 @@
 //
 // The level layout (scale, vertices per axis, table offset and size) is computed once on the Python side
 // (slc2.ops.hashgrid.level_layout) and handed to the kernels, so the twin and every kernel agree by
-// construction. The kernels only trust it after `check_layout` has validated it against the table size.
+// construction. The kernels only trust it after `make_layout` has validated it against the table size.
 //
 // Shapes: x [N, 3] float32 (normalised scene coordinates, clamped to [0, 1]); params [E, F] float32,
 // level-major (level l owns rows offset[l] .. offset[l] + size[l]); out [N, L*F] with column l*F + f.

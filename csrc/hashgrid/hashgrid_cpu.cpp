@@ -39,7 +39,10 @@ std::string make_layout(int n_levels, int n_features, int64_t n_entries, const f
     if (int64_t(offset[l]) + int64_t(size[l]) > n_entries)
       return at + "rows " + std::to_string(offset[l]) + "+" + std::to_string(size[l]) +
              " exceed the parameter table (" + std::to_string(n_entries) + " rows)";
-    const uint64_t cube = uint64_t(res[l]) * res[l] * res[l];
+    // res^3 wraps uint64 past res = 2^21.3 (a wrapped cube could pass a hashed level off as dense); any res
+    // above 2^11 gives res^3 > 2^33 > size, so the clamp leaves the decision unchanged.
+    const uint64_t r = std::min<uint64_t>(res[l], uint64_t(1) << 11);
+    const uint64_t cube = r * r * r;
     const bool hashed = cube > size[l];
     if (hashed && (size[l] & (size[l] - 1)) != 0)
       return at + "a hashed level needs a power-of-two table size, got " + std::to_string(size[l]);

@@ -161,7 +161,9 @@ def level_layout(cfg: HashGridConfig) -> LevelLayout:
     levels = np.arange(cfg.n_levels, dtype=np.float32)
     scale = (np.exp2(levels * log2_pls) * np.float32(cfg.base_resolution) - np.float32(1.0)).astype(np.float32)
     resolution = (np.ceil(scale).astype(np.int64) + 1).astype(np.uint32)
-    cube = resolution.astype(np.int64) ** 3
+    # res^3 overflows int64 past res = 2^21 (the config allows res up to 2^23). Any res above 2^11 has
+    # res^3 > 2^33, beyond every table size (<= 2^30), so clamping there keeps size and hashed exact.
+    cube = np.minimum(resolution.astype(np.int64), 2**11) ** 3
     size = np.minimum(((cube + 7) // 8) * 8, 2**cfg.log2_hashmap_size)
     offset = np.concatenate(([0], np.cumsum(size)[:-1]))
     n_entries = int(size.sum())
