@@ -199,20 +199,22 @@ def test_large_n_spans_several_openmp_chunks():
 
 
 @needs_native
-def test_native_gradient_for_x_only_or_params_only():
+@pytest.mark.parametrize("impl", ["cpu", pytest.param("cuda", marks=[pytest.mark.cuda, needs_cuda])])
+def test_native_gradient_for_x_only_or_params_only(impl):
+    # The kernels skip the table scatter (grad_params == 0) or the dL/dx accumulation (grad_x == 0).
     cfg = HashGridConfig(n_levels=6, features_per_level=2, log2_hashmap_size=10, base_resolution=4, per_level_scale=1.8)
     gen = torch.Generator().manual_seed(21)
-    x = torch.rand(3000, 3, generator=gen)
-    params = random_params(cfg, gen)
-    dy = torch.randn(3000, cfg.n_output_dims, generator=gen)
+    x = torch.rand(3000, 3, generator=gen).to(impl)
+    params = random_params(cfg, gen).to(impl)
+    dy = torch.randn(3000, cfg.n_output_dims, generator=gen).to(impl)
     _, ref_p, ref_x = run_impl(x, params, cfg, "torch", dy)
     # Frozen map (tracking): only dL/dx.
     xr = x.clone().requires_grad_(True)
-    (hash_encode(xr, params, cfg, backend="cpu") * dy).sum().backward()
+    (hash_encode(xr, params, cfg, backend=impl) * dy).sum().backward()
     assert rel_err(xr.grad, ref_x) < 1e-5
     # Fixed points (mapping): only dL/dparams.
     pr = params.clone().requires_grad_(True)
-    (hash_encode(x, pr, cfg, backend="cpu") * dy).sum().backward()
+    (hash_encode(x, pr, cfg, backend=impl) * dy).sum().backward()
     assert rel_err(pr.grad, ref_p) < 1e-5
 
 
@@ -477,21 +479,3 @@ def test_cuda_zero_points_module_and_errors():
         hash_encode(torch.rand(3, 3), grid.params, cfg)
     with pytest.raises(ValueError, match="backend 'cpu' needs CPU tensors"):
         hash_encode(x, grid.params, cfg, backend="cpu")
-
-
-@pytest.mark.cuda
-@needs_cuda
-def test_cuda_gradient_for_x_only_or_params_only():
-    # The kernel skips the table scatter (grad_params == 0) or the dL/dx atomics (grad_x == 0).
-    cfg = HashGridConfig(n_levels=6, features_per_level=2, log2_hashmap_size=10, base_resolution=4, per_level_scale=1.8)
-    gen = torch.Generator().manual_seed(23)
-    x = torch.rand(3000, 3, generator=gen).cuda()
-    params = random_params(cfg, gen).cuda()
-    dy = torch.randn(3000, cfg.n_output_dims, generator=gen).cuda()
-    _, ref_p, ref_x = run_impl(x, params, cfg, "torch", dy)
-    xr = x.clone().requires_grad_(True)
-    (hash_encode(xr, params, cfg, backend="cuda") * dy).sum().backward()
-    assert rel_err(xr.grad, ref_x) < 1e-5
-    pr = params.clone().requires_grad_(True)
-    (hash_encode(x, pr, cfg, backend="cuda") * dy).sum().backward()
-    assert rel_err(pr.grad, ref_p) < 1e-5
