@@ -193,3 +193,18 @@ def pose7_inverse(a: torch.Tensor) -> torch.Tensor:
     """Inverse of 7-vector poses ``[..., 7]`` (unit quaternions)."""
     qc = quat_conj(a[..., 3:])
     return torch.cat([-quat_rotate(qc, a[..., :3]), qc], dim=-1)
+
+
+def se3_exp_matrix(xi: torch.Tensor) -> torch.Tensor:
+    """Twists ``[..., 6]`` (rho, phi) to homogeneous matrices ``[..., 4, 4]`` (``Exp`` of SE(3)).
+
+    The SLAM perturbs a pose on the right, ``c2w = c2w0 @ se3_exp_matrix(xi)``, so ``xi`` is a motion in the
+    camera frame (metres, radians).
+    """
+    rho, phi = xi[..., :3], xi[..., 3:]
+    rot = so3_exp(phi)
+    t = (so3_left_jacobian(phi) @ rho[..., None])
+    top = torch.cat([rot, t], dim=-1)
+    bottom = torch.zeros(xi.shape[:-1] + (1, 4), dtype=xi.dtype, device=xi.device)
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], dim=-2)

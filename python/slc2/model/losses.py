@@ -1,0 +1,94 @@
+"""Co-SLAM's losses (Wang et al., CVPR 2023) plus SLC2-SLAM's semantic term (Ming et al., RA-L 2025).
+
+Each loss is a mean; :func:`slam_losses` combines them with the configured weights. Masks follow Co-SLAM's
+``get_masks``: a sample is *free space* when it lies more than one truncation in front of the measured depth,
+*near surface* when within one truncation of it (only on rays with valid depth); the two terms are balanced by
+sample counts (``fs_weight = 1 - n_fs / n``, ``sdf_weight = 1 - n_sdf / n``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["LossWeights", "sdf_losses", "slam_losses"]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms (defaults: Co-SLAM's, semantic weight SLC2-SLAM's)."""
+
+    rgb: float = 5.0
+    depth: float = 0.1
+    sdf: float = 1000.0
+    fs: float = 10.0
+    sem: float = 10.0
+    smooth: float = 1e-6
+
+
+def sdf_losses(sdf: torch.Tensor, t: torch.Tensor, target_depth: torch.Tensor, truncation: float):
+    """Free-space and near-surface SDF losses.
+
+    Args:
+        sdf: ``[R, S]`` predicted SDF, truncation units.
+        t: ``[R, S]`` sample depths, metres.
+        target_depth: ``[R]`` measured depth, metres (0 = invalid).
+        truncation: metres.
+
+    Returns:
+        ``(fs_loss, sdf_loss)``: free-space samples are pushed to 1 (one truncation), near-surface ones to
+        ``(d - t) / truncation``.
+    """
+    d = target_depth[:, None]
+    valid = d > 0
+    front = (t < d - truncation) & valid
+    near = (t >= d - truncation) & (t <= d + truncation) & valid
+    n_fs = front.sum()
+    n_sdf = near.sum()
+    n = (n_fs + n_sdf).clamp_min(1)
+    fs_w = 1.0 - n_fs / n
+    sdf_w = 1.0 - n_sdf / n
+    numel = sdf.numel()
+    fs = ((sdf - 1.0) ** 2 * front).sum() / numel * fs_w
+    near_err = (t + sdf * truncation - d) ** 2 * near
+    return fs, near_err.sum() / numel * sdf_w
+
+
+def slam_losses(
+    rendered: dict[str, torch.Tensor],
+    sdf: torch.Tensor,
+    t: torch.Tensor,
+    target: dict[str, torch.Tensor],
+    weights: LossWeights,
+    truncation: float,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Weighted sum of the rendering and SDF losses of one batch of rays.
+
+    Args:
+        rendered: :func:`slc2.model.render.render_along_rays` output (``"rgb" [R, 3]``, ``"depth" [R]``,
+            optionally ``"logits" [R, C]``).
+        sdf: ``[R, S]`` predicted SDF. t: ``[R, S]`` sample depths.
+        target: ``"rgb" [R, 3]`` in [0, 1], ``"depth" [R]`` metres (0 invalid), optionally ``"labels" [R]``
+            int64 (-1 unknown, ignored).
+        weights: term weights. truncation: metres.
+
+    Returns:
+        ``(total, terms)`` with the unweighted terms (detached) for logging.
+    """
+    valid = target["depth"] > 0
+    rgb = F.mse_loss(rendered["rgb"], target["rgb"])
+    n_valid = valid.sum().clamp_min(1)
+    depth = (((rendered["depth"] - target["depth"]) ** 2) * valid).sum() / n_valid
+    fs, near = sdf_losses(sdf, t, target["depth"], truncation)
+    total = weights.rgb * rgb + weights.depth * depth + weights.sdf * near + weights.fs * fs
+    terms = {"rgb": rgb, "depth": depth, "sdf": near, "fs": fs}
+    if "logits" in rendered and "labels" in target and weights.sem > 0:
+        labels = target["labels"]
+        known = labels >= 0
+        if bool(known.any()):
+            sem = F.cross_entropy(rendered["logits"][known], labels[known])
+            total = total + weights.sem * sem
+            terms["sem"] = sem
+    return total, {k: v.detach() for k, v in terms.items()}

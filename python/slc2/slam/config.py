@@ -1,0 +1,274 @@
+"""Typed SLAM configuration, loaded from a shipped YAML preset and optionally a user YAML file.
+
+Every key is validated: an unknown key or a value of the wrong type or range raises :class:`ConfigError`
+naming the dotted key (``tracking.iters``). The resolved configuration is written to ``config.yaml`` of a run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass
+from dataclasses import field as _field
+from pathlib import Path
+
+import yaml
+
+from ..model.field import FieldConfig
+from ..model.losses import LossWeights
+
+__all__ = ["ConfigError", "SLAMConfig", "load_config", "PRESETS", "config_to_dict"]
+
+PRESET_DIR = Path(__file__).parent / "presets"
+PRESETS = ("cpu", "paper")
+
+
+class ConfigError(ValueError):
+    """A configuration key is unknown or has a bad value; the message names the key."""
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Samples per ray (Co-SLAM's depth-guided sampling)."""
+
+    n_uniform: int = 32
+    n_surface: int = 11
+    near: float = 0.0
+    far: float = 5.0
+    surface_range: float = 0.1
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Tracking by inverse rendering of one frame against the frozen map.
+
+    Attributes:
+        iters: Adam iterations per frame.
+        extra_iters: further iterations granted when the loss of the last ``iters`` has not dropped by
+            ``converge_ratio`` (fast motion); 0 disables.
+        converge_ratio: see ``extra_iters``.
+        rays: pixels sampled per iteration.
+        border: pixels ignored at each image edge.
+        lr_rot, lr_trans: Adam learning rates of the pose twist (radians, metres).
+    """
+
+    iters: int = 10
+    extra_iters: int = 0
+    converge_ratio: float = 0.5
+    rays: int = 1024
+    border: int = 20
+    lr_rot: float = 1e-3
+    lr_trans: float = 1e-3
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Mapping: a keyframe ray store and global bundle adjustment.
+
+    Attributes:
+        first_iters: mapping iterations on frame 0.
+        iters: BA iterations every ``map_every`` frames.
+        map_every: frames between BA runs.
+        keyframe_every: frames between keyframes.
+        rays: rays per BA iteration (drawn across the keyframe store and the current frame).
+        current_rays: of those, how many come from the current frame.
+        store_fraction: fraction of a keyframe's valid pixels kept in the ray store.
+        store_max_rays: cap of the ray store (oldest keyframes are thinned to stay under it); 0 = no cap.
+        optimize_poses: refine keyframe poses during BA (the first keyframe stays fixed).
+        lr_grid, lr_decoder, lr_pose: Adam learning rates.
+        smooth_points: random points per iteration for the feature-smoothness loss (0 disables).
+    """
+
+    first_iters: int = 200
+    iters: int = 10
+    map_every: int = 5
+    keyframe_every: int = 5
+    rays: int = 2048
+    current_rays: int = 512
+    store_fraction: float = 0.05
+    store_max_rays: int = 0
+    optimize_poses: bool = True
+    lr_grid: float = 1e-2
+    lr_decoder: float = 1e-2
+    lr_pose: float = 1e-3
+    smooth_points: int = 256
+
+
+@dataclass(frozen=True)
+class BoundsConfig:
+    """Scene bounds of the map.
+
+    Attributes:
+        source: ``auto`` (the dataset's bounds where it has them, else ``estimate``), ``dataset``, ``config``
+            (``min``/``max`` below) or ``estimate`` (the first frame's back-projected depth plus ``margin``).
+        min, max: corners for ``source: config``.
+        margin: metres added on every side of the estimate (generous: the camera may travel past what the
+            first frame sees; the grid is hashed, so a larger box costs resolution only at coarse levels).
+    """
+
+    source: str = "auto"
+    min: tuple = ()
+    max: tuple = ()
+    margin: float = 2.5
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Mesh extraction at the end of a run."""
+
+    voxel_size: float = 0.04
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class SLAMConfig:
+    """The whole SLAM configuration (a preset plus overrides).
+
+    Attributes:
+        scale: image downscale factor applied when the dataset is opened.
+        truncation: SDF truncation band, metres.
+        sharpness: rendering sigmoid scale (truncation units).
+        checkpoint_every: frames between checkpoints (0: only at the end).
+    """
+
+    scale: float = 1.0
+    truncation: float = 0.1
+    sharpness: float = 0.1
+    checkpoint_every: int = 100
+    field: FieldConfig = _field(default_factory=FieldConfig)
+    sampling: SamplingConfig = _field(default_factory=SamplingConfig)
+    loss: LossWeights = _field(default_factory=LossWeights)
+    tracking: TrackingConfig = _field(default_factory=TrackingConfig)
+    mapping: MappingConfig = _field(default_factory=MappingConfig)
+    bounds: BoundsConfig = _field(default_factory=BoundsConfig)
+    mesh: MeshConfig = _field(default_factory=MeshConfig)
+
+
+# Keys whose range is checked beyond their type: (predicate, description).
+_RANGES = {
+    "scale": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "truncation": (lambda v: v > 0, "> 0"),
+    "sharpness": (lambda v: v > 0, "> 0"),
+    "checkpoint_every": (lambda v: v >= 0, ">= 0"),
+    "tracking.iters": (lambda v: v >= 0, ">= 0"),
+    "tracking.extra_iters": (lambda v: v >= 0, ">= 0"),
+    "tracking.rays": (lambda v: v >= 1, ">= 1"),
+    "tracking.border": (lambda v: v >= 0, ">= 0"),
+    "mapping.first_iters": (lambda v: v >= 1, ">= 1"),
+    "mapping.iters": (lambda v: v >= 0, ">= 0"),
+    "mapping.map_every": (lambda v: v >= 1, ">= 1"),
+    "mapping.keyframe_every": (lambda v: v >= 1, ">= 1"),
+    "mapping.rays": (lambda v: v >= 1, ">= 1"),
+    "mapping.current_rays": (lambda v: v >= 0, ">= 0"),
+    "mapping.store_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "mapping.store_max_rays": (lambda v: v >= 0, ">= 0"),
+    "mapping.smooth_points": (lambda v: v >= 0, ">= 0"),
+    "sampling.n_uniform": (lambda v: v >= 0, ">= 0"),
+    "sampling.n_surface": (lambda v: v >= 0, ">= 0"),
+    "sampling.near": (lambda v: v >= 0, ">= 0"),
+    "sampling.far": (lambda v: v > 0, "> 0"),
+    "sampling.surface_range": (lambda v: v >= 0, ">= 0"),
+    "bounds.source": (lambda v: v in ("auto", "dataset", "config", "estimate"), "auto, dataset, config or estimate"),
+    "bounds.margin": (lambda v: v >= 0, ">= 0"),
+    "mesh.voxel_size": (lambda v: v > 0, "> 0"),
+    "field.voxel_size": (lambda v: v > 0, "> 0"),
+    "field.n_classes": (lambda v: v >= 0, ">= 0"),
+}
+
+
+def _coerce(key: str, value, typ):
+    origin = typing.get_origin(typ)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if typ is tuple or origin is tuple:
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+        ):
+            raise ConfigError(f"{key}: expected a list of numbers, got {value!r}")
+        return tuple(float(v) for v in value)
+    return value
+
+
+def _build(cls, data: dict, prefix: str, base=None):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"{prefix}{k}: unknown key (known: {', '.join(sorted(names))})")
+    values = {}
+    for f in dataclasses.fields(cls):
+        key = prefix + f.name
+        current = getattr(base, f.name) if base is not None else None
+        typ = hints[f.name]
+        if dataclasses.is_dataclass(typ):
+            values[f.name] = _build(typ, data.get(f.name, {}), key + ".", current)
+        elif f.name in data:
+            v = _coerce(key, data[f.name], typ)
+            if key in _RANGES and not _RANGES[key][0](v):
+                raise ConfigError(f"{key}: must be {_RANGES[key][1]}, got {data[f.name]!r}")
+            values[f.name] = v
+        elif current is not None:
+            values[f.name] = current
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: {exc}") from None
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of config keys")
+    return data
+
+
+def load_config(preset: str = "cpu", path: str | Path | None = None, overrides: dict | None = None) -> SLAMConfig:
+    """The preset, then the keys of ``path`` (YAML) and ``overrides`` on top, validated."""
+    if preset not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    cfg = _build(SLAMConfig, _read_yaml(PRESET_DIR / f"{preset}.yaml"), "")
+    for data in ([_read_yaml(Path(path))] if path is not None else []) + ([overrides] if overrides else []):
+        cfg = _build(SLAMConfig, data, "", cfg)
+    s = cfg.sampling
+    if s.n_uniform + s.n_surface < 1:
+        raise ConfigError("sampling.n_uniform: n_uniform + n_surface must be >= 1")
+    if s.far <= s.near:
+        raise ConfigError(f"sampling.far: must be > sampling.near ({s.near}), got {s.far}")
+    if cfg.bounds.source == "config" and (len(cfg.bounds.min) != 3 or len(cfg.bounds.max) != 3):
+        raise ConfigError("bounds.min: source 'config' needs bounds.min and bounds.max as 3 numbers each")
+    return cfg
+
+
+def config_to_dict(cfg: SLAMConfig) -> dict:
+    """Plain nested dict (YAML-ready) of a configuration."""
+    def conv(v):
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+
+    return conv(dataclasses.asdict(cfg))

@@ -1,0 +1,74 @@
+"""The keyframe ray store: a random share of each keyframe's pixels, kept for global bundle adjustment.
+
+Growth: ``store_fraction * H * W`` rays per keyframe (pixel (2 floats), rgb (3), depth (1), label (1 int64),
+keyframe id (1 int64): 40 bytes a ray). With ``store_max_rays`` set, adding a keyframe past the cap thins
+every keyframe's rays uniformly (each keeps the same share), so old places stay represented.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .batch import RayBatch
+from .frames import FrameTensors
+
+
+class KeyframeStore:
+    """Rays of all keyframes, with their keyframe ids.
+
+    Args:
+        fraction: share of a keyframe's valid-depth pixels stored.
+        max_rays: cap on stored rays (0: none).
+    """
+
+    def __init__(self, fraction: float, max_rays: int = 0) -> None:
+        self.fraction = float(fraction)
+        self.max_rays = int(max_rays)
+        self.pixels = torch.empty(0, 2)
+        self.rgb = torch.empty(0, 3)
+        self.depth = torch.empty(0)
+        self.labels = torch.empty(0, dtype=torch.int64)
+        self.kf = torch.empty(0, dtype=torch.int64)
+        self.has_labels = False
+
+    def __len__(self) -> int:
+        return int(self.depth.shape[0])
+
+    def add(self, frame: FrameTensors, kf_id: int, gen: torch.Generator) -> None:
+        """Store a random ``fraction`` of the frame's valid-depth pixels as keyframe ``kf_id``."""
+        valid = torch.nonzero(frame.depth.reshape(-1) > 0)[:, 0]
+        n = max(1, int(round(self.fraction * valid.numel())))
+        pick = valid[torch.randperm(valid.numel(), generator=gen)[:n]]
+        w = frame.depth.shape[1]
+        v, u = pick // w, pick % w
+        self.pixels = torch.cat([self.pixels, torch.stack([u, v], 1).to(torch.float32)])
+        self.rgb = torch.cat([self.rgb, frame.rgb[v, u]])
+        self.depth = torch.cat([self.depth, frame.depth[v, u]])
+        lab = frame.labels[v, u] if frame.labels is not None else torch.full((n,), -1, dtype=torch.int64)
+        self.has_labels = self.has_labels or frame.labels is not None
+        self.labels = torch.cat([self.labels, lab])
+        self.kf = torch.cat([self.kf, torch.full((n,), kf_id, dtype=torch.int64)])
+        if self.max_rays and len(self) > self.max_rays:
+            keep = torch.randperm(len(self), generator=gen)[: self.max_rays].sort().values
+            for name in ("pixels", "rgb", "depth", "labels", "kf"):
+                setattr(self, name, getattr(self, name)[keep])
+
+    def sample(self, n: int, gen: torch.Generator) -> tuple[RayBatch, torch.Tensor]:
+        """``n`` stored rays drawn uniformly (with replacement): the batch and its keyframe ids ``[n]``."""
+        idx = torch.randint(0, len(self), (n,), generator=gen)
+        batch = RayBatch(self.pixels[idx], self.rgb[idx], self.depth[idx], self.labels[idx] if self.has_labels else None)
+        return batch, self.kf[idx]
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("pixels", "rgb", "depth", "labels", "kf")} | {
+            "has_labels": self.has_labels, "fraction": self.fraction, "max_rays": self.max_rays,
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        for k in ("pixels", "rgb", "depth", "labels", "kf"):
+            setattr(self, k, s[k])
+        self.has_labels, self.fraction, self.max_rays = bool(s["has_labels"]), float(s["fraction"]), int(s["max_rays"])
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.pixels, self.rgb, self.depth, self.labels, self.kf))

@@ -1,0 +1,219 @@
+"""The SLAM loop (Co-SLAM's design): track every frame, store a keyframe every ``keyframe_every`` frames,
+bundle-adjust map and keyframe poses every ``map_every`` frames.
+
+Poses: keyframes hold world c2w poses; every other frame is stored relative to the last keyframe before it,
+so BA (and later loop corrections) that move a keyframe move its frames too.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..geometry.camera import backproject_depth, transform_points
+from ..model.field import FieldConfig, SceneField
+from .config import SLAMConfig
+from .frames import FrameTensors, SLAMView, to_tensors
+from .keyframes import KeyframeStore
+from .mapper import bundle_adjust, make_map_optimizer
+from .tracker import track_frame
+
+__all__ = ["SLAM", "estimate_bounds"]
+
+
+def estimate_bounds(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, margin: float) -> np.ndarray:
+    """Box around the back-projected valid depth of one frame and its camera centre, grown by ``margin``."""
+    ok = depth > 0
+    pts = transform_points(backproject_depth(depth.astype(np.float64), K)[ok], c2w)
+    pts = np.vstack([pts, c2w[None, :3, 3]])
+    return np.stack([pts.min(0) - margin, pts.max(0) + margin])
+
+
+@dataclass
+class PhaseTimer:
+    """Wall-clock seconds per phase."""
+
+    seconds: dict = field(default_factory=dict)
+
+    def add(self, name: str, dt: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + dt
+
+
+class SLAM:
+    """The running system on a GT-free view of a sequence.
+
+    Args:
+        view: the dataset as the SLAM may see it (:class:`SLAMView`).
+        cfg: the configuration.
+        seed: seeds every random draw (ray picks, jitter); a run is a deterministic function of it on the CPU.
+        device: ``"cpu"`` or ``"cuda"``.
+    """
+
+    def __init__(self, view: SLAMView, cfg: SLAMConfig, seed: int = 0, device: str = "cpu") -> None:
+        self.view, self.cfg, self.device = view, cfg, device
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.seed_counter = int(seed) * 1_000_003
+        self.K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
+        self.n_classes = len(view.class_names)
+        self.field: SceneField | None = None
+        self.map_opt = None
+        self.store = KeyframeStore(cfg.mapping.store_fraction, cfg.mapping.store_max_rays)
+        self.kf_poses = torch.empty(0, 4, 4)
+        self.kf_frames: list[int] = []
+        self.frame_kf: list[int] = []  # keyframe id each processed frame is anchored to
+        self.rel_poses: list[torch.Tensor] = []  # pose of each frame relative to its keyframe
+        self.track_log: list[dict] = []
+        self.bounds_source = ""
+        self.timer = PhaseTimer()
+        self.next_frame = 0
+
+    # ------------------------------------------------------------------ poses
+    def pose(self, i: int) -> torch.Tensor:
+        """World c2w ``[4, 4]`` of processed frame ``i``."""
+        return self.kf_poses[self.frame_kf[i]] @ self.rel_poses[i]
+
+    def poses(self) -> np.ndarray:
+        """``float64 [N, 4, 4]`` c2w of every processed frame."""
+        if not self.rel_poses:
+            return np.zeros((0, 4, 4))
+        kf = self.kf_poses[torch.as_tensor(self.frame_kf)]
+        return (kf @ torch.stack(self.rel_poses)).double().numpy()
+
+    def _next_seed(self, n: int = 1) -> int:
+        s = self.seed_counter
+        self.seed_counter += n
+        return s
+
+    # ------------------------------------------------------------------ setup
+    def _init_map(self, frame, c2w0: np.ndarray) -> None:
+        bcfg = self.cfg.bounds
+        src = bcfg.source
+        if src == "auto":
+            src = "dataset" if (self.view.bounds is not None and self.view.align_first_gt) else "estimate"
+        if src == "dataset":
+            if self.view.bounds is None:
+                raise ValueError("bounds.source: 'dataset' but the dataset has no bounds")
+            bounds = np.asarray(self.view.bounds, np.float64)
+            # The dataset's bounds are in its world frame; a run that starts at identity is in another.
+            if not self.view.align_first_gt:
+                raise ValueError("bounds.source: 'dataset' needs --align-first-gt (the run's frame is the dataset's)")
+        elif src == "config":
+            bounds = np.array([bcfg.min, bcfg.max], np.float64)
+        else:
+            bounds = estimate_bounds(frame.depth, frame.K, c2w0, bcfg.margin)
+        if not np.all(bounds[1] > bounds[0]):
+            raise ValueError(f"bounds: empty box {bounds.tolist()}")
+        self.bounds_source = src
+        fcfg = self.cfg.field
+        if fcfg.n_classes == 0 and self.n_classes:
+            fcfg = FieldConfig(**{**fcfg.__dict__, "n_classes": self.n_classes})
+        torch.manual_seed(self._next_seed())
+        self.field = SceneField(fcfg, bounds).to(self.device)
+        self.map_opt = make_map_optimizer(self.field, self.cfg.mapping)
+
+    # ------------------------------------------------------------------ one frame
+    def step(self) -> dict:
+        """Process the next frame; returns its tracking record."""
+        i = self.next_frame
+        t0 = time.perf_counter()
+        raw = self.view[i]
+        ft = to_tensors(raw, self.device)
+        if self.kf_poses.dtype != torch.float32:
+            self.kf_poses = self.kf_poses.float()
+        self.timer.add("read", time.perf_counter() - t0)
+        cfg = self.cfg
+        if i == 0:
+            first = self.view.first_pose()
+            c2w0 = first if first is not None else np.eye(4)
+            self._init_map(raw, c2w0)
+            pose = torch.as_tensor(c2w0, dtype=torch.float32)
+            self._add_keyframe(ft, pose, i)
+            t1 = time.perf_counter()
+            self.kf_poses, loss = self._ba(ft, pose, cfg.mapping.first_iters, optimize_poses=False)
+            self.timer.add("map", time.perf_counter() - t1)
+            rec = {"frame": 0, "loss": loss, "iters": 0}
+        else:
+            t1 = time.perf_counter()
+            prev = self.pose(i - 1)
+            if i >= 2:
+                init = prev @ (torch.linalg.inv(self.pose(i - 2)) @ prev)
+            else:
+                init = prev
+            res = track_frame(self.field, ft, init, cfg.tracking, cfg.sampling, cfg.loss, cfg.sharpness,
+                              cfg.truncation, self.gen)
+            pose = res.c2w
+            self.timer.add("track", time.perf_counter() - t1)
+            rec = {"frame": i, "loss": res.loss, "first_loss": res.first_loss, "iters": res.iters}
+            t2 = time.perf_counter()
+            if i % cfg.mapping.keyframe_every == 0:
+                self._add_keyframe(ft, pose, i)
+            else:
+                self._anchor(pose)
+            self.timer.add("keyframe", time.perf_counter() - t2)
+            if i % cfg.mapping.map_every == 0 and cfg.mapping.iters:
+                t3 = time.perf_counter()
+                self.kf_poses, _ = self._ba(ft, self.pose(i), cfg.mapping.iters, cfg.mapping.optimize_poses)
+                self.timer.add("map", time.perf_counter() - t3)
+        self.track_log.append(rec)
+        self.next_frame = i + 1
+        return rec
+
+    def _add_keyframe(self, ft: FrameTensors, pose: torch.Tensor, i: int) -> None:
+        self.store.add(ft, len(self.kf_frames), self.gen)
+        self.kf_poses = torch.cat([self.kf_poses, pose[None].float()])
+        self.kf_frames.append(i)
+        self.frame_kf.append(len(self.kf_frames) - 1)
+        self.rel_poses.append(torch.eye(4))
+
+    def _anchor(self, pose: torch.Tensor) -> None:
+        k = len(self.kf_frames) - 1
+        self.frame_kf.append(k)
+        self.rel_poses.append(torch.linalg.inv(self.kf_poses[k]) @ pose)
+
+    def _ba(self, ft, pose, iters, optimize_poses):
+        cfg = self.cfg
+        return bundle_adjust(
+            self.field, self.map_opt, self.store, self.kf_poses, self.K, ft, pose, iters, cfg.mapping,
+            cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, self.gen, self._next_seed(iters), optimize_poses,
+        )
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue bit for bit (tensors and plain Python only: ``weights_only`` loads)."""
+        return {
+            "next_frame": self.next_frame,
+            "field": self.field.state_dict(),
+            "field_cfg": dict(self.field.cfg.__dict__),
+            "bounds": torch.as_tensor(self.field.bounds),
+            "bounds_source": self.bounds_source,
+            "map_opt": self.map_opt.state_dict(),
+            "store": self.store.state_dict(),
+            "kf_poses": self.kf_poses,
+            "kf_frames": list(self.kf_frames),
+            "frame_kf": list(self.frame_kf),
+            "rel_poses": torch.stack(self.rel_poses) if self.rel_poses else torch.empty(0, 4, 4),
+            "gen": self.gen.get_state(),
+            "seed_counter": self.seed_counter,
+            "track_log": self.track_log,
+            "phases": dict(self.timer.seconds),
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        self.field = SceneField(FieldConfig(**s["field_cfg"]), s["bounds"].numpy()).to(self.device)
+        self.field.load_state_dict(s["field"])
+        self.map_opt = make_map_optimizer(self.field, self.cfg.mapping)
+        self.map_opt.load_state_dict(s["map_opt"])
+        self.store.load_state_dict(s["store"])
+        self.kf_poses = s["kf_poses"]
+        self.kf_frames = list(s["kf_frames"])
+        self.frame_kf = list(s["frame_kf"])
+        self.rel_poses = list(s["rel_poses"].unbind(0))
+        self.gen.set_state(s["gen"])
+        self.seed_counter = int(s["seed_counter"])
+        self.track_log = list(s["track_log"])
+        self.timer.seconds = dict(s["phases"])
+        self.bounds_source = s["bounds_source"]
+        self.next_frame = int(s["next_frame"])

@@ -1,0 +1,93 @@
+"""Tracking by inverse rendering (Co-SLAM): optimise one frame's pose against the frozen map."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..geometry.lie import se3_exp_matrix
+from ..model.field import SceneField
+from ..model.losses import LossWeights
+from .batch import RayBatch, batch_loss
+from .config import SamplingConfig, TrackingConfig
+from .frames import FrameTensors
+
+
+def sample_pixels(frame: FrameTensors, n: int, border: int, gen: torch.Generator) -> RayBatch:
+    """``n`` uniformly random pixels at least ``border`` pixels from the image edge (with replacement)."""
+    h, w = frame.depth.shape
+    b = min(border, (h - 1) // 2, (w - 1) // 2)
+    v = torch.randint(b, h - b, (n,), generator=gen, device=frame.depth.device)
+    u = torch.randint(b, w - b, (n,), generator=gen, device=frame.depth.device)
+    return RayBatch(
+        pixels=torch.stack([u, v], dim=1).to(torch.float32),
+        rgb=frame.rgb[v, u],
+        depth=frame.depth[v, u],
+        labels=None if frame.labels is None else frame.labels[v, u],
+    )
+
+
+@dataclass
+class TrackResult:
+    c2w: torch.Tensor  # [4, 4] best pose
+    loss: float  # its loss
+    first_loss: float  # loss at the initial guess
+    iters: int
+
+
+class _Frozen:
+    """Freeze the field's parameters for tracking (dL/dpose only: no table gradient at all)."""
+
+    def __init__(self, field: torch.nn.Module) -> None:
+        self.params = [p for p in field.parameters() if p.requires_grad]
+
+    def __enter__(self):
+        for p in self.params:
+            p.requires_grad_(False)
+
+    def __exit__(self, *exc):
+        for p in self.params:
+            p.requires_grad_(True)
+
+
+def track_frame(
+    field: SceneField,
+    frame: FrameTensors,
+    init_c2w: torch.Tensor,
+    cfg: TrackingConfig,
+    sampling: SamplingConfig,
+    weights: LossWeights,
+    sharpness: float,
+    truncation: float,
+    gen: torch.Generator,
+) -> TrackResult:
+    """Adam on a camera-frame twist ``xi``: ``c2w = init_c2w @ Exp(xi)``; keeps the lowest-loss pose.
+
+    Runs ``cfg.iters`` iterations, then up to ``cfg.extra_iters`` more while the best loss is still above
+    ``cfg.converge_ratio`` times the first one (the frame moved further than the initial guess predicted).
+    """
+    rho = torch.zeros(3, device=init_c2w.device, requires_grad=True)
+    phi = torch.zeros(3, device=init_c2w.device, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [rho], "lr": cfg.lr_trans}, {"params": [phi], "lr": cfg.lr_rot}])
+    best_loss, best_pose, first = float("inf"), init_c2w.clone(), None
+    it = 0
+    with _Frozen(field):
+        while True:
+            if it >= cfg.iters and (it >= cfg.iters + cfg.extra_iters or best_loss <= cfg.converge_ratio * first):
+                break
+            c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
+            batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
+            loss, _ = batch_loss(field, batch, frame.K, c2w, sampling, weights, sharpness, truncation, semantics=False)
+            value = float(loss)
+            if first is None:
+                first = value
+            if value < best_loss:
+                best_loss, best_pose = value, c2w.detach().clone()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            it += 1
+            if cfg.iters == 0:
+                break
+    return TrackResult(best_pose, best_loss, first if first is not None else float("nan"), it)
