@@ -121,6 +121,7 @@ def test_empty_volume_gives_empty_mesh():
         mesh = extract_mesh(sdf, BOUNDS, VOXEL, color_fn=position_color, label_fn=octant_label)
         assert mesh.vertices.shape == (0, 3) and mesh.faces.shape == (0, 3)
         assert mesh.colors.shape == (0, 3) and mesh.labels.shape == (0,)
+    assert extract_mesh(sphere_sdf, BOUNDS, VOXEL, views=[]).faces.shape == (0, 3)  # no view sees anything
     # Seen by a camera that looks away from the sphere: nothing survives.
     away = camera_looking_at_origin(-3.0)
     assert extract_mesh(sphere_sdf, BOUNDS, VOXEL, views=[(K, away, (120, 160))]).faces.shape == (0, 3)
@@ -152,19 +153,38 @@ def test_culling_keeps_near_side():
     assert used.all()  # unreferenced vertices removed
 
 
-def test_culling_equals_culling_the_full_mesh():
-    # A narrow image sees only a band of the sphere; the extraction that evaluates only near the frustum
-    # must keep exactly the faces of the full mesh whose three vertices are seen.
-    c2w = camera_looking_at_origin(2.0)
+def room_sdf(p: torch.Tensor) -> torch.Tensor:
+    """Inside of the box [-0.7, 0.7]^3: positive (free) inside, the walls its zero level."""
+    return (0.7 - p.abs()).min(dim=-1).values
+
+
+def _band_view():
     band = K.copy()
     band[1, 2] = 9.5  # a 20-row image centred on the optical axis
-    views = [(band, c2w, (20, 160))]
-    mesh = extract_mesh(sphere_sdf, BOUNDS, VOXEL, views=views)
-    full = extract_mesh(sphere_sdf, BOUNDS, VOXEL)
-    keep = visible_points(full.vertices, views)[full.faces].all(axis=1)
-    assert 0 < keep.sum() < len(full.faces)
+    return sphere_sdf, [(band, camera_looking_at_origin(2.0), (20, 160))], None
+
+
+def _inside_room_views():
+    # Two cameras inside the room (bounds), one turned 90 degrees about y, seeing parts of several walls.
+    a = np.eye(4)
+    a[:3, 3] = [0.1, -0.2, 0.0]
+    b = np.eye(4)
+    b[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    b[:3, 3] = [0.0, 0.1, 0.2]
+    return room_sdf, [(K, a, (120, 160)), (K, b, (120, 160))], 0.9
+
+
+@pytest.mark.parametrize("scene", [_band_view, _inside_room_views], ids=["sphere-band", "inside-room"])
+def test_culling_equals_culling_the_full_mesh(scene):
+    # Evaluating the SDF only near the frusta must keep exactly the faces of the full mesh whose three
+    # vertices are seen.
+    sdf, views, depth = scene()
+    mesh = extract_mesh(sdf, BOUNDS, VOXEL, views=views, max_view_depth=depth)
+    full = extract_mesh(sdf, BOUNDS, VOXEL)
+    keep = visible_points(full.vertices, views, depth)[full.faces].all(axis=1)
+    assert 0 < keep.sum() < 0.7 * len(full.faces)
     assert np.array_equal(sorted_faces(mesh), sorted_faces(Mesh(full.vertices, full.faces[keep])))
-    assert visible_points(mesh.vertices, views).all()
+    assert visible_points(mesh.vertices, views, depth).all()
 
 
 def test_visible_points_rule():
@@ -234,3 +254,5 @@ def test_bad_arguments():
         extract_mesh(sphere_sdf, BOUNDS, VOXEL, views=[], max_view_depth=-1.0)
     with pytest.raises(ValueError, match="sdf_fn"):
         extract_mesh(lambda p: p[:, 0][:-1], BOUNDS, VOXEL)
+    with pytest.raises(ValueError, match="color_fn"):
+        extract_mesh(sphere_sdf, BOUNDS, VOXEL, color_fn=lambda p: p[:, :2])

@@ -6,7 +6,8 @@ colour and semantic label heads) so that any field, analytic or learned, can be 
 Grid. The SDF is sampled on the lattice ``bounds[0] + voxel_size * (i, j, k)`` for ``i = 0 .. n_x - 1``
 (likewise ``j``, ``k``) with ``n = ceil((bounds[1] - bounds[0]) / voxel_size) + 1`` per axis (a ratio within
 1e-6 of an integer is taken as that integer), so the first vertex sits exactly on the lower corner and the
-last one on or less than one voxel beyond the upper corner: the grid always covers the bounds. Marching cubes
+last one on or less than one voxel beyond the upper corner: the grid always covers the bounds (so ``sdf_fn``
+must accept points up to one voxel past ``bounds[1]``, e.g. by clamping its normalised input). Marching cubes
 (``skimage.measure.marching_cubes``, Lewiner, level 0) then runs on the ``n_x x n_y x n_z`` volume; the SDF is
 positive in free space, and the faces are wound so their normals point into free space (towards rising SDF).
 
@@ -26,14 +27,16 @@ conservative test, so culling the full mesh gives the same faces); with few or n
 volume is never passed to ``sdf_fn``. After culling, unreferenced vertices are removed and faces reindexed.
 Colours and labels are evaluated on the final vertices only.
 
-Memory. Peak memory is about ``4 + 3`` bytes per grid vertex (the float32 volume and three bool masks, the
-frustum test working slab by slab), plus one evaluation chunk (``chunk * 12`` bytes of points, what
-``sdf_fn`` allocates for them, and at most ``max(chunk, 2**20)`` int64 indices), plus the marching-cubes
-output before culling (about ``12 * V + 24 * F`` bytes with its normals and values).
+Memory. Peak memory is about 11 bytes per grid vertex (the float32 volume and a few bool masks; the frustum
+test works slab by slab), plus one evaluation chunk (``chunk * 12`` bytes of points, what ``sdf_fn``
+allocates for them, and at most ``max(chunk, 2**20)`` int64 indices), plus the marching-cubes output before
+culling (about ``12 * V + 24 * F`` bytes with its normals and values). Measured: a 200^3 grid raised the
+peak RSS by 86 MB.
 
-Time (2026-12-15, this project's 2-core CPU machine, load average ~5, see benchmarks/RESULTS.md): a 200^3
-grid (8.0 M vertices) of an analytic sphere SDF in torch takes about 3.8 s without views
-(SDF evaluation ~1.0 s, marching cubes ~2.5 s).
+Time (2026-12-15, the project's 2-core CPU VM shared with other jobs, load average 4-5; benchmarks/RESULTS.md
+"Mesh extraction"): a 200^3 grid (8.0 M vertices) of an analytic sphere SDF in torch takes 0.9 s without
+views under ``torch.set_num_threads(1)`` (SDF sampling 0.4 s, marching cubes 0.16 s) and 4.3 s with 2
+threads, where torch's threads contend with the other jobs; 20 views with ``max_view_depth`` add 1.4 s.
 """
 
 from __future__ import annotations
@@ -263,14 +266,17 @@ def _grid_points(idx: np.ndarray, origin: np.ndarray, n: tuple, voxel: float) ->
     return (origin + voxel * ijk).astype(np.float32)
 
 
-def _eval_chunks(fn: PointFn, points: np.ndarray, chunk: int, device) -> np.ndarray:
-    """``fn`` on float32 points ``[M, 3]`` in chunks of ``chunk``, under no_grad; the results concatenated."""
+def _eval_chunks(fn: PointFn, points: np.ndarray, chunk: int, device, name: str, width: int) -> np.ndarray:
+    """``fn`` on float32 points ``[M, 3]`` in chunks of ``chunk``, under no_grad: ``[M, width]`` (or ``[M]``)."""
     outs = []
     with torch.no_grad():
         for s in range(0, len(points), chunk):
-            p = torch.from_numpy(points[s : s + chunk]).to(device)
-            outs.append(fn(p).detach().cpu().numpy())
-    return np.concatenate(outs) if outs else np.zeros((0,), np.float32)
+            part = points[s : s + chunk]
+            out = fn(torch.from_numpy(part).to(device)).detach().cpu().numpy()
+            if out.size != len(part) * width:
+                raise ValueError(f"{name}: expected {width} value(s) per point for {len(part)} points, got {out.shape}")
+            outs.append(out.reshape(len(part), width))
+    return np.concatenate(outs)
 
 
 def _sample_sdf(sdf_fn: PointFn, todo: np.ndarray, origin, n, voxel, chunk: int, device) -> np.ndarray:
@@ -377,11 +383,11 @@ def extract_mesh(
     verts, faces = _compact(verts, faces)
     mesh = Mesh(verts, faces.astype(np.int32))
     if color_fn is not None:
-        rgb = _eval_chunks(color_fn, mesh.vertices, chunk, device).reshape(len(verts), 3)
+        rgb = _eval_chunks(color_fn, mesh.vertices, chunk, device, "color_fn", 3)
         rgb = np.nan_to_num(rgb.astype(np.float64), nan=0.0)
         mesh.colors = np.rint(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
     if label_fn is not None:
-        mesh.labels = _eval_chunks(label_fn, mesh.vertices, chunk, device).reshape(len(verts)).astype(np.int32)
+        mesh.labels = _eval_chunks(label_fn, mesh.vertices, chunk, device, "label_fn", 1)[:, 0].astype(np.int32)
     return mesh
 
 
