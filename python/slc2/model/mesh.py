@@ -33,10 +33,10 @@ allocates for them, and at most ``max(chunk, 2**20)`` int64 indices), plus the m
 culling (about ``12 * V + 24 * F`` bytes with its normals and values). Measured: a 200^3 grid raised the
 peak RSS by 86 MB.
 
-Time (2026-12-15, the project's 2-core CPU VM shared with other jobs, load average 4-5; benchmarks/RESULTS.md
-"Mesh extraction"): a 200^3 grid (8.0 M vertices) of an analytic sphere SDF in torch takes 0.9 s without
-views under ``torch.set_num_threads(1)`` (SDF sampling 0.4 s, marching cubes 0.16 s) and 4.3 s with 2
-threads, where torch's threads contend with the other jobs; 20 views with ``max_view_depth`` add 1.4 s.
+Time (2026-12-15, the project's 2-core CPU VM shared with other jobs, load average 5; benchmarks/RESULTS.md
+"Mesh extraction"): a 200^3 grid (8.0 M vertices) of an analytic sphere SDF in torch takes 0.6-0.9 s without
+views under ``torch.set_num_threads(1)`` (SDF sampling ~0.4 s, marching cubes ~0.16 s) and 2.5-4.5 s with 2
+threads, where torch's threads contend with the other jobs; culling to 20 views adds 1.0-1.4 s.
 """
 
 from __future__ import annotations
@@ -60,7 +60,6 @@ _MAX_GRID_POINTS = 2**31 - 1  # faces are int32, and beyond this a grid does not
 _INDEX_BLOCK = 2**20  # flat grid indices gathered per block, so index arrays stay bounded
 
 PointFn = Callable[[torch.Tensor], torch.Tensor]
-View = tuple  # (K [3, 3], c2w [4, 4], (H, W))
 
 
 @dataclass
@@ -199,12 +198,11 @@ def _candidate_cells(origin: np.ndarray, n: tuple, voxel: float, parsed: list, m
     box_corners = lo_world + box * (hi_world - lo_world)
     for view in parsed:
         fx, fy, cx, cy, _K, c2w, w2c, h, w = view
-        far = float(transform_points(box_corners, w2c)[:, 2].max()) + radius  # nothing in the grid lies farther
+        far = float(transform_points(box_corners, w2c)[:, 2].max())  # no grid point lies farther
+        if far <= 0.0:
+            continue  # the whole grid is behind the camera
         if max_view_depth is not None:
-            far = min(far, max_view_depth + radius)
-        if far <= -radius:
-            continue
-        far = max(far, 0.0)
+            far = min(far, max_view_depth)
         planes = _frustum_planes(view, far)
         # World bounding box of the frustum (apex and the far rectangle), grown by the cell radius.
         u = np.array([-0.5, w - 0.5])
@@ -230,6 +228,13 @@ def _candidate_cells(origin: np.ndarray, n: tuple, voxel: float, parsed: list, m
     return cand
 
 
+def _halves(axis: int) -> tuple[tuple, tuple]:
+    """Index tuples dropping the last / the first entry along ``axis`` of a 3-d array."""
+    lead, trail = [slice(None)] * 3, [slice(None)] * 3
+    lead[axis], trail[axis] = slice(0, -1), slice(1, None)
+    return tuple(lead), tuple(trail)
+
+
 def _cells_to_corners(cells: np.ndarray) -> np.ndarray:
     """``bool [n_x, n_y, n_z]``: grid vertices that are a corner of at least one marked cell ``[n - 1]``."""
     out = cells
@@ -237,12 +242,9 @@ def _cells_to_corners(cells: np.ndarray) -> np.ndarray:
         shape = list(out.shape)
         shape[axis] += 1
         grown = np.zeros(shape, bool)
-        lead = [slice(None)] * 3
-        lead[axis] = slice(0, -1)
-        trail = [slice(None)] * 3
-        trail[axis] = slice(1, None)
-        grown[tuple(lead)] |= out
-        grown[tuple(trail)] |= out
+        lead, trail = _halves(axis)
+        grown[lead] |= out
+        grown[trail] |= out
         out = grown
     return out
 
@@ -251,11 +253,8 @@ def _corners_to_cells(points: np.ndarray) -> np.ndarray:
     """``bool [n - 1]``: cells whose 8 corners are all marked in ``points [n_x, n_y, n_z]``."""
     out = points
     for axis in range(3):
-        lead = [slice(None)] * 3
-        lead[axis] = slice(0, -1)
-        trail = [slice(None)] * 3
-        trail[axis] = slice(1, None)
-        out = out[tuple(lead)] & out[tuple(trail)]
+        lead, trail = _halves(axis)
+        out = out[lead] & out[trail]
     return out
 
 
