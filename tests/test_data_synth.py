@@ -16,6 +16,7 @@ from slc2.data.synth import (
     SynthConfig,
     build_scene,
     camera_path,
+    motion_stats,
     read_ply,
     synthesize,
 )
@@ -137,16 +138,33 @@ def test_textures_have_photometric_detail(synth_dir):
         assert gx[inner].mean() > 0.5, CLASS_NAMES[c]  # gradients inside the surface
 
 
-def test_default_path_has_revisits_and_gentle_motion():
-    lay = SceneLayout(rooms=2)
-    p = camera_path(lay, 300)
-    step = np.linalg.norm(np.diff(p[:, :3, 3], axis=0), axis=1)
-    turn = rotation_angle_deg(np.einsum("nji,njk->nik", p[:-1, :3, :3], p[1:, :3, :3]))
-    assert step.max() < 0.06 and turn.max() < 6.0
+def _revisits(p: np.ndarray, dist: float = 0.5, angle: float = 30.0, gap: int = 30) -> np.ndarray:
+    """``[K, 2]`` frame pairs more than ``gap`` apart within ``dist`` m and ``angle`` degrees."""
+    n = len(p)
     d = np.linalg.norm(p[:, None, :3, 3] - p[None, :, :3, 3], axis=-1)
     ang = rotation_angle_deg(np.einsum("aji,bjk->abik", p[:, :3, :3], p[:, :3, :3]))
-    gap = np.abs(np.arange(300)[:, None] - np.arange(300)[None, :])
-    assert ((d < 1.0) & (ang < 35.0) & (gap > 30)).any()
+    g = np.arange(n)[None, :] - np.arange(n)[:, None]
+    return np.argwhere((d < dist) & (ang < angle) & (g > gap))
+
+
+def _excursion(p: np.ndarray, pairs: np.ndarray) -> float:
+    """The farthest any revisit pair's camera went from the first frame of the pair before coming back (m)."""
+    c = p[:, :3, 3]
+    return max(np.linalg.norm(c[i:j + 1] - c[i], axis=1).max() for i, j in pairs)
+
+
+@pytest.mark.parametrize("second_pass", [False, True])
+def test_default_path_motion_is_handheld(second_pass):
+    """The defaults (2 rooms, 300 frames) move like a handheld RGB-D camera at 30 Hz: at most 1.5 cm and
+    1.5 degrees between any two consecutive frames, the reverse pass's turnaround included, and still loop."""
+    p = camera_path(SceneLayout(rooms=2), 300, second_pass=second_pass)
+    st = motion_stats(p)
+    assert st["step_max_m"] <= 0.015 + 1e-9 and st["turn_max_deg"] <= 1.5, st
+    assert st["step_mean_m"] > (0.008 if second_pass else 0.014) and st["turn_mean_deg"] > 0.5, st
+    # a loop: frames more than 30 apart at the same place and view, after the camera went away and came back
+    pairs = _revisits(p)
+    assert len(pairs) > 0
+    assert _excursion(p, pairs) > (0.4 if second_pass else 1.2)
     # the camera stays inside the rooms, in the furniture-free corridor, below the ceiling
     xyz = p[:, :3, 3]
     assert (xyz[:, 0] > 0.8).all() and (xyz[:, 0] < 7.2).all() and (np.abs(xyz[:, 1] - 1.8) < 0.75).all()
@@ -154,6 +172,32 @@ def test_default_path_has_revisits_and_gentle_motion():
     r = p[:, :3, :3]
     np.testing.assert_allclose(np.einsum("nji,njk->nik", r, r), np.broadcast_to(np.eye(3), r.shape), atol=1e-9)
     assert np.allclose(np.linalg.det(r), 1.0)
+
+
+@pytest.mark.parametrize("speed,turn_rate", [(0.01, 1.0), (0.03, 3.0), (0.08, 10.0)])
+@pytest.mark.parametrize("second_pass", [False, True])
+def test_path_respects_the_motion_caps(speed, turn_rate, second_pass):
+    p = camera_path(SceneLayout(rooms=2), 300, second_pass=second_pass, speed=speed, turn_rate_deg=turn_rate)
+    st = motion_stats(p)
+    assert st["step_max_m"] <= speed + 1e-9 and st["turn_max_deg"] <= turn_rate, st
+    assert st["step_max_m"] > 0.95 * speed  # it walks at the given speed, not slower
+    assert len(_revisits(p)) > 0
+
+
+def test_fast_preset_is_fast_and_covers_the_rooms():
+    from slc2.data.synth.path import FAST
+
+    p = camera_path(SceneLayout(rooms=2), 300, **FAST)
+    st = motion_stats(p)
+    assert st["step_mean_m"] > 0.07 and 5.0 < st["turn_max_deg"] <= 10.0, st
+    # the long loop goes through the doorway into the second room and comes back: a large loop
+    assert p[:, 0, 3].max() > 6.0 and _excursion(p, _revisits(p)) > 4.0
+
+
+def test_longer_sequences_walk_a_larger_loop():
+    short, long = (camera_path(SceneLayout(rooms=2), n) for n in (300, 900))
+    assert np.ptp(short[:, 0, 3]) < 2.0 and long[:, 0, 3].max() > 6.0  # through the doorway
+    assert motion_stats(long)["step_max_m"] <= 0.015 + 1e-9
 
 
 def test_written_sequence_has_a_revisit(synth_dir):
@@ -165,16 +209,18 @@ def test_written_sequence_has_a_revisit(synth_dir):
     assert ((d < 1.0) & (ang < 35.0) & (gap > 30)).any()
 
 
-def test_second_pass_reverses():
-    p = camera_path(SceneLayout(), 200, second_pass=True)
-    a, b = p[:100, :3, 3], p[100:, :3, 3]
-    np.testing.assert_allclose(a[0], b[0], atol=1e-9)  # both laps start at the same place
-    fa, fb = p[1, :3, 3] - p[0, :3, 3], p[101, :3, 3] - p[100, :3, 3]
-    assert np.dot(fa, fb) < 0  # ... and leave it in opposite directions
-    # the camera looks where it goes in both laps (on average)
-    for lap in (slice(0, 99), slice(100, 199)):
-        mv = np.diff(p[lap, :3, 3], axis=0)
-        assert np.mean(np.sum(mv * p[lap, :3, 2][:-1], axis=1)) > 0
+def test_second_pass_turns_around_smoothly_and_retraces():
+    p = camera_path(SceneLayout(), 300, second_pass=True)
+    view_x = p[:, 0, 2]  # camera z axis along the row of rooms
+    assert (view_x[:60] > 0.8).all() and (view_x[-60:] < -0.8).all()  # looks ahead, then back
+    # the turn through 180 degrees is spread over many frames, never more than the cap per frame
+    turning = np.where(np.abs(view_x) < 0.7)[0]
+    assert turning.max() - turning.min() > 60
+    assert motion_stats(p[turning.min() - 5:turning.max() + 5])["turn_max_deg"] <= 1.5
+    # the reverse pass walks the same loop: every later position is on the forward pass's path
+    fwd, rev = p[:turning.min(), :3, 3], p[turning.max():, :3, 3]
+    gap = np.linalg.norm(rev[:, None, :2] - fwd[None, :, :2], axis=-1).min(axis=1)
+    assert gap.max() < 0.02, gap.max()
 
 
 def test_noise_changes_depth_within_model(tmp_path):
@@ -262,6 +308,33 @@ def test_cli(tmp_path, capsys):
     assert main(["synth", "--out", str(tmp_path / "y"), "--noise", "max_depth=0"]) == 2
     assert "max_depth" in capsys.readouterr().err
     assert not (tmp_path / "y").exists()
+
+
+def test_cli_motion_options(tmp_path, capsys):
+    from slc2.cli import main
+
+    def config(*opts):
+        out = tmp_path / "-".join(opts or ("default",))
+        assert main(["synth", "--out", str(out), "--frames", "3", "--size", "32x24", "--quiet", *opts]) == 0
+        return json.loads((out / "scene.json").read_text())["generator"]["config"]
+
+    c = config()
+    assert (c["speed"], c["turn_rate_deg"]) == (0.015, 1.5)
+    c = config("--fast")
+    assert (c["speed"], c["turn_rate_deg"]) == (0.08, 10.0)
+    c = config("--fast", "--speed", "0.05")
+    assert (c["speed"], c["turn_rate_deg"]) == (0.05, 10.0)
+    c = config("--turn-rate", "2")
+    assert (c["speed"], c["turn_rate_deg"]) == (0.015, 2.0)
+    capsys.readouterr()
+    for opt, value in (("--speed", "0"), ("--speed", "nan"), ("--speed", "0.6"), ("--turn-rate", "-1"),
+                       ("--turn-rate", "50")):
+        assert main(["synth", "--out", str(tmp_path / "bad"), opt, value]) == 2
+        err = capsys.readouterr().err
+        assert opt in err and "must be in (0," in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="speed <= 0.5"):
+        SynthConfig(speed=1.0).validate()
 
 
 def test_cli_unwritable_output_is_one_line_error(tmp_path):

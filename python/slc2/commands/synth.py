@@ -24,7 +24,15 @@ def register(sub) -> None:
     p.add_argument("--noise", default="none",
                    help="sensor noise: a preset (none, light, kinect) or key=value pairs among depth_sigma, "
                    "holes, grazing_deg, color_sigma, max_depth, e.g. 'depth_sigma=1,holes=0.01' (default none)")
-    p.add_argument("--second-pass", action="store_true", help="fly the second half of the frames in reverse")
+    p.add_argument("--second-pass", action="store_true",
+                   help="walk the loop, turn around smoothly, and walk it back looking the other way")
+    p.add_argument("--speed", type=float, default=None,
+                   help="most camera motion between two frames, m, in (0, 0.5] (default 0.015: handheld at 30 Hz; "
+                   "0.08 with --fast)")
+    p.add_argument("--turn-rate", type=float, default=None,
+                   help="most camera rotation between two frames, degrees, in (0, 45] (default 1.5; 10 with --fast)")
+    p.add_argument("--fast", action="store_true",
+                   help="fast-motion stress test: --speed 0.08 --turn-rate 10 unless given")
     p.add_argument("--ssaa", type=int, default=1, help="colour supersampling per axis (default 1)")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -60,13 +68,21 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..data.synth import SynthConfig, synthesize
+    from ..data.synth.path import FAST, HANDHELD
 
+    motion = dict(FAST if args.fast else HANDHELD)
+    for key, opt, value, top in (("speed", "--speed", args.speed, 0.5), ("turn_rate_deg", "--turn-rate",
+                                                                        args.turn_rate, 45.0)):
+        if value is not None:
+            if not 0.0 < value <= top:
+                raise CLIError(f"{opt}: must be in (0, {top:g}] per frame, got {value}")
+            motion[key] = value
     m = re.fullmatch(r"(\d+)[xX](\d+)", args.size.strip())
     if not m:
         raise CLIError(f"--size: expected WxH such as 320x240, got {args.size!r}")
     cfg = SynthConfig(seed=args.seed, rooms=args.rooms, frames=args.frames, width=int(m.group(1)),
                       height=int(m.group(2)), noise=parse_noise(args.noise), second_pass=args.second_pass,
-                      ssaa=args.ssaa)
+                      ssaa=args.ssaa, **motion)
     try:
         cfg.validate()
     except ValueError as exc:

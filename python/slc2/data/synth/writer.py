@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from ..imageio import write_color_jpg, write_depth_png, write_labels_png
-from .path import camera_path
+from .path import HANDHELD, camera_path
 from .render import PRESETS, Renderer, SensorNoise
 from .scene import CLASS_NAMES, SceneLayout, build_scene
 
 DEPTH_SCALE = 6553.5
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: handheld-speed camera path (speed, turn_rate_deg)
 
 
 @dataclass
@@ -44,7 +44,9 @@ class SynthConfig:
         width, height: image size (pixels).
         hfov_deg: horizontal field of view; ``fx = fy``, principal point at the image centre.
         noise: sensor effects (``SensorNoise`` or a preset name: "none", "light", "kinect").
-        second_pass: the second half of the frames flies the lap in the opposite direction.
+        second_pass: walk the loop, turn around smoothly, walk it back looking the other way.
+        speed: the most the camera moves between two frames (m; handheld RGB-D at 30 Hz: 1-2 cm).
+        turn_rate_deg: the most the camera rotates between two frames (degrees; handheld: under 2).
         ssaa: colour supersampling per axis (1 = one ray per pixel).
         blur_sigma: lens blur of the colour images, pixels (0 = none).
         jpeg_quality: JPEG quality of the colour images.
@@ -59,6 +61,8 @@ class SynthConfig:
     hfov_deg: float = 80.0
     noise: SensorNoise | str = "none"
     second_pass: bool = False
+    speed: float = HANDHELD["speed"]
+    turn_rate_deg: float = HANDHELD["turn_rate_deg"]
     ssaa: int = 1
     blur_sigma: float = 0.5
     jpeg_quality: int = 95
@@ -78,6 +82,9 @@ class SynthConfig:
         if (not (20.0 <= self.hfov_deg <= 120.0) or self.ssaa < 1 or self.blur_sigma < 0
                 or not (1 <= self.jpeg_quality <= 100)):
             raise ValueError("need 20 <= hfov_deg <= 120, ssaa >= 1, blur_sigma >= 0, 1 <= jpeg_quality <= 100")
+        if not (0.0 < self.speed <= 0.5 and 0.0 < self.turn_rate_deg <= 45.0):
+            raise ValueError(f"need 0 < speed <= 0.5 m and 0 < turn_rate_deg <= 45 degrees per frame (got "
+                             f"{self.speed}, {self.turn_rate_deg})")
         # Depth is stored as uint16 at DEPTH_SCALE units per metre: farther readings would be clipped to the
         # largest code and come back as a wrong (too near) depth instead of "no measurement".
         top = 65535 / DEPTH_SCALE
@@ -186,7 +193,8 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         scene = build_scene(cfg.seed, layout)
-        poses = camera_path(layout, cfg.frames, second_pass=cfg.second_pass)
+        poses = camera_path(layout, cfg.frames, second_pass=cfg.second_pass, speed=cfg.speed,
+                            turn_rate_deg=cfg.turn_rate_deg)
         renderer = Renderer(scene, K, cfg.width, cfg.height, ssaa=cfg.ssaa, blur_sigma=cfg.blur_sigma)
         (tmp / "results").mkdir()
         (tmp / "semantic").mkdir()
