@@ -15,12 +15,23 @@ one lap plus 15 % (or, with ``second_pass``, lap + turnaround + reverse lap) tak
 Longer sequences get a larger loop, out through the doorways, up to the whole row of rooms; past that the camera
 walks several laps. Too few frames for even the smallest loop (0.5 m) end before the lap closes.
 
-Measured (``tests/test_data_synth.py::test_default_path_motion_is_handheld``, 2 rooms, 300 frames, the defaults
-speed 0.015 m and turn rate 1.5 degrees per frame): a 3.9 m loop in the middle of the first room (x 1.25-2.75 m);
-translation per frame mean 1.5 cm, max 1.5 cm; rotation mean 0.8, max 1.0 degrees; the lap closes at frame 259
-(frames 259-299 revisit 0-40). With ``second_pass``: a 1.1 m loop; translation mean 0.9, max 1.5 cm; rotation
-mean 1.0, max 1.45 degrees (the turnaround takes 130 frames, 84-214). The old path (one lap in 300 frames)
-moved 4.2 cm (8.3 cm with the second pass) and turned up to 9.5 degrees per frame, 170 degrees at the reverse.
+Measured (``benchmarks/bench_synth_motion.py``, figures in ``benchmarks/RESULTS.md``; 2 rooms, 300 frames, the
+defaults speed 0.015 m and turn rate 1.5 degrees per frame):
+
+- default: a 3.9 m loop in the middle of the first room (x 1.25-2.75 m, y 1.41-2.19 m); translation 1.5 cm
+  every frame; rotation mean 0.71, max 1.17 degrees per frame; the lap closes at frame 259, so frames 259-299
+  revisit frames 0-40 after a 1.5 m excursion.
+- ``second_pass``: a 1.3 m loop (x 1.76-2.24 m): the forward lap closes at frame 84, the turnaround slows the
+  camera over frames 88-205 (180 degrees at no more than 1.45 degrees per frame), the reverse lap is frames
+  205-299; translation mean 1.06, max 1.5 cm; rotation mean 0.95, max 1.45 degrees per frame.
+- ``FAST`` (0.08 m, 10 degrees; stress tests): the whole row of rooms (x 1.1-6.9 m), 8 cm per frame, rotation
+  mean 3.7, max 8.0 degrees per frame (9.7 with ``second_pass``).
+
+The first room is then the one the default sequence sees; the 2-room loop (12.5 m) needs about 970 frames at
+the default speed. 7-Scenes RedKitchen's ground truth moves 0.74 cm and turns 1.55 degrees per frame on average
+(max 3.6 cm, 2.2 degrees). The generator's previous path (version 1: one lap whatever the frame count) moved
+4.2 cm per frame (8.3 cm with the second pass), turned up to 9.5 degrees per frame and 170 degrees at the start
+of the reverse pass.
 """
 
 from __future__ import annotations
