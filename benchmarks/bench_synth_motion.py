@@ -1,8 +1,8 @@
 """Per-frame camera motion of the synthetic sequences (``slc2 synth`` path) next to a real handheld sequence.
 
 For each configuration: translation and rotation between consecutive frames (mean, 95th percentile, max), the
-loop's extent, the frame where the first lap closes (the first return within 3 cm of frame 0 after leaving it by 0.2 m), and the
-number of revisit pairs (frames more than 30 apart within 0.5 m and 30 degrees). The poses are those
+loop's extent, the frame where the first lap closes (the first return within 3 cm of frame 0 after leaving it
+by 0.2 m), and the number of revisit pairs (frames more than 30 apart within 0.5 m and 30 degrees). The poses are those
 ``slc2 synth`` writes to ``traj.txt`` (same function, same arguments). The reference is 7-Scenes RedKitchen's
 ground truth (1000 frames at 30 Hz), when present.
 

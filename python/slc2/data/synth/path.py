@@ -13,7 +13,10 @@ consecutive frames (yaw, pitch and roll together) at most ``turn_rate_deg``; the
 rotation would exceed the cap (the turnaround). The loop's size is chosen so that the walk fits the frames:
 one lap plus 15 % (or, with ``second_pass``, lap + turnaround + reverse lap) takes exactly ``frames`` frames.
 Longer sequences get a larger loop, out through the doorways, up to the whole row of rooms; past that the camera
-walks several laps. Too few frames for even the smallest loop (0.5 m) end before the lap closes.
+walks several laps. Too few frames for even the smallest loop (0.5 m) end before the lap closes; with
+``second_pass`` the 180-degree turnaround alone takes about ``180 / turn_rate_deg`` frames (120 at the default),
+so at the default rates the reverse lap is complete from about 200 frames on, and shorter sequences end during
+the turnaround or the reverse lap.
 
 Measured (``benchmarks/bench_synth_motion.py``, figures in ``benchmarks/RESULTS.md``; 2 rooms, 300 frames, the
 defaults speed 0.015 m and turn rate 1.5 degrees per frame):
@@ -38,6 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...geometry.se3 import rotation_angle_deg
 from .scene import SceneLayout
 
 #: Per-frame motion caps: handheld RGB-D at 30 Hz (the defaults), and a fast camera for stress tests (about the
@@ -109,6 +113,7 @@ class Loop:
 
 
 def _dense(n: int, length: float) -> int:
+    """Dense samples for ``length`` metres of walk: at least ``n``, at most 2 mm apart."""
     return max(n, int(np.ceil(length / 0.002)))
 
 
@@ -133,7 +138,10 @@ def _script(loop: Loop, laps_fwd: float, laps_bwd: float | None, height: float, 
     s, blend = np.concatenate(parts_s), np.concatenate(parts_b)
     xy = loop.xy(s)
     u = np.mod(s, P) / P  # lap phase: every channel is periodic in it
-    cycles = lambda wavelength: max(1, int(round(P / wavelength)))  # noqa: E731
+
+    def cycles(wavelength: float) -> int:  # whole cycles per lap, so the lap closes on the same view
+        return max(1, int(round(P / wavelength)))
+
     ahead = np.arctan2(loop.cy - xy[:, 1], loop.xc + look_ahead - xy[:, 0])
     behind = np.arctan2(loop.cy - xy[:, 1], loop.xc - look_ahead - xy[:, 0])
     behind = ahead + np.mod(behind - ahead, 2 * np.pi)  # turn left through +pi
@@ -150,8 +158,7 @@ def _timing(d: dict[str, np.ndarray], speed: float, turn_rate: float) -> np.ndar
     xyz = np.stack([d["x"], d["y"], d["z"]], -1)
     dist = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
     r = _rotations(d["yaw"], d["pitch"], d["roll"])
-    rel = np.einsum("nji,njk->nik", r[:-1], r[1:])
-    ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    ang = np.radians(rotation_angle_deg(np.einsum("nji,njk->nik", r[:-1], r[1:])))
     return np.concatenate([[0.0], np.cumsum(np.maximum(dist / speed, ang / turn_rate))])
 
 
@@ -222,7 +229,6 @@ def motion_stats(poses: np.ndarray) -> dict[str, float]:
     """Per-frame motion of ``poses [N, 4, 4]``: mean and max translation (m) and rotation (degrees) between
     consecutive frames."""
     step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    rel = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
-    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+    ang = rotation_angle_deg(np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3]))
     return {"step_mean_m": float(step.mean()), "step_max_m": float(step.max()),
             "turn_mean_deg": float(ang.mean()), "turn_max_deg": float(ang.max())}
