@@ -209,6 +209,22 @@ def test_written_sequence_has_a_revisit(synth_dir):
     assert ((d < 1.0) & (ang < 35.0) & (gap > 30)).any()
 
 
+def test_default_second_pass_sequence_sees_geometry(tmp_path):
+    """The demo's sequence (300 frames, second pass), written small: every pixel has depth, nothing is too near
+    (the camera stays in free space), and scene.json records the motion caps."""
+    out = synthesize(tmp_path / "seq", SynthConfig(seed=1, frames=300, width=40, height=30, second_pass=True))
+    ds = open_dataset(out)
+    near = []
+    for t in range(0, 300, 10):
+        f = ds[t]
+        assert (f.depth > 0).all(), t
+        near.append(f.depth.min())
+    assert min(near) > 0.5, min(near)
+    cfg = json.loads((out / "scene.json").read_text())["generator"]["config"]
+    assert (cfg["speed"], cfg["turn_rate_deg"], cfg["second_pass"]) == (0.015, 1.5, True)
+    assert motion_stats(ds.poses())["turn_max_deg"] <= 1.5
+
+
 def test_second_pass_turns_around_smoothly_and_retraces():
     p = camera_path(SceneLayout(), 300, second_pass=True)
     view_x = p[:, 0, 2]  # camera z axis along the row of rooms
