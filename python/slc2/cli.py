@@ -10,7 +10,7 @@ import sys
 from ._version import __version__
 
 # Order is the order shown in --help.
-COMMANDS = ["demo", "info", "synth", "eval", "pgo"]
+COMMANDS = ["demo", "run", "info", "synth", "eval", "pgo"]
 
 
 class CLIError(Exception):

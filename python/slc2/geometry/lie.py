@@ -198,13 +198,24 @@ def pose7_inverse(a: torch.Tensor) -> torch.Tensor:
 def se3_exp_matrix(xi: torch.Tensor) -> torch.Tensor:
     """Twists ``[..., 6]`` (rho, phi) to homogeneous matrices ``[..., 4, 4]`` (``Exp`` of SE(3)).
 
-    The SLAM perturbs a pose on the right, ``c2w = c2w0 @ se3_exp_matrix(xi)``, so ``xi`` is a motion in the
-    camera frame (metres, radians).
+    Closed form: ``R = I + a K + b K^2``, ``t = (I + b K + c K^2) rho`` with ``K = skew(phi)``,
+    ``a = sin(th)/th``, ``b = (1 - cos(th))/th^2``, ``c = (th - sin(th))/th^3`` (Taylor series near 0). Written
+    with few ops because tracking calls it every iteration. The SLAM perturbs a pose on the right,
+    ``c2w = c2w0 @ se3_exp_matrix(xi)``, so ``xi`` is a motion in the camera frame (metres, radians).
     """
     rho, phi = xi[..., :3], xi[..., 3:]
-    rot = so3_exp(phi)
-    t = (so3_left_jacobian(phi) @ rho[..., None])
-    top = torch.cat([rot, t], dim=-1)
-    bottom = torch.zeros(xi.shape[:-1] + (1, 4), dtype=xi.dtype, device=xi.device)
-    bottom[..., 0, 3] = 1.0
-    return torch.cat([top, bottom], dim=-2)
+    th2 = (phi * phi).sum(-1, keepdim=True)[..., None]
+    small = th2 < _SMALL**2
+    th2s = th2.clamp_min(_SMALL**2)
+    th = th2s.sqrt()
+    sin, cos = torch.sin(th), torch.cos(th)
+    a = torch.where(small, 1.0 - th2 / 6.0, sin / th)
+    b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - cos) / th2s)
+    c = torch.where(small, 1.0 / 6.0 - th2 / 120.0, (th - sin) / (th2s * th))
+    k = skew(phi)
+    k2 = k @ k
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
+    rot = eye + a * k + b * k2
+    t = (eye + b * k + c * k2) @ rho[..., None]
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=xi.dtype, device=xi.device).expand(xi.shape[:-1] + (1, 4))
+    return torch.cat([torch.cat([rot, t], dim=-1), bottom], dim=-2)

@@ -54,7 +54,7 @@ import torch
 from ..geometry.camera import intrinsics_params, project_points, transform_points
 from ..geometry.se3 import invert_pose
 
-__all__ = ["Mesh", "extract_mesh", "grid_shape", "visible_points", "label_colors", "write_ply"]
+__all__ = ["Mesh", "cull_to_depth", "extract_mesh", "grid_shape", "visible_points", "label_colors", "write_ply"]
 
 _MAX_GRID_POINTS = 2**31 - 1  # faces are int32, and beyond this a grid does not fit in memory anyway
 _INDEX_BLOCK = 2**20  # flat grid indices gathered per block, so index arrays stay bounded
@@ -161,6 +161,44 @@ def _visible(points: np.ndarray, parsed: list, max_view_depth: float | None) -> 
             ok &= z <= max_view_depth
         seen[todo[ok]] = True
     return seen
+
+
+def cull_to_depth(mesh: Mesh, views: Sequence, depths: Sequence[np.ndarray], margin: float) -> Mesh:
+    """Keep the faces whose vertices some view *observed*: inside its image, in front of the camera, on a
+    pixel with valid depth ``d > 0`` and no farther than ``d + margin`` (so space hidden behind the observed
+    surface, which the map never learnt, is dropped; free space in front of it is kept).
+
+    Args:
+        mesh: the mesh (colours and labels follow the kept vertices).
+        views: ``(K [3, 3], c2w [4, 4], (H, W))`` each, as for :func:`extract_mesh`.
+        depths: ``float32 [H, W]`` metres per view (0 invalid), nearest-pixel lookup.
+        margin: metres behind the observed depth still counted as observed (e.g. the SDF truncation).
+    """
+    if len(views) != len(depths):
+        raise ValueError(f"cull_to_depth: {len(views)} views but {len(depths)} depth maps")
+    parsed = _parse_views(views, None)
+    pts = np.asarray(mesh.vertices, dtype=np.float64)
+    seen = np.zeros(len(pts), bool)
+    for (_fx, _fy, _cx, _cy, K, _c2w, w2c, h, w), depth in zip(parsed, depths):
+        todo = np.flatnonzero(~seen)
+        if not len(todo):
+            break
+        uv, z = project_points(transform_points(pts[todo], w2c), K)
+        u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.zeros(len(todo))
+        d[ok] = np.asarray(depth)[v[ok], u[ok]]
+        ok &= (d > 0) & (z <= d + margin)
+        seen[todo[ok]] = True
+    faces = mesh.faces[seen[mesh.faces].all(axis=1)]
+    used = np.zeros(len(pts), bool)
+    used[faces.reshape(-1)] = True
+    verts, faces = _compact(mesh.vertices, faces)
+    return Mesh(
+        vertices=verts, faces=faces.astype(np.int32),
+        colors=None if mesh.colors is None else mesh.colors[used],
+        labels=None if mesh.labels is None else mesh.labels[used],
+    )
 
 
 def _frustum_planes(view: tuple, far: float) -> np.ndarray:

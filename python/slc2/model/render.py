@@ -14,7 +14,8 @@ def sdf_to_weights(sdf: torch.Tensor, t: torch.Tensor, sharpness: float, truncat
     """Rendering weights from SDF samples.
 
     ``w = sigmoid(s / sharpness) * sigmoid(-s / sharpness)``, zeroed beyond ``truncation`` metres past the
-    first sign change (so surfaces behind the first one do not bleed through), normalised per ray.
+    first entry into a surface (positive to non-positive SDF), so surfaces behind the first one do not
+    bleed through; normalised per ray.
 
     Args:
         sdf: ``[R, S]`` SDF at the samples, truncation units.
@@ -26,7 +27,9 @@ def sdf_to_weights(sdf: torch.Tensor, t: torch.Tensor, sharpness: float, truncat
         ``[R, S]`` weights summing to 1 per ray (0 for a ray whose weights all vanish).
     """
     w = torch.sigmoid(sdf / sharpness) * torch.sigmoid(-sdf / sharpness)
-    crossing = (sdf[:, 1:] * sdf[:, :-1]) < 0
+    # The first entry into a surface (free space to non-positive). Co-SLAM tests ``s_k * s_k+1 < 0``, which
+    # misses a sample that lands exactly on the surface (s = 0) and also fires on exits.
+    crossing = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
     # argmax of a bool row is the first crossing; a ray without a crossing gets index 0.
     first = torch.argmax(crossing.to(torch.uint8), dim=1, keepdim=True)
     has = crossing.any(dim=1, keepdim=True)

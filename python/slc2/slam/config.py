@@ -125,13 +125,16 @@ class SLAMConfig:
     """The whole SLAM configuration (a preset plus overrides).
 
     Attributes:
-        scale: image downscale factor applied when the dataset is opened.
+        scale: image downscale factor applied when the dataset is opened (used when ``image_width`` is 0).
+        image_width: downscale every sequence to about this width in pixels (never upscales); 0 = use
+            ``scale``. The ``cpu`` preset's 160 gives 160x120 for 7-Scenes (640x480) and the synthetic world.
         truncation: SDF truncation band, metres.
         sharpness: rendering sigmoid scale (truncation units).
         checkpoint_every: frames between checkpoints (0: only at the end).
     """
 
     scale: float = 1.0
+    image_width: int = 0
     truncation: float = 0.1
     sharpness: float = 0.1
     checkpoint_every: int = 100
@@ -147,6 +150,7 @@ class SLAMConfig:
 # Keys whose range is checked beyond their type: (predicate, description).
 _RANGES = {
     "scale": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "image_width": (lambda v: v >= 0, ">= 0"),
     "truncation": (lambda v: v > 0, "> 0"),
     "sharpness": (lambda v: v > 0, "> 0"),
     "checkpoint_every": (lambda v: v >= 0, ">= 0"),

@@ -7,11 +7,12 @@ test runs the whole system on a dataset whose every GT access raises.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from ..data.frame import Frame
 
 
 class SLAMView:
@@ -58,9 +59,11 @@ class SLAMView:
         pose = self._ds[0].pose
         return None if pose is None else np.asarray(pose, np.float64)
 
-    def __getitem__(self, i: int):
+    def __getitem__(self, i: int) -> Frame:
         f = self._ds[i]
-        return dataclasses.replace(f, pose=None)
+        # A new Frame from the sensor fields only: the GT pose is never even read.
+        return Frame(index=f.index, timestamp=f.timestamp, rgb=f.rgb, depth=f.depth, K=f.K,
+                     semantics=f.semantics, pose=None, source_index=f.source_index)
 
 
 @dataclass

@@ -16,7 +16,7 @@ import torch
 from ..geometry.camera import backproject_depth, transform_points
 from ..model.field import FieldConfig, SceneField
 from .config import SLAMConfig
-from .frames import FrameTensors, SLAMView, to_tensors
+from .frames import FrameError, FrameTensors, SLAMView, to_tensors
 from .keyframes import KeyframeStore
 from .mapper import bundle_adjust, make_map_optimizer
 from .tracker import track_frame
@@ -63,12 +63,15 @@ class SLAM:
         self.store = KeyframeStore(cfg.mapping.store_fraction, cfg.mapping.store_max_rays)
         self.kf_poses = torch.empty(0, 4, 4)
         self.kf_frames: list[int] = []
+        self.kf_depths: list[torch.Tensor] = []  # each keyframe's depth map (mesh culling, overlap tests)
         self.frame_kf: list[int] = []  # keyframe id each processed frame is anchored to
         self.rel_poses: list[torch.Tensor] = []  # pose of each frame relative to its keyframe
         self.track_log: list[dict] = []
         self.bounds_source = ""
         self.timer = PhaseTimer()
         self.next_frame = 0
+        self.frame_ids: list[int] = []  # dataset index of each processed frame
+        self.skipped: list[tuple[int, str]] = []
 
     # ------------------------------------------------------------------ poses
     def pose(self, i: int) -> torch.Tensor:
@@ -115,26 +118,42 @@ class SLAM:
         self.map_opt = make_map_optimizer(self.field, self.cfg.mapping)
 
     # ------------------------------------------------------------------ one frame
-    def step(self) -> dict:
-        """Process the next frame; returns its tracking record."""
-        i = self.next_frame
+    def step(self, skip_bad: bool = False) -> dict | None:
+        """Process the next dataset frame; returns its tracking record (None when it was skipped).
+
+        A frame that cannot be used (unreadable pixels, NaN or negative depth, no valid depth) raises
+        :class:`FrameError` naming it, or with ``skip_bad`` is recorded in ``skipped`` and left out of the
+        trajectory (never renumbered: outputs carry each frame's own timestamp and index).
+        """
+        from ..data.errors import DatasetError
+
+        d = self.next_frame
+        self.next_frame = d + 1
         t0 = time.perf_counter()
-        raw = self.view[i]
-        ft = to_tensors(raw, self.device)
-        if self.kf_poses.dtype != torch.float32:
-            self.kf_poses = self.kf_poses.float()
+        try:
+            raw = self.view[d]
+            ft = to_tensors(raw, self.device)
+        except (DatasetError, FrameError) as exc:
+            if not skip_bad or (d == 0):
+                raise FrameError(str(exc)) from None
+            self.skipped.append((self.view.source_index(d), str(exc)))
+            return None
         self.timer.add("read", time.perf_counter() - t0)
         cfg = self.cfg
+        i = len(self.frame_ids)
+        self.frame_ids.append(d)
         if i == 0:
-            first = self.view.first_pose()
+            first = self.view.first_pose() if d == 0 else None
+            if self.view.align_first_gt and first is None:
+                raise FrameError(f"frame {d}: --align-first-gt but frame 0 has no valid ground-truth pose")
             c2w0 = first if first is not None else np.eye(4)
             self._init_map(raw, c2w0)
             pose = torch.as_tensor(c2w0, dtype=torch.float32)
-            self._add_keyframe(ft, pose, i)
+            self._add_keyframe(ft, pose, d)
             t1 = time.perf_counter()
             self.kf_poses, loss = self._ba(ft, pose, cfg.mapping.first_iters, optimize_poses=False)
             self.timer.add("map", time.perf_counter() - t1)
-            rec = {"frame": 0, "loss": loss, "iters": 0}
+            rec = {"frame": d, "loss": loss, "iters": 0}
         else:
             t1 = time.perf_counter()
             prev = self.pose(i - 1)
@@ -146,23 +165,23 @@ class SLAM:
                               cfg.truncation, self.gen)
             pose = res.c2w
             self.timer.add("track", time.perf_counter() - t1)
-            rec = {"frame": i, "loss": res.loss, "first_loss": res.first_loss, "iters": res.iters}
+            rec = {"frame": d, "loss": res.loss, "first_loss": res.first_loss, "iters": res.iters}
             t2 = time.perf_counter()
-            if i % cfg.mapping.keyframe_every == 0:
-                self._add_keyframe(ft, pose, i)
+            if d % cfg.mapping.keyframe_every == 0:
+                self._add_keyframe(ft, pose, d)
             else:
                 self._anchor(pose)
             self.timer.add("keyframe", time.perf_counter() - t2)
-            if i % cfg.mapping.map_every == 0 and cfg.mapping.iters:
+            if d % cfg.mapping.map_every == 0 and cfg.mapping.iters:
                 t3 = time.perf_counter()
                 self.kf_poses, _ = self._ba(ft, self.pose(i), cfg.mapping.iters, cfg.mapping.optimize_poses)
                 self.timer.add("map", time.perf_counter() - t3)
         self.track_log.append(rec)
-        self.next_frame = i + 1
         return rec
 
     def _add_keyframe(self, ft: FrameTensors, pose: torch.Tensor, i: int) -> None:
         self.store.add(ft, len(self.kf_frames), self.gen)
+        self.kf_depths.append(ft.depth.cpu())
         self.kf_poses = torch.cat([self.kf_poses, pose[None].float()])
         self.kf_frames.append(i)
         self.frame_kf.append(len(self.kf_frames) - 1)
@@ -185,6 +204,8 @@ class SLAM:
         """Everything needed to continue bit for bit (tensors and plain Python only: ``weights_only`` loads)."""
         return {
             "next_frame": self.next_frame,
+            "frame_ids": list(self.frame_ids),
+            "skipped": [list(x) for x in self.skipped],
             "field": self.field.state_dict(),
             "field_cfg": dict(self.field.cfg.__dict__),
             "bounds": torch.as_tensor(self.field.bounds),
@@ -193,6 +214,7 @@ class SLAM:
             "store": self.store.state_dict(),
             "kf_poses": self.kf_poses,
             "kf_frames": list(self.kf_frames),
+            "kf_depths": torch.stack(self.kf_depths) if self.kf_depths else torch.empty(0),
             "frame_kf": list(self.frame_kf),
             "rel_poses": torch.stack(self.rel_poses) if self.rel_poses else torch.empty(0, 4, 4),
             "gen": self.gen.get_state(),
@@ -209,6 +231,7 @@ class SLAM:
         self.store.load_state_dict(s["store"])
         self.kf_poses = s["kf_poses"]
         self.kf_frames = list(s["kf_frames"])
+        self.kf_depths = list(s["kf_depths"].unbind(0)) if len(s["kf_frames"]) else []
         self.frame_kf = list(s["frame_kf"])
         self.rel_poses = list(s["rel_poses"].unbind(0))
         self.gen.set_state(s["gen"])
@@ -217,3 +240,5 @@ class SLAM:
         self.timer.seconds = dict(s["phases"])
         self.bounds_source = s["bounds_source"]
         self.next_frame = int(s["next_frame"])
+        self.frame_ids = list(s["frame_ids"])
+        self.skipped = [tuple(x) for x in s["skipped"]]

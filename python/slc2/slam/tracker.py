@@ -79,7 +79,7 @@ def track_frame(
             c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
             batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
             loss, _ = batch_loss(field, batch, frame.K, c2w, sampling, weights, sharpness, truncation, semantics=False)
-            value = float(loss)
+            value = float(loss.detach())
             if first is None:
                 first = value
             if value < best_loss:

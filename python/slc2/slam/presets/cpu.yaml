@@ -1,6 +1,7 @@
 # Tuned for 2 CPU cores: ~160x120 images, fewer rays and samples, larger tracking steps with extra iterations
 # when the loss stays high (fast motion). Speed levers that change the method live here, never in `paper`.
-scale: 0.25
+scale: 1.0
+image_width: 160
 truncation: 0.1
 sharpness: 0.1
 checkpoint_every: 100

@@ -1,6 +1,7 @@
 # Co-SLAM's Replica/ScanNet settings (Wang et al., CVPR 2023) with SLC2-SLAM's semantic weight, at full
 # resolution. Keep these numerics unchanged: this preset is the one comparable with the papers.
 scale: 1.0
+image_width: 0
 truncation: 0.1
 sharpness: 0.1
 checkpoint_every: 200

@@ -1,0 +1,109 @@
+"""``slc2 run``: the SLAM on an RGB-D sequence (tracking, mapping, mesh), writing a run folder."""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the SLAM on an RGB-D sequence",
+        description="Track the camera and reconstruct the scene of an RGB-D sequence (7-Scenes, Replica, "
+        "ScanNet, TUM or slc2's synthetic layout). Writes trajectory.txt (TUM), keyframes.txt, mesh.ply, "
+        "mesh_semantic.ply (with semantics), config.yaml, trajectory.png, run.json, metrics.json (with "
+        "ground truth) and checkpoint.pt into --out. Ground truth is never read by the SLAM itself (except "
+        "frame 0's pose under --align-first-gt); it is used afterwards for metrics.json.",
+    )
+    p.add_argument("dataset", help="sequence folder")
+    p.add_argument("--kind", default=None, help="dataset reader (7scenes, replica, scannet, tum, synth); default: detected")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"],
+                   help="configuration preset: cpu (2 cores, ~160x120) or paper (Co-SLAM's settings, GPU) (cpu)")
+    p.add_argument("--config", metavar="FILE", help="YAML file overriding preset keys (unknown keys are errors)")
+    p.add_argument("--out", default="out/run", help="output folder (out/run); must be empty or absent unless --resume/--overwrite")
+    p.add_argument("--frames", metavar="A:B", default=None,
+                   help="process frames A (inclusive) to B (exclusive) of the sequence; A: or :B allowed (all)")
+    p.add_argument("--no-loop", action="store_true",
+                   help="disable loop closure (loop closure is not part of this release yet: runs are loop-free)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (cpu)")
+    p.add_argument("--align-first-gt", action="store_true",
+                   help="start at frame 0's ground-truth pose (the only GT the SLAM may read) instead of identity")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (0); CPU runs are deterministic")
+    p.add_argument("--resume", metavar="DIR", default=None,
+                   help="continue the run in DIR from its last checkpoint (same dataset; its config is reused)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    p.add_argument("--skip-bad-frames", action="store_true",
+                   help="skip frames that cannot be used (listed in run.json 'skipped') instead of stopping")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (0: torch's default; 1 is fastest on a busy 2-core machine)")
+    p.add_argument("--no-mesh", action="store_true", help="skip mesh extraction at the end")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def parse_frames(text: str | None) -> tuple[int, int | None]:
+    """``"A:B"`` -> ``(A, B)``; either side may be empty."""
+    from ..cli import CLIError
+
+    if text is None:
+        return 0, None
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise CLIError(f"--frames: expected A:B (e.g. 0:300), got {text!r}")
+    try:
+        a = int(parts[0]) if parts[0] else 0
+        b = int(parts[1]) if parts[1] else None
+    except ValueError:
+        raise CLIError(f"--frames: expected integers A:B, got {text!r}") from None
+    if a < 0 or (b is not None and b <= a):
+        raise CLIError(f"--frames: need 0 <= A < B, got {text!r}")
+    return a, b
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..cli import CLIError
+
+    frames = parse_frames(args.frames)
+    if args.threads < 0:
+        raise CLIError(f"--threads: must be >= 0, got {args.threads}")
+    if not Path(args.dataset).exists():
+        raise CLIError(f"{args.dataset}: dataset folder not found")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise CLIError("--device cuda: no CUDA device is available to torch")
+    out = Path(args.resume) if args.resume else Path(args.out)
+    if not args.resume and out.exists():
+        if not out.is_dir():
+            raise CLIError(f"--out {out}: exists and is not a folder")
+        if any(out.iterdir()) and not args.overwrite:
+            raise CLIError(f"--out {out}: folder is not empty (use --overwrite, --resume {out}, or another --out)")
+
+    from ..data.errors import DatasetError
+    from ..slam.config import ConfigError
+    from ..slam.frames import FrameError
+    from ..slam.run import RunError, RunOptions, run_slam
+
+    opts = RunOptions(
+        dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
+        device=args.device, seed=args.seed, align_first_gt=args.align_first_gt, resume=bool(args.resume),
+        skip_bad_frames=args.skip_bad_frames, threads=args.threads, quiet=args.quiet, mesh=not args.no_mesh,
+    )
+    try:
+        rep = run_slam(opts)
+    except (ConfigError, DatasetError, FrameError, RunError) as exc:
+        raise CLIError(str(exc)) from None
+    except OSError as exc:
+        raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
+    line = f"{rep['frames']} frames in {rep['seconds']:.1f} s ({rep['fps']:.2f} fps)"
+    m = rep.get("metrics")
+    if m:
+        line += f", ATE {m['ate_rmse_cm']:.2f} cm"
+        if "mesh" in m:
+            mm = m["mesh"]
+            line += f", mesh acc {mm['accuracy_cm']:.2f} cm comp {mm['completion_cm']:.2f} cm ({mm['completion_ratio_pct']:.1f} % < 5 cm)"
+    print(f"{line}; results in {out}", file=sys.stderr if args.quiet else sys.stdout)
+    return 0

@@ -1,0 +1,308 @@
+"""A whole run into a folder: the SLAM over a sequence, then the outputs, metrics and checkpoints.
+
+Folder contents (every file written under a temp name, then renamed, so an interrupted run leaves complete
+files only): ``config.yaml`` (resolved configuration), ``checkpoint.pt`` (every ``checkpoint_every`` frames
+and at the end; ``--resume`` continues from it), and at the end ``trajectory.txt`` (TUM), ``keyframes.txt``,
+``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json`` and, with ground truth,
+``metrics.json``.
+
+Ground truth is read only here, after the SLAM has finished, for ``metrics.json`` and the plot.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import resource
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from .._atomic import atomic_path, atomic_write
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import SLAMConfig, config_to_dict, load_config
+from .frames import SLAMView
+from .system import SLAM
+
+__all__ = ["RunOptions", "run_slam", "RunError"]
+
+
+class RunError(ValueError):
+    """A run that cannot start or continue (message names the file, folder or option)."""
+
+
+@dataclass
+class RunOptions:
+    """Options of :func:`run_slam` (the ``slc2 run`` flags).
+
+    Attributes:
+        dataset: sequence folder. kind: reader kind or None (detected).
+        out: output folder.
+        preset, config: configuration preset and optional YAML override file.
+        frames: ``(start, stop)`` of the sequence (stop exclusive, None = to the end).
+        device: ``"cpu"`` or ``"cuda"``. seed: seeds all randomness.
+        align_first_gt: start from frame 0's ground-truth pose (the only GT the SLAM may read).
+        resume: continue the run in ``out`` from its checkpoint.
+        skip_bad_frames: skip (and name in run.json) frames that cannot be used, instead of stopping.
+        threads: torch CPU threads (0: torch's default).
+        quiet: no progress output.
+        mesh: extract the mesh at the end.
+    """
+
+    dataset: str
+    out: str = "out/run"
+    kind: str | None = None
+    preset: str = "cpu"
+    config: str | None = None
+    frames: tuple[int, int | None] = (0, None)
+    device: str = "cpu"
+    seed: int = 0
+    align_first_gt: bool = False
+    resume: bool = False
+    skip_bad_frames: bool = False
+    threads: int = 0
+    quiet: bool = False
+    mesh: bool = True
+
+
+class Progress:
+    """One status line on stderr: a live bar on a terminal, a line every ``every`` frames otherwise."""
+
+    def __init__(self, total: int, quiet: bool, every: int = 25) -> None:
+        self.total, self.quiet, self.every = total, quiet, every
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+
+    def update(self, done: int, loss: float | None) -> None:
+        if self.quiet or (not self.tty and done % self.every and done != self.total):
+            return
+        fps = done / max(time.perf_counter() - self.t0, 1e-9)
+        frac = done / max(self.total, 1)
+        bar = "#" * int(30 * frac)
+        loss_s = "" if loss is None else f" loss {loss:.4f}"
+        line = f"[slc2 run] [{bar:<30s}] frame {done}/{self.total} {fps:.2f} fps{loss_s}"
+        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.tty and not self.quiet:
+            print(file=sys.stderr, flush=True)
+
+
+def log(msg: str, quiet: bool = False) -> None:
+    if not quiet:
+        print(f"[slc2 run] {msg}", file=sys.stderr, flush=True)
+
+
+def _open(opts: RunOptions, cfg: SLAMConfig):
+    from ..data import open_dataset
+
+    start, stop = opts.frames
+    max_frames = None if stop is None else stop - start
+    scale = cfg.scale
+    if cfg.image_width:
+        width = open_dataset(opts.dataset, kind=opts.kind, check="exists", max_frames=1).size[1]
+        scale = min(1.0, cfg.image_width / width)
+    return open_dataset(
+        opts.dataset, kind=opts.kind, scale=scale, start=start, max_frames=max_frames,
+        on_bad_frame="skip" if opts.skip_bad_frames else "error",
+    )
+
+
+def _write_poses(path: Path, stamps: np.ndarray, poses: np.ndarray, extra: list[str] | None = None) -> None:
+    from ..geometry.se3 import pose_to_tq
+
+    t, q = pose_to_tq(poses)
+    lines = []
+    for k in range(len(stamps)):
+        pre = f"{extra[k]} " if extra else ""
+        lines.append(pre + " ".join(f"{v:.9f}" for v in [stamps[k], *t[k], *q[k]]))
+    head = "# frame source_index timestamp tx ty tz qx qy qz qw\n" if extra else "# timestamp tx ty tz qx qy qz qw\n"
+    atomic_write(path, head + "\n".join(lines) + "\n")
+
+
+def _versions() -> dict:
+    from .._version import __version__
+
+    return {"slc2": __version__, "torch": torch.__version__, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def _backends() -> dict:
+    from .. import _backend
+
+    rep = _backend.report()
+    return {fam: b["default"] for fam, b in rep["backends"].items()}
+
+
+def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
+    """Marching cubes on the SDF inside the keyframes' frusta, culled to what their depth observed, coloured
+    by ColorNet (and labelled by SemNet) at the final vertices."""
+    from ..model.mesh import cull_to_depth, extract_mesh, label_colors, write_ply
+
+    field = slam.field
+    h, w = slam.view.size
+    views = [(slam.view.K, p, (h, w)) for p in slam.kf_poses.double().numpy()]
+    with torch.no_grad():
+        mesh = extract_mesh(lambda x: field.sdf(x.float()), field.bounds, cfg.mesh.voxel_size, views=views,
+                            max_view_depth=cfg.sampling.far)
+        mesh = cull_to_depth(mesh, views, [d.numpy() for d in slam.kf_depths], margin=cfg.truncation)
+        heads = [field(torch.from_numpy(c).float()) for c in np.array_split(mesh.vertices, max(1, len(mesh.vertices) // 65536 + 1))]
+    if len(mesh.vertices):
+        rgb = torch.cat([o["rgb"] for o in heads]).numpy()
+        mesh.colors = np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+        if field.sem is not None:
+            mesh.labels = torch.cat([o["logits"].argmax(-1) for o in heads]).numpy().astype(np.int32)
+    write_ply(out / "mesh.ply", mesh)
+    info = {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
+    if field.sem is not None:
+        labels = mesh.labels if mesh.labels is not None else np.zeros(0, np.int32)
+        write_ply(out / "mesh_semantic.ply", mesh, colors=label_colors(labels))
+        info["semantic"] = True
+    return info
+
+
+def _plot_plain(path: Path, poses: np.ndarray) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
+    c = poses[:, :3, 3]
+    ax.plot(c[:, 0], c[:, 2], "r-", lw=1.0, label="estimate")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("trajectory (top-down, no ground truth)")
+    ax.legend(loc="best", fontsize=8)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+
+
+def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_path: Path | None, out: Path, quiet: bool) -> dict | None:
+    """ATE (and mesh metrics where the dataset has a GT mesh); None without GT poses."""
+    from ..eval.trajectory import Trajectory, evaluate_trajectory, plot_trajectory
+
+    gt_all = ds.poses()
+    if not np.isfinite(gt_all).all(axis=(1, 2)).any():
+        return None
+    gt = Trajectory(ds.timestamps(), gt_all, source=str(ds.info.root))
+    est = Trajectory(stamps, poses, source="estimate")
+    ev = evaluate_trajectory(est, gt, align="se3")
+    un = evaluate_trajectory(est, gt, align="none")
+    m = {"ate_rmse_cm": ev.result.ate_rmse_m * 100.0, "ate_rmse_cm_unaligned": un.result.ate_rmse_m * 100.0,
+         "frames": int(ev.result.pairs)}
+    plot_trajectory(ev, out / "trajectory.png", title=f"ATE {m['ate_rmse_cm']:.2f} cm")
+    if mesh_path is not None and ds.info.mesh_path is not None and Path(ds.info.mesh_path).is_file():
+        from ..eval.datasets import Camera
+        from ..eval.mesh import CullConfig, evaluate_mesh, load_mesh
+
+        log("evaluating the mesh against the ground-truth mesh ...", quiet)
+        rec = load_mesh(mesh_path)
+        # The run's world is frame 0's camera (or GT's under --align-first-gt); frame 0's GT pose maps it to
+        # GT's world, as Co-SLAM's evaluation does (a trajectory fit is ill-posed on short, straight paths).
+        to_gt = gt_all[ids[0]] @ np.linalg.inv(poses[0])
+        rec.vertices = (rec.vertices @ to_gt[:3, :3].T + to_gt[:3, 3]).astype(rec.vertices.dtype)
+        cams = [Camera(ds.K, gt_all[i], ds.size) for i in ids[::10] if np.isfinite(gt_all[i]).all()]
+        res = evaluate_mesh(rec, ds.info.mesh_path, cull=CullConfig(cameras=cams))
+        m["mesh"] = res.to_json()
+    return m
+
+
+def run_slam(opts: RunOptions) -> dict:
+    """Run the SLAM as ``slc2 run`` does; returns ``run.json``'s content."""
+    out = Path(opts.out)
+    if opts.threads:
+        torch.set_num_threads(int(opts.threads))
+    if opts.resume:
+        ck = load_checkpoint(out)
+        meta = ck["meta"]
+        cfg = load_config(meta["preset"], overrides=meta["config"])
+        if meta["dataset"] != str(Path(opts.dataset).resolve()):
+            raise RunError(f"--resume: {out} is a run of {meta['dataset']}, not of {opts.dataset}")
+        opts.frames = tuple(meta["frames"])
+        opts.seed, opts.align_first_gt = int(meta["seed"]), bool(meta["align_first_gt"])
+        opts.skip_bad_frames, opts.preset = bool(meta["skip_bad_frames"]), meta["preset"]
+    else:
+        cfg = load_config(opts.preset, opts.config)
+    ds = _open(opts, cfg)
+    view = SLAMView(ds, align_first_gt=opts.align_first_gt)
+    slam = SLAM(view, cfg, seed=opts.seed, device=opts.device)
+    meta = {
+        "dataset": str(Path(opts.dataset).resolve()), "preset": opts.preset, "config": config_to_dict(cfg),
+        "frames": list(opts.frames), "seed": int(opts.seed), "align_first_gt": bool(opts.align_first_gt),
+        "skip_bad_frames": bool(opts.skip_bad_frames),
+    }
+    if opts.resume:
+        slam.load_state_dict(ck["state"])
+        log(f"resuming {out} at frame {slam.next_frame} of {len(ds)}", opts.quiet)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    n = len(ds)
+    log(f"{ds!r}, preset {opts.preset}, {n - slam.next_frame} frames to go, device {opts.device}", opts.quiet)
+    prog = Progress(n, opts.quiet)
+    wall0 = time.perf_counter()
+    every = cfg.checkpoint_every
+    done_before = slam.next_frame
+    while slam.next_frame < n:
+        rec = slam.step(skip_bad=opts.skip_bad_frames)
+        prog.update(slam.next_frame, None if rec is None else rec["loss"])
+        if every and slam.next_frame % every == 0 and slam.next_frame < n:
+            save_checkpoint(out, slam.state_dict(), meta)
+    poses = slam.poses()
+    ids = slam.frame_ids
+    all_stamps = ds.timestamps()
+    stamps = all_stamps[ids]
+    _write_poses(out / "trajectory.txt", stamps, poses)
+    wall = time.perf_counter() - wall0
+    prog.close()
+    kf_ids = list(slam.kf_frames)  # dataset indices of the keyframes
+    kf_extra = [f"{k} {ds.source_index(k)}" for k in kf_ids]
+    _write_poses(out / "keyframes.txt", all_stamps[kf_ids], slam.kf_poses.double().numpy(), kf_extra)
+    save_checkpoint(out, slam.state_dict(), meta)
+    phases = dict(slam.timer.seconds)
+    mesh_info = None
+    if opts.mesh and cfg.mesh.enabled:
+        t = time.perf_counter()
+        log("extracting the mesh ...", opts.quiet)
+        mesh_info = _mesh(slam, out, cfg)
+        phases["mesh"] = time.perf_counter() - t
+    t = time.perf_counter()
+    has_mesh = bool(mesh_info and mesh_info["faces"])
+    metrics = _metrics(ds, ids, stamps, poses, out / "mesh.ply" if has_mesh else None, out, opts.quiet)
+    phases["eval"] = time.perf_counter() - t
+    if metrics is None:
+        _plot_plain(out / "trajectory.png", poses)
+    else:
+        atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    processed = n - done_before
+    skipped = [{"source_index": int(i), "reason": r} for i, r in list(ds.info.skipped) + slam.skipped]
+    report = {
+        "fps": processed / wall if wall > 0 else 0.0,
+        "seconds": wall,
+        "frames": len(ids),
+        "frames_skipped": len(skipped),
+        "skipped": skipped,
+        "keyframes": len(slam.kf_frames),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "phases": {k: {"seconds": v, "ms_per_frame": 1000.0 * v / max(len(ids), 1)} for k, v in phases.items()},
+        "bounds_source": slam.bounds_source,
+        "bounds": slam.field.bounds.tolist(),
+        "ray_store": {"rays": len(slam.store), "bytes": slam.store.nbytes},
+        "tracking_iters_mean": float(np.mean([r["iters"] for r in slam.track_log[1:]] or [0])),
+        "mesh": mesh_info,
+        "backends": _backends(),
+        "threads": torch.get_num_threads(),
+        "device": opts.device,
+        "preset": opts.preset,
+        "seed": opts.seed,
+        "resumed": bool(opts.resume),
+        "versions": _versions(),
+    }
+    if metrics is not None:
+        report["metrics"] = metrics
+    atomic_write(out / "run.json", json.dumps(report, indent=2) + "\n")
+    return report

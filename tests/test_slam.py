@@ -1,0 +1,244 @@
+"""The SLAM core: tracking accuracy on a fitted map, an end-to-end run, the GT-leak guard, bit-exact resume,
+configuration validation."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from slc2.data import open_dataset
+from slc2.data.synth import SynthConfig, synthesize
+from slc2.geometry.lie import se3_exp_matrix, skew
+from slc2.slam.config import ConfigError, load_config
+from slc2.slam.frames import SLAMView, to_tensors
+from slc2.slam.run import RunOptions, run_slam
+from slc2.slam.system import SLAM
+from slc2.slam.tracker import track_frame
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Small and fast, still the cpu preset's method.
+FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
+        "tracking": {"iters": 8, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08}}
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    return synthesize(tmp_path_factory.mktemp("slam") / "seq", SynthConfig(seed=2, frames=30, width=80, height=60))
+
+
+def test_se3_exp_matrix_matches_matrix_exponential():
+    torch.manual_seed(0)
+    for s in (1e-7, 1e-3, 0.3, 2.0):
+        xi = torch.randn(6, 6, dtype=torch.float64) * s
+        a = torch.zeros(6, 4, 4, dtype=torch.float64)
+        a[:, :3, :3] = skew(xi[:, 3:])
+        a[:, :3, 3] = xi[:, :3]
+        assert torch.allclose(se3_exp_matrix(xi), torch.linalg.matrix_exp(a), atol=1e-12)
+
+
+def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(a) @ b
+    ang = math.degrees(math.acos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(d[:3, 3])), ang
+
+
+def test_tracking_recovers_a_perturbed_pose(seq):
+    """Map fitted to frame 0 only; frame 0 re-tracked from a pose 3 cm / 1.5 degrees off."""
+    torch.manual_seed(0)
+    cfg = load_config("cpu", overrides={"mapping": {"first_iters": 300}})
+    ds = open_dataset(seq, max_frames=1)
+    slam = SLAM(SLAMView(ds), cfg, seed=0)
+    slam.step()
+    ft = to_tensors(ds[0])
+    true = slam.pose(0)
+    delta = se3_exp_matrix(torch.tensor([0.02, -0.015, 0.015, 0.01, -0.02, 0.012]))
+    start = true @ delta
+    t0, r0 = _pose_error(true.double().numpy(), start.double().numpy())
+    assert t0 > 0.025 and r0 > 1.0
+    for p in slam.field.parameters():
+        p.grad = None
+    tcfg = load_config("cpu", overrides={"tracking": {"iters": 60, "extra_iters": 0, "rays": 512}}).tracking
+    res = track_frame(slam.field, ft, start, tcfg, cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, slam.gen)
+    t1, r1 = _pose_error(true.double().numpy(), res.c2w.double().numpy())
+    assert t1 < 0.01 and r1 < 0.5, (t1, r1)
+    assert res.loss < res.first_loss
+    # Tracking never touched the map.
+    assert all(p.grad is None for p in slam.field.parameters())
+
+
+def test_run_end_to_end(seq, tmp_path):
+    out = tmp_path / "run"
+    cfgfile = tmp_path / "fast.yaml"
+    import yaml
+
+    cfgfile.write_text(yaml.safe_dump(FAST))
+    rep = run_slam(RunOptions(dataset=str(seq), out=str(out), config=str(cfgfile), quiet=True, align_first_gt=True))
+    for name in ("trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply", "config.yaml",
+                 "trajectory.png", "run.json", "metrics.json", "checkpoint.pt"):
+        assert (out / name).is_file(), name
+    run = json.loads((out / "run.json").read_text())
+    for key in ("fps", "seconds", "frames", "frames_skipped", "peak_rss_mb", "phases", "bounds_source",
+                "backends", "versions"):
+        assert key in run
+    assert run["frames"] == 30 and run["frames_skipped"] == 0 and run["keyframes"] == 6
+    assert run["bounds_source"] == "dataset"  # synthetic bounds, usable under --align-first-gt
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 30
+    assert m["ate_rmse_cm"] < 8.0, m  # 30 frames at 80x60 with a reduced budget; a lost track is metres off
+    # Started at GT frame 0: the unaligned error stays small too.
+    assert m["ate_rmse_cm_unaligned"] < 15.0, m
+    lines = [l for l in (out / "trajectory.txt").read_text().splitlines() if not l.startswith("#")]
+    assert len(lines) == 30
+    stamps = np.array([float(l.split()[0]) for l in lines])
+    assert np.allclose(stamps, open_dataset(seq).timestamps())
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    v = np.asarray(mesh.vertices)
+    assert len(v) > 100 and len(mesh.triangles) > 100
+    lo, hi = np.array(run["bounds"])
+    assert (v >= lo - 0.1).all() and (v <= hi + 0.1).all()
+    assert mesh.has_vertex_colors()
+    assert "mesh" in m and m["mesh"]["completion_ratio_pct"] > 0
+
+
+class _NoGT:
+    """A dataset whose every ground-truth access raises (poses, frame.pose, mesh)."""
+
+    def __init__(self, ds, allow_first: bool = False):
+        self._ds, self.allow_first, self.first_reads = ds, allow_first, 0
+        self.K, self.size, self.info = ds.K, ds.size, ds.info
+
+    def __len__(self):
+        return len(self._ds)
+
+    def poses(self):
+        raise AssertionError("the SLAM read ground-truth poses")
+
+    def timestamps(self):
+        return self._ds.timestamps()
+
+    def source_index(self, i):
+        return self._ds.source_index(i)
+
+    def __getitem__(self, i):
+        f = self._ds[i]
+        guard = self
+
+        class Guarded:
+            def __getattr__(self, name):
+                if name == "pose":
+                    if guard.allow_first and f.index == 0:
+                        guard.first_reads += 1
+                        return f.pose
+                    raise AssertionError(f"the SLAM read the ground-truth pose of frame {f.index}")
+                return getattr(f, name)
+
+        return Guarded()
+
+
+@pytest.mark.parametrize("align_first", [False, True])
+def test_slam_never_reads_ground_truth(seq, align_first):
+    ds = open_dataset(seq, max_frames=12)
+    guarded = _NoGT(ds, allow_first=align_first)
+    slam = SLAM(SLAMView(guarded, align_first_gt=align_first), load_config("cpu", overrides=FAST), seed=0)
+    while slam.next_frame < len(ds):
+        slam.step()
+    assert slam.poses().shape == (12, 4, 4)
+    assert guarded.first_reads == (1 if align_first else 0)
+    if align_first:
+        assert np.allclose(slam.poses()[0], ds[0].pose, atol=1e-6)
+    else:
+        assert np.allclose(slam.poses()[0], np.eye(4))
+
+
+def test_resume_gives_the_same_trajectory_bit_for_bit(seq, tmp_path, monkeypatch):
+    import yaml
+
+    cfgfile = tmp_path / "c.yaml"
+    cfgfile.write_text(yaml.safe_dump({**FAST, "checkpoint_every": 10}))
+    common = dict(dataset=str(seq), config=str(cfgfile), quiet=True, frames=(0, 20), mesh=False)
+    run_slam(RunOptions(out=str(tmp_path / "full"), **common))
+
+    real_step = SLAM.step
+
+    def crashing(self, *a, **k):
+        if self.next_frame == 15:
+            raise KeyboardInterrupt
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(SLAM, "step", crashing)
+    with pytest.raises(KeyboardInterrupt):
+        run_slam(RunOptions(out=str(tmp_path / "cut"), **common))
+    cut = tmp_path / "cut"
+    assert (cut / "checkpoint.pt").is_file() and not (cut / "trajectory.txt").exists()
+    assert not [p for p in cut.iterdir() if p.name.startswith(".")]  # no temp files left
+    ck = torch.load(cut / "checkpoint.pt", weights_only=True)
+    assert ck["state"]["next_frame"] == 10
+    monkeypatch.setattr(SLAM, "step", real_step)
+    rep = run_slam(RunOptions(out=str(cut), resume=True, **common))
+    assert rep["resumed"]
+    assert (cut / "trajectory.txt").read_bytes() == (tmp_path / "full" / "trajectory.txt").read_bytes()
+
+
+def test_config_validation_names_the_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"tracking\.itres: unknown key"):
+        load_config("cpu", overrides={"tracking": {"itres": 3}})
+    with pytest.raises(ConfigError, match=r"mapping\.rays: must be >= 1"):
+        load_config("cpu", overrides={"mapping": {"rays": 0}})
+    with pytest.raises(ConfigError, match=r"field\.hidden: expected an integer"):
+        load_config("cpu", overrides={"field": {"hidden": "wide"}})
+    with pytest.raises(ConfigError, match="preset"):
+        load_config("fast")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tracking: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config("cpu", bad)
+    for preset in ("cpu", "paper"):
+        cfg = load_config(preset)
+        assert cfg.sampling.n_surface == 11
+
+
+def _cli(*args, cwd=None):
+    env = {"PYTHONPATH": str(ROOT / "python"), "PATH": "/usr/bin:/bin"}
+    import os
+
+    env.update({k: v for k, v in os.environ.items() if k.startswith("SLC2_")})
+    return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=env, cwd=cwd)
+
+
+def test_cli_bad_inputs(seq, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("mapping:\n  raysx: 3\n")
+    cases = [
+        (["run", str(seq), "--config", str(bad), "--out", str(tmp_path / "o1")], "mapping.raysx"),
+        (["run", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")], "nope"),
+        (["run", str(seq), "--frames", "5:2", "--out", str(tmp_path / "o3")], "--frames"),
+        (["run", str(seq), "--resume", str(tmp_path / "o4")], "checkpoint"),
+    ]
+    for args, needle in cases:
+        r = _cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "o1").exists() or not any((tmp_path / "o1").iterdir())
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    r = _cli("run", str(seq), "--out", str(tmp_path / "full"))
+    assert r.returncode == 2 and "not empty" in r.stderr
+
+
+def test_nan_depth_frame_is_named(seq, tmp_path):
+    ds = open_dataset(seq, max_frames=3)
+    f = ds[1]
+    f.depth[0, 0] = np.nan
+    from slc2.slam.frames import FrameError
+
+    with pytest.raises(FrameError, match="frame 1: depth has NaN"):
+        to_tensors(f)
