@@ -83,6 +83,7 @@ def run(args) -> int:
             raise CLIError(f"--out {out}: folder is not empty (use --overwrite, --resume {out}, or another --out)")
 
     from ..data.errors import DatasetError
+    from ..slam.checkpoint import CheckpointError
     from ..slam.config import ConfigError
     from ..slam.frames import FrameError
     from ..slam.run import RunError, RunOptions, run_slam
@@ -94,7 +95,7 @@ def run(args) -> int:
     )
     try:
         rep = run_slam(opts)
-    except (ConfigError, DatasetError, FrameError, RunError) as exc:
+    except (CheckpointError, ConfigError, DatasetError, FrameError, RunError) as exc:
         raise CLIError(str(exc)) from None
     except OSError as exc:
         raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None

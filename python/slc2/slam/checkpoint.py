@@ -10,6 +10,11 @@ import torch
 from .._atomic import atomic_path
 
 NAME = "checkpoint.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing or unreadable (the message names the file)."""
+
 FORMAT = 1
 
 
@@ -22,14 +27,14 @@ def save_checkpoint(run_dir: Path, state: dict, meta: dict) -> Path:
 
 
 def load_checkpoint(run_dir: Path) -> dict:
-    """Read ``run_dir/checkpoint.pt``; ``ValueError`` naming the file when it is missing or unreadable."""
+    """Read ``run_dir/checkpoint.pt``; ``CheckpointError`` naming the file when it is missing or unreadable."""
     path = Path(run_dir) / NAME
     if not path.is_file():
-        raise ValueError(f"{path}: no checkpoint to resume from")
+        raise CheckpointError(f"{path}: no checkpoint to resume from")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unpickling failure means a foreign or damaged file
-        raise ValueError(f"{path}: not a readable slc2 checkpoint ({type(exc).__name__})") from None
+        raise CheckpointError(f"{path}: not a readable slc2 checkpoint ({type(exc).__name__})") from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an slc2 checkpoint of format {FORMAT}")
+        raise CheckpointError(f"{path}: not an slc2 checkpoint of format {FORMAT}")
     return ck

@@ -15,7 +15,7 @@ import torch
 
 from ..geometry.camera import backproject_depth, transform_points
 from ..model.field import FieldConfig, SceneField
-from .config import SLAMConfig
+from .config import ConfigError, SLAMConfig
 from .frames import FrameError, FrameTensors, SLAMView, to_tensors
 from .keyframes import KeyframeStore
 from .mapper import bundle_adjust, make_map_optimizer
@@ -98,17 +98,17 @@ class SLAM:
             src = "dataset" if (self.view.bounds is not None and self.view.align_first_gt) else "estimate"
         if src == "dataset":
             if self.view.bounds is None:
-                raise ValueError("bounds.source: 'dataset' but the dataset has no bounds")
+                raise ConfigError("bounds.source: 'dataset' but the dataset has no bounds")
             bounds = np.asarray(self.view.bounds, np.float64)
             # The dataset's bounds are in its world frame; a run that starts at identity is in another.
             if not self.view.align_first_gt:
-                raise ValueError("bounds.source: 'dataset' needs --align-first-gt (the run's frame is the dataset's)")
+                raise ConfigError("bounds.source: 'dataset' needs --align-first-gt (the run's frame is the dataset's)")
         elif src == "config":
             bounds = np.array([bcfg.min, bcfg.max], np.float64)
         else:
             bounds = estimate_bounds(frame.depth, frame.K, c2w0, bcfg.margin)
         if not np.all(bounds[1] > bounds[0]):
-            raise ValueError(f"bounds: empty box {bounds.tolist()}")
+            raise ConfigError(f"bounds: empty box {bounds.tolist()}")
         self.bounds_source = src
         fcfg = self.cfg.field
         if fcfg.n_classes == 0 and self.n_classes:
