@@ -92,6 +92,7 @@ def run(args) -> int:
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
         device=args.device, seed=args.seed, align_first_gt=args.align_first_gt, resume=bool(args.resume),
         skip_bad_frames=args.skip_bad_frames, threads=args.threads, quiet=args.quiet, mesh=not args.no_mesh,
+        overwrite_ok=args.overwrite,
     )
     try:
         rep = run_slam(opts)

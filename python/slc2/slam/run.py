@@ -52,6 +52,7 @@ class RunOptions:
         threads: torch CPU threads (0: torch's default).
         quiet: no progress output.
         mesh: extract the mesh at the end.
+        overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
     """
 
     dataset: str
@@ -68,6 +69,7 @@ class RunOptions:
     threads: int = 0
     quiet: bool = False
     mesh: bool = True
+    overwrite_ok: bool = False
 
 
 class Progress:
@@ -239,7 +241,11 @@ def run_slam(opts: RunOptions) -> dict:
         slam.load_state_dict(ck["state"])
         log(f"resuming {out} at frame {slam.next_frame} of {len(ds)}", opts.quiet)
     else:
+        if out.is_dir() and any(out.iterdir()) and not opts.overwrite_ok:
+            raise RunError(f"{out}: folder is not empty (resume it, or choose another output folder)")
         out.mkdir(parents=True, exist_ok=True)
+        for stale in ("metrics.json", "mesh_semantic.ply", "checkpoint.pt"):
+            (out / stale).unlink(missing_ok=True)  # an earlier run's files must not pass for this run's
         atomic_write(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
     n = len(ds)
     log(f"{ds!r}, preset {opts.preset}, {n - slam.next_frame} frames to go, device {opts.device}", opts.quiet)
