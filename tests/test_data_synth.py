@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -232,8 +233,13 @@ def test_existing_output_refused_unless_overwrite(tmp_path):
 def test_bad_config_rejected(tmp_path):
     with pytest.raises(ValueError, match="unknown noise preset"):
         synthesize(tmp_path / "x", SynthConfig(noise="loud"))
-    with pytest.raises(ValueError, match="rooms >= 1"):
+    with pytest.raises(ValueError, match="rooms must be >= 1, got 0"):
         synthesize(tmp_path / "x", SynthConfig(rooms=0))
+    with pytest.raises(ValueError, match="seed must be >= 0, got -5"):
+        synthesize(tmp_path / "x", SynthConfig(seed=-5))
+    # holes=2 used to be accepted and dropped 78 % of the depth
+    with pytest.raises(ValueError, match=r"noise holes must be in \[0, 0.5\], got 2"):
+        synthesize(tmp_path / "x", SynthConfig(noise=SensorNoise(holes=2.0)))
     # Depth past the 16-bit range (10 m at 6553.5 units per metre) would be stored clipped, i.e. wrong.
     with pytest.raises(ValueError, match="max_depth must be in"):
         synthesize(tmp_path / "x", SynthConfig(noise=SensorNoise(max_depth=20.0)))
@@ -273,4 +279,29 @@ def test_cli_unwritable_output_is_one_line_error(tmp_path):
     out = subprocess.run([sys.executable, "-m", "slc2", "synth", "--out", str(blocker / "scene"), "--frames", "5",
                           "--quiet"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 2
-    assert out.stderr.startswith("slc2 synth: error: cannot write") and "Traceback" not in out.stderr
+    assert out.stderr.startswith(f"slc2 synth: error: --out: {blocker} is a file") and "Traceback" not in out.stderr
+    assert out.stderr.count("\n") == 1
+
+
+def test_stale_temp_folders_of_dead_runs_are_removed(tmp_path):
+    from slc2.data.synth.writer import remove_stale_temps
+
+    out = tmp_path / "seq"
+    dead = tmp_path / ".seq.tmp-999999999-abc"  # no such pid
+    legacy = tmp_path / ".seq.tmp-k3j2"  # the name before pids were recorded
+    live = tmp_path / f".seq.tmp-{os.getpid()}-xyz"
+    other = tmp_path / ".other.tmp-999999999-abc"
+    for p in (dead, legacy, live, other):
+        p.mkdir()
+    assert sorted(remove_stale_temps(out)) == sorted([dead, legacy])
+    assert live.is_dir() and other.is_dir()
+    synthesize(out, SynthConfig(rooms=1, frames=2, width=16, height=12))
+    assert live.is_dir() and sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, other.name, "seq"])
+
+
+def test_memory_estimate_grows_with_rooms_and_rays():
+    from slc2.data.synth.writer import estimate_memory_bytes
+
+    small = estimate_memory_bytes(SynthConfig(rooms=2))
+    assert estimate_memory_bytes(SynthConfig(rooms=1000)) > 30e9 > small  # the 1000-room request that was killed
+    assert estimate_memory_bytes(SynthConfig(rooms=2, ssaa=3)) > small

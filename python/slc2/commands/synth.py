@@ -7,6 +7,7 @@ import sys
 import time
 
 from ..cli import CLIError
+from .checks import check_out_dir, check_range
 
 
 def register(sub) -> None:
@@ -51,9 +52,24 @@ def parse_noise(text: str):
             vals[key] = float(value)
         except ValueError:
             raise CLIError(f"--noise: {key}={value!r} is not a number") from None
-        if vals[key] < 0:
-            raise CLIError(f"--noise: {key} must be >= 0")
-    return SensorNoise(**vals)
+    from ..data.synth.render import noise_problem
+
+    noise = SensorNoise(**vals)
+    problem = noise_problem(noise)
+    if problem:
+        raise CLIError(f"--noise: {problem}")
+    return noise
+
+
+def check_memory(cfg) -> None:
+    """Refuse a request whose estimated peak memory exceeds what the machine has free, before allocating."""
+    from ..data.synth.writer import available_memory_bytes, estimate_memory_bytes
+
+    need, free = estimate_memory_bytes(cfg), available_memory_bytes()
+    if free is not None and need > free:
+        raise CLIError(f"--rooms {cfg.rooms} --size {cfg.width}x{cfg.height} --ssaa {cfg.ssaa} needs about "
+                       f"{need / 1e9:.1f} GB of memory, {free / 1e9:.1f} GB is available: use fewer rooms, a "
+                       "smaller --size or a lower --ssaa")
 
 
 def run(args) -> int:
@@ -64,16 +80,23 @@ def run(args) -> int:
     m = re.fullmatch(r"(\d+)[xX](\d+)", args.size.strip())
     if not m:
         raise CLIError(f"--size: expected WxH such as 320x240, got {args.size!r}")
-    cfg = SynthConfig(seed=args.seed, rooms=args.rooms, frames=args.frames, width=int(m.group(1)),
-                      height=int(m.group(2)), noise=parse_noise(args.noise), second_pass=args.second_pass,
+    width, height = int(m.group(1)), int(m.group(2))
+    if width < 8 or height < 8:
+        raise CLIError(f"--size: width and height must be >= 8, got {width}x{height}")
+    check_range("--seed", args.seed, 0)
+    check_range("--rooms", args.rooms, 1)
+    check_range("--frames", args.frames, 2)
+    check_range("--ssaa", args.ssaa, 1)
+    cfg = SynthConfig(seed=args.seed, rooms=args.rooms, frames=args.frames, width=width,
+                      height=height, noise=parse_noise(args.noise), second_pass=args.second_pass,
                       ssaa=args.ssaa)
     try:
         cfg.validate()
     except ValueError as exc:
         raise CLIError(str(exc)) from None
+    check_memory(cfg)
+    check_out_dir(args.out, "--out", replace=args.force)
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise CLIError(f"--out {out} already exists (use --force to replace it)")
     t0 = time.perf_counter()
     try:
         synthesize(out, cfg, overwrite=args.force, quiet=args.quiet)

@@ -38,6 +38,21 @@ class SensorNoise:
     max_depth: float = 10.0
 
 
+#: Accepted range of each noise key (max_depth is bounded by the depth file format, see SynthConfig.validate).
+#: ``holes`` above 0.5 would drop most of the image (the blobs overlap: holes=2 drops about 78 %).
+NOISE_RANGES = {"depth_sigma": (0.0, 10.0), "holes": (0.0, 0.5), "grazing_deg": (0.0, 90.0),
+                "color_sigma": (0.0, 64.0)}
+
+
+def noise_problem(noise: SensorNoise) -> str | None:
+    """``"holes must be in [0, 0.5], got 2"`` for the first key out of :data:`NOISE_RANGES`, else None."""
+    for key, (lo, hi) in NOISE_RANGES.items():
+        v = getattr(noise, key)
+        if not lo <= v <= hi:
+            return f"{key} must be in [{lo:g}, {hi:g}], got {v:g}"
+    return None
+
+
 PRESETS = {
     "none": SensorNoise(),
     "light": SensorNoise(depth_sigma=0.5, holes=0.005, grazing_deg=85.0, color_sigma=1.5),

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -26,7 +27,7 @@ import numpy as np
 
 from ..imageio import write_color_jpg, write_depth_png, write_labels_png
 from .path import camera_path
-from .render import PRESETS, Renderer, SensorNoise
+from .render import PRESETS, Renderer, SensorNoise, noise_problem
 from .scene import CLASS_NAMES, SceneLayout, build_scene
 
 DEPTH_SCALE = 6553.5
@@ -72,12 +73,18 @@ class SynthConfig:
         return PRESETS[self.noise]
 
     def validate(self) -> None:
-        if self.rooms < 1 or self.frames < 2 or self.width < 8 or self.height < 8:
-            raise ValueError(f"need rooms >= 1, frames >= 2, size >= 8x8 (got {self.rooms}, {self.frames}, "
-                             f"{self.width}x{self.height})")
-        if (not (20.0 <= self.hfov_deg <= 120.0) or self.ssaa < 1 or self.blur_sigma < 0
-                or not (1 <= self.jpeg_quality <= 100)):
-            raise ValueError("need 20 <= hfov_deg <= 120, ssaa >= 1, blur_sigma >= 0, 1 <= jpeg_quality <= 100")
+        """ValueError naming the first field out of range (``"frames must be >= 2, got 0"``)."""
+        checks = (("seed", self.seed >= 0, ">= 0"), ("rooms", self.rooms >= 1, ">= 1"),
+                  ("frames", self.frames >= 2, ">= 2"), ("width", self.width >= 8, ">= 8"),
+                  ("height", self.height >= 8, ">= 8"), ("hfov_deg", 20.0 <= self.hfov_deg <= 120.0, "in [20, 120]"),
+                  ("ssaa", self.ssaa >= 1, ">= 1"), ("blur_sigma", self.blur_sigma >= 0, ">= 0"),
+                  ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in [1, 100]"))
+        for name, ok, want in checks:
+            if not ok:
+                raise ValueError(f"{name} must be {want}, got {getattr(self, name)}")
+        problem = noise_problem(self.resolved_noise())
+        if problem:
+            raise ValueError(f"noise {problem}")
         # Depth is stored as uint16 at DEPTH_SCALE units per metre: farther readings would be clipped to the
         # largest code and come back as a wrong (too near) depth instead of "no measurement".
         top = 65535 / DEPTH_SCALE
@@ -89,6 +96,29 @@ class SynthConfig:
     def intrinsics(self) -> np.ndarray:
         fx = 0.5 * self.width / np.tan(np.radians(self.hfov_deg) / 2)
         return np.array([[fx, 0.0, (self.width - 1) / 2], [0.0, fx, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+#: Peak memory of :func:`synthesize`, measured with /usr/bin/time (maxrss) on 2026-12-15: about 165 MB of
+#: fixed cost, 36 MB per room (geometry, textures and their mipmaps, the ray-casting structure) and 290 bytes
+#: per rendered ray (``width * height * ssaa^2``); the constants below round those up.
+_MEM_FIXED, _MEM_PER_ROOM, _MEM_PER_RAY = 250e6, 40e6, 320.0
+
+
+def estimate_memory_bytes(cfg: SynthConfig) -> float:
+    """Peak bytes :func:`synthesize` needs for ``cfg`` (independent of the frame count: frames stream)."""
+    return _MEM_FIXED + _MEM_PER_ROOM * cfg.rooms + _MEM_PER_RAY * cfg.width * cfg.height * cfg.ssaa**2
+
+
+def available_memory_bytes() -> float | None:
+    """``MemAvailable`` of /proc/meminfo in bytes, or None where there is no such file."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return None
 
 
 def write_ply(path: Path, vertices: np.ndarray, colours: np.ndarray, labels: np.ndarray, triangles: np.ndarray):
@@ -159,6 +189,41 @@ def _progress(i: int, n: int, quiet: bool) -> None:
             print(f"slc2 synth: frame {i}/{n}", file=sys.stderr, flush=True)
 
 
+def _temp_prefix(out: Path, kind: str, pid: int) -> str:
+    # The writer's pid is in the name so a later run can tell a dead run's leftovers from a live one's.
+    return f".{out.name}.{kind}-{pid}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(out: Path) -> list[Path]:
+    """Remove the hidden ``.NAME.tmp-PID-*`` / ``.NAME.old-PID-*`` folders next to ``out`` whose writing process
+    is gone (killed by SIGKILL or a power cut; SIGTERM and SIGINT clean up themselves). Folders of a live
+    process are left alone. Returns the folders removed."""
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    pattern = re.compile(rf"^\.{re.escape(out.name)}\.(?:tmp|old)-(?:(\d+)-)?")
+    for p in out.parent.iterdir():
+        m = pattern.match(p.name)
+        if m is None or not p.is_dir():
+            continue
+        pid = m.group(1)
+        if pid is not None and _pid_alive(int(pid)):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
 def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwrite: bool = False,
                quiet: bool = True) -> Path:
     """Generate a synthetic RGB-D sequence into ``out_dir`` (see the module docstring for the layout).
@@ -183,7 +248,8 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
     noise = cfg.resolved_noise()
     K = cfg.intrinsics()
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    remove_stale_temps(out)
+    tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(out, "tmp", os.getpid()), dir=out.parent))
     try:
         scene = build_scene(cfg.seed, layout)
         poses = camera_path(layout, cfg.frames, second_pass=cfg.second_pass)
@@ -219,7 +285,7 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
         (tmp / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         os.chmod(tmp, 0o755)
         if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            trash = Path(tempfile.mkdtemp(prefix=_temp_prefix(out, "old", os.getpid()), dir=out.parent))
             os.replace(out, trash / "old")
             os.replace(tmp, out)
             shutil.rmtree(trash, ignore_errors=True)

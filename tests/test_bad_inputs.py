@@ -1,0 +1,89 @@
+"""Bad or odd inputs a new user tries, run as the real command (a subprocess of this checkout's code): each
+must end with exit status 2 and one stderr line naming the culprit, no traceback, nothing left behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def slc2(*args: str, cwd: Path | None = None, timeout: float = 300, **popen) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), env.get("PYTHONPATH", "")])
+    return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=env,
+                          cwd=cwd, timeout=timeout, **popen)
+
+
+def assert_user_error(run: subprocess.CompletedProcess, *culprits: str) -> str:
+    """Exit 2, exactly one stderr line naming every culprit, no traceback; returns the line."""
+    assert run.returncode == 2, (run.returncode, run.stderr)
+    assert "Traceback" not in run.stderr, run.stderr
+    lines = run.stderr.splitlines()
+    assert len(lines) == 1, run.stderr
+    for c in culprits:
+        assert c in lines[0], (c, lines[0])
+    return lines[0]
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------- synth
+@pytest.mark.parametrize("args, culprit", [
+    (["--seed", "-5"], "--seed must be >= 0, got -5"),
+    (["--frames", "-1"], "--frames must be >= 2, got -1"),
+    (["--frames", "0"], "--frames must be >= 2, got 0"),
+    (["--rooms", "0"], "--rooms must be >= 1, got 0"),
+    (["--ssaa", "0"], "--ssaa must be >= 1, got 0"),
+    (["--size", "0x0"], "--size: width and height must be >= 8, got 0x0"),
+    (["--noise", "holes=2"], "--noise: holes must be in [0, 0.5], got 2"),
+    (["--noise", "depth_sigma=-1"], "--noise: depth_sigma must be in [0, 10], got -1"),
+    (["--noise", "grazing_deg=100"], "--noise: grazing_deg must be in [0, 90], got 100"),
+    (["--noise", "color_sigma=1000"], "--noise: color_sigma must be in [0, 64], got 1000"),
+    (["--rooms", "100000"], "--rooms 100000"),  # ~4 TB: refused on any machine
+])
+def test_synth_option_out_of_range(tmp_path, args, culprit):
+    line = assert_user_error(slc2("synth", "--out", str(tmp_path / "s"), "--quiet", *args), culprit)
+    if "100000" in args:
+        assert "GB of memory" in line  # refused from the estimate, before anything is allocated
+    assert leftovers(tmp_path) == []
+
+
+def test_synth_out_is_a_file_or_empty_or_unwritable(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    assert_user_error(slc2("synth", "--out", str(f), "--quiet"), f"--out: {f} is a file")
+    assert_user_error(slc2("synth", "--out", "", "--quiet"), "--out: empty path")
+    assert_user_error(slc2("synth", "--out", str(f / "sub"), "--quiet"), f"--out: {f} is a file")
+    if Path("/proc").is_dir():  # writable for no one, not even root
+        assert_user_error(slc2("synth", "--out", "/proc/slc2-scene", "--quiet"), "--out: folder /proc is not writable")
+    assert leftovers(tmp_path) == ["a_file"]
+
+
+@pytest.mark.parametrize("sig, status, word", [(signal.SIGTERM, 128 + 15, "terminated"),
+                                               (signal.SIGINT, 130, "interrupted")])
+def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), env.get("PYTHONPATH", "")])
+    proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "s"), "--frames", "2000",
+                             "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(p.name.startswith(".s.tmp-") for p in tmp_path.iterdir()):
+        time.sleep(0.05)
+    time.sleep(0.5)  # well inside the frame loop
+    assert any(p.name.startswith(".s.tmp-") for p in tmp_path.iterdir())
+    proc.send_signal(sig)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == status, err
+    assert "Traceback" not in err and err.strip() == f"slc2 synth: {word}"
+    assert leftovers(tmp_path) == []
