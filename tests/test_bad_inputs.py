@@ -87,3 +87,51 @@ def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
     assert proc.returncode == status, err
     assert "Traceback" not in err and err.strip() == f"slc2 synth: {word}"
     assert leftovers(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------------------------- pgo, demo
+def _tiny_g2o(path: Path) -> Path:
+    info = " ".join(["1 0 0 0 0 0", "1 0 0 0 0", "1 0 0 0", "1 0 0", "1 0", "1"])
+    path.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 1\nVERTEX_SE3:QUAT 2 2 0 0 0 0 0 1\n"
+                    f"EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {info}\nEDGE_SE3:QUAT 1 2 1 0 0 0 0 0 1 {info}\nFIX 0\n")
+    return path
+
+
+def test_pgo_out_checked_before_optimising(tmp_path):
+    g = _tiny_g2o(tmp_path / "in.g2o")
+    assert_user_error(slc2("pgo", str(g), "--out", str(tmp_path / "no" / "o.g2o")), "--out", "does not exist")
+    assert_user_error(slc2("pgo", str(g), "--out", str(tmp_path)), f"--out: {tmp_path} is a folder")
+    assert_user_error(slc2("pgo", str(g), "--out", ""), "--out: empty path")
+    if Path("/proc").is_dir():
+        run = slc2("pgo", str(g), "--out", "/proc/o.g2o")
+        assert_user_error(run, "--out: folder /proc is not writable")
+        assert run.stdout == ""  # refused before optimising, not after
+    assert leftovers(tmp_path) == ["in.g2o"]
+
+
+def test_demo_out_is_a_file_or_unwritable(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    assert_user_error(slc2("demo", "--out", str(f)), f"--out: {f} is a file")
+    if Path("/proc").is_dir():
+        assert_user_error(slc2("demo", "--out", "/proc/d"), "--out: folder /proc is not writable")
+    assert leftovers(tmp_path) == ["a_file"]
+
+
+# ---------------------------------------------------------------------------------------------- pipes
+def _closed_pipe(*args: str) -> subprocess.CompletedProcess:
+    """Run with stdout a pipe whose reader has gone (``| head`` after its line), as a shell would."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), env.get("PYTHONPATH", "")])
+    proc = subprocess.Popen([sys.executable, "-m", "slc2", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    proc.stdout.close()  # before the command has written anything: its write gets EPIPE
+    err = proc.stderr.read()
+    proc.wait(timeout=300)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, "", err)
+
+
+def test_info_into_a_closed_pipe_is_quiet():
+    run = _closed_pipe("info", "--json")
+    assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
+    assert run.returncode == 128 + signal.SIGPIPE

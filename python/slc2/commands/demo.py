@@ -98,6 +98,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..cli import CLIError
+    from .checks import check_out_dir
     from ..data import open_dataset
     from ..data.synth import SynthConfig, synthesize
     from ..eval import LoopProtocol, Trajectory, evaluate_trajectory, run_loop_benchmark
@@ -105,6 +106,7 @@ def run(args) -> int:
 
     if args.frames < 60:
         raise CLIError(f"--frames must be at least 60 for a sequence with a revisit (got {args.frames})")
+    check_out_dir(args.out, "--out", reuse=True)
     out = Path(args.out)
     scene = out / "scene"
     # The second pass flies the lap back, so queries revisit places from both directions.

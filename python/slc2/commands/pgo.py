@@ -21,6 +21,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..cli import CLIError
+    from .checks import check_out_file
 
     if not os.path.isfile(args.input):
         raise CLIError(f"input file not found: {args.input}")
@@ -28,13 +29,8 @@ def run(args) -> int:
         raise CLIError(f"--max-iters must be >= 0, got {args.max_iters}")
     if not args.robust_scale > 0:
         raise CLIError(f"--robust-scale must be > 0, got {args.robust_scale}")
-    if args.out:
-        # Checked before solving: a large graph should not be optimised only to fail on the write.
-        out_dir = os.path.dirname(os.path.abspath(args.out))
-        if not os.path.isdir(out_dir):
-            raise CLIError(f"--out: folder {out_dir} does not exist")
-        if os.path.isdir(args.out):
-            raise CLIError(f"--out: {args.out} is a folder, expected a .g2o file path")
+    # Checked before solving: a large graph should not be optimised only to fail on the write.
+    check_out_file(args.out, "--out")
 
     from ..data.g2o import G2OFormatError
     from ..ops.posegraph import PoseGraph, optimize
