@@ -135,3 +135,46 @@ def test_info_into_a_closed_pipe_is_quiet():
     run = _closed_pipe("info", "--json")
     assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
     assert run.returncode == 128 + signal.SIGPIPE
+
+
+# ---------------------------------------------------------------------------------------------- eval traj
+def _tum(path: Path, n: int, stamp=lambda k: k / 30.0) -> Path:
+    rows = [f"{stamp(k):.6f} {0.1 * k:.6f} {np.sin(k / 5):.6f} 0 0 0 0 1" for k in range(n)]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_traj_estimate_is_a_folder(tmp_path):
+    gt = _tum(tmp_path / "gt.txt", 20)
+    assert_user_error(slc2("eval", "traj", str(tmp_path), str(gt)), f"{tmp_path}: is a folder, expected a TUM")
+
+
+def test_traj_plot_into_a_missing_folder_names_the_option_not_a_temp_file(tmp_path):
+    gt = _tum(tmp_path / "gt.txt", 20)
+    line = assert_user_error(slc2("eval", "traj", str(gt), str(gt), "--plot", str(tmp_path / "no" / "x.png")),
+                             "--plot", str(tmp_path / "no"), "does not exist")
+    assert "x.png_" not in line
+    assert leftovers(tmp_path) == ["gt.txt"]
+
+
+def test_traj_stamps_that_barely_match_are_refused(tmp_path):
+    # an estimate stamped 0, 1, 2, ... against stamps k/30 pairs only every 30th pose
+    gt = _tum(tmp_path / "gt.txt", 300)
+    est = _tum(tmp_path / "est.txt", 300, stamp=float)
+    run = slc2("eval", "traj", str(est), str(gt))
+    assert_user_error(run, "10 of 300 estimate poses", "--assoc index", "--max-diff")
+    assert run.stdout == ""
+
+
+def test_traj_delta_too_long_and_bad_ranges(tmp_path):
+    gt = _tum(tmp_path / "gt.txt", 20)
+    assert_user_error(slc2("eval", "traj", str(gt), str(gt), "--delta", "5000"), "--delta 5000 must be smaller")
+    assert_user_error(slc2("eval", "traj", str(gt), str(gt), "--delta", "0"), "--delta must be >= 1, got 0")
+    assert_user_error(slc2("eval", "traj", str(gt), str(gt), "--max-diff", "-1"), "--max-diff must be >= 0")
+
+
+def test_traj_into_a_closed_pipe_is_quiet(tmp_path):
+    gt = _tum(tmp_path / "gt.txt", 20)
+    run = _closed_pipe("eval", "traj", str(gt), str(gt))
+    assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
+    assert run.returncode == 128 + signal.SIGPIPE

@@ -239,10 +239,14 @@ def test_cli_traj_json_and_errors(tmp_path, capsys):
     png = tmp_path / "p.png"
     rc = cli_main(["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json", "--plot", str(png)])
     assert rc == 0
-    out = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
     assert set(out) == {
-        "ate_rmse_m", "ate_mean_m", "ate_median_m", "ate_max_m", "rpe_trans_m", "rpe_rot_deg", "pairs", "excluded"
+        "ate_rmse_m", "ate_mean_m", "ate_median_m", "ate_max_m", "rpe_trans_m", "rpe_rot_deg", "pairs", "excluded",
+        "unmatched", "alignment", "scale",
     }
+    assert out["alignment"] == "se3" and out["scale"] == 1.0 and out["unmatched"] == 0
+    assert f"plot written to {png}" in cap.err
     direct = evaluate_trajectory(read_tum(tmp_path / "est.txt"), read_tum(tmp_path / "gt.txt")).result
     assert out["ate_rmse_m"] == pytest.approx(direct.ate_rmse_m)
     assert out["pairs"] == 80 and png.exists()
@@ -275,13 +279,48 @@ def test_cli_sim3_and_no_align(tmp_path, capsys):
     assert exc.value.code == 2 and "not allowed with" in capsys.readouterr().err
 
 
-def test_rpe_without_pairs_is_null_in_json(tmp_path, capsys):
+def test_delta_longer_than_the_trajectory_is_an_error(tmp_path, capsys):
     gt = _random_walk(10, 19)
     write_tum(tmp_path / "gt.txt", gt)
     write_tum(tmp_path / "est.txt", gt)
-    assert cli_main(["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--delta", "20", "--json"]) == 0
+    assert cli_main(["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--delta", "20", "--json"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "--delta 20 must be smaller than the 10 associated poses" in cap.err
+
+
+def test_rpe_without_valid_pairs_is_null_in_json(tmp_path, capsys):
+    # every other ground-truth pose invalid: no delta-1 pair has two valid ends, so RPE is undefined
+    gt = _random_walk(10, 19)
+    (tmp_path / "gt.txt").write_text("".join(
+        f"{t} " + ("nan 0 0 0 0 0 1" if k % 2 else " ".join(f"{v:.9f}" for v in np.r_[p[:3, 3], 0, 0, 0, 1]))
+        + "\n" for k, (t, p) in enumerate(zip(gt.timestamps, gt.poses))))
+    flat = gt.poses.copy()
+    flat[:, :3, :3] = np.eye(3)
+    write_tum(tmp_path / "est.txt", Trajectory(gt.timestamps, flat))
+    assert cli_main(["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["rpe_trans_m"] is None and out["ate_rmse_m"] < 1e-9
+    assert out["rpe_trans_m"] is None and out["ate_rmse_m"] < 1e-6 and out["excluded"] == 5
+
+
+def test_sparse_timestamp_association_warns_then_fails(tmp_path, capsys):
+    gt = _random_walk(100, 23)
+    write_tum(tmp_path / "gt.txt", gt)
+    args = ["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json"]
+    # 80 of 100 estimate stamps have a partner: a warning on stderr, counts in the JSON
+    stamps = gt.timestamps.copy()
+    stamps[80:] += 1000.0
+    write_tum(tmp_path / "est.txt", Trajectory(stamps, gt.poses))
+    assert cli_main(args) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["pairs"] == 80 and out["unmatched"] == 20
+    assert "warning: only 80 of 100 estimate poses (80.0 %) matched" in cap.err
+    # 40 of 100: refused, naming the options that fix it
+    stamps[40:] += 1000.0
+    write_tum(tmp_path / "est.txt", Trajectory(stamps, gt.poses))
+    assert cli_main(args) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "--assoc index" in cap.err and "--max-diff" in cap.err and cap.err.count("\n") == 1
 
 
 def test_non_orthonormal_ground_truth_is_projected():

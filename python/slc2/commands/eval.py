@@ -78,25 +78,54 @@ def load_ground_truth(path: str):
     return read_tum(p, allow_invalid=True)
 
 
+#: Timestamp association that pairs fewer of the estimate's poses than this is reported on stderr ...
+WARN_MATCHED = 0.9
+#: ... and below this it is refused: the ATE of a small, arbitrary subset is not the estimate's.
+FAIL_MATCHED = 0.5
+
+
+def check_association(r, args) -> None:
+    """Warn (stderr) or refuse (CLIError) an association that matched too few estimate poses."""
+    from ..cli import CLIError
+
+    frac = r.matched_fraction
+    n = r.pairs + r.excluded + r.unmatched
+    what = (f"{r.pairs + r.excluded} of {n} estimate poses ({frac * 100:.1f} %) matched a ground-truth stamp "
+            f"within --max-diff {args.max_diff:g} s")
+    if frac < FAIL_MATCHED:
+        raise CLIError(f"only {what}; check the timestamps, raise --max-diff, or pair rows with --assoc index")
+    if frac < WARN_MATCHED:
+        print(f"slc2 eval traj: warning: only {what}; the metrics cover those only", file=sys.stderr)
+
+
 def run_traj(args) -> int:
     from ..cli import CLIError
-    from ..eval.trajectory import evaluate_trajectory, plot_trajectory, read_tum
+    from ..eval.trajectory import DeltaTooLongError, evaluate_trajectory, plot_trajectory, read_tum
+    from .checks import check_out_file, check_range
 
+    check_range("--delta", args.delta, 1)
+    check_range("--max-diff", args.max_diff, 0)
+    if args.plot is not None:
+        check_out_file(args.plot, "--plot")
     align = "sim3" if args.sim3 else ("none" if args.no_align else "se3")
     try:
         est = read_tum(args.est)
         gt = load_ground_truth(args.gt)
         ev = evaluate_trajectory(est, gt, align=align, assoc=args.assoc, max_diff=args.max_diff, delta=args.delta)
+        check_association(ev.result, args)
         if args.plot:
             plot_trajectory(ev, args.plot, up_axis="xyz".index(args.up_axis), title=Path(args.est).name)
+            _progress(f"slc2 eval traj: plot written to {args.plot}")
+    except DeltaTooLongError as exc:
+        raise CLIError(f"--delta {exc.delta} must be smaller than the {exc.n} associated poses") from None
     except _user_errors() as exc:
         raise CLIError(str(exc)) from None
     r = ev.result
     if args.json:
-        print(json.dumps(r.to_json(), indent=2))
+        print(json.dumps({**r.to_json(), "alignment": align, "scale": ev.scale}, indent=2))
         return 0
-    print(f"pairs {r.pairs} (excluded {r.excluded} with invalid ground truth), alignment {align}"
-          + (f", scale {ev.scale:.4f}" if align == "sim3" else ""))
+    print(f"pairs {r.pairs} (excluded {r.excluded} with invalid ground truth, {r.unmatched} estimate poses "
+          f"unmatched), alignment {align}" + (f", scale {ev.scale:.4f}" if align == "sim3" else ""))
     print(f"ATE  rmse {r.ate_rmse_m*100:.3f} cm  mean {r.ate_mean_m*100:.3f}  median {r.ate_median_m*100:.3f}"
           f"  max {r.ate_max_m*100:.3f}")
     print(f"RPE  (delta {args.delta}) trans {r.rpe_trans_m*100:.3f} cm  rot {r.rpe_rot_deg:.3f} deg")

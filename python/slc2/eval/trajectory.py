@@ -76,6 +76,8 @@ def read_tum(path: str | os.PathLike, allow_invalid: bool = False) -> Trajectory
         FileNotFoundError: the file is missing. ValueError: a malformed row, with file and line number.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, expected a TUM trajectory file (timestamp tx ty tz qx qy qz qw)")
     if not path.is_file():
         raise FileNotFoundError(f"trajectory file not found: {path}")
     try:
@@ -266,7 +268,9 @@ def apply_sim3(poses: np.ndarray, rot: np.ndarray, t: np.ndarray, scale: float) 
 @dataclass
 class TrajectoryResult:
     """ATE/RPE of an estimate. Lengths in metres, angles in degrees; ``pairs`` counts the associated pose
-    pairs used, ``excluded`` the associated pairs dropped because the ground truth was invalid there."""
+    pairs used, ``excluded`` the associated pairs dropped because the ground truth was invalid there, and
+    ``unmatched`` the estimate poses that found no ground-truth partner (timestamp association), so
+    ``pairs + excluded + unmatched`` is the length of the estimate."""
 
     ate_rmse_m: float
     ate_mean_m: float
@@ -276,6 +280,13 @@ class TrajectoryResult:
     rpe_rot_deg: float
     pairs: int
     excluded: int
+    unmatched: int = 0
+
+    @property
+    def matched_fraction(self) -> float:
+        """Share of the estimate's poses that were associated with a ground-truth pose."""
+        n = self.pairs + self.excluded + self.unmatched
+        return (self.pairs + self.excluded) / n if n else 0.0
 
     def to_json(self) -> dict:
         """The fields as a dict; NaN (no RPE pair at this delta) becomes None so the JSON stays valid."""
@@ -305,6 +316,14 @@ class TrajectoryEvaluation:
     scale: float
 
 
+class DeltaTooLongError(ValueError):
+    """The RPE step is not shorter than the associated trajectory, so there is no pose pair to measure."""
+
+    def __init__(self, delta: int, n: int):
+        self.delta, self.n = delta, n
+        super().__init__(f"RPE delta {delta} must be smaller than the number of associated poses ({n})")
+
+
 def relative_pose_errors(est: np.ndarray, gt: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (deg) of ``E = (G_i^-1 G_j)^-1 (P_i^-1 P_j)`` for ``pairs [K, 2]``."""
     i, j = pairs[:, 0], pairs[:, 1]
@@ -332,7 +351,8 @@ def evaluate_trajectory(
             ``"none"``; estimated on the valid associated pairs.
         assoc, max_diff: see :func:`associate`.
         delta: RPE frame step: pairs ``(k, k + delta)`` of consecutive associated poses, every ``k``;
-            pairs touching an excluded pose are skipped.
+            pairs touching an excluded pose are skipped. :class:`DeltaTooLongError` when it is not shorter
+            than the associated trajectory (RPE would be NaN).
 
     Returns:
         the evaluation, metrics in ``.result``.
@@ -345,6 +365,8 @@ def evaluate_trajectory(
         bad = int(np.flatnonzero(~est.valid)[0])
         raise ValueError(f"{est.source}: estimated pose {bad} is not finite")
     ei, gi = associate(est, gt, assoc, max_diff)
+    if delta >= len(ei):
+        raise DeltaTooLongError(int(delta), len(ei))
     ok = gt.valid[gi]
     excluded = int((~ok).sum())
     if ok.sum() < 3:
@@ -377,6 +399,7 @@ def evaluate_trajectory(
         rpe_rot_deg=rpe_r,
         pairs=int(ok.sum()),
         excluded=excluded,
+        unmatched=int(len(est) - len(ei)),
     )
     return TrajectoryEvaluation(
         result=res,
