@@ -3,6 +3,7 @@ must end with exit status 2 and one stderr line naming the culprit, no traceback
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -178,3 +179,39 @@ def test_traj_into_a_closed_pipe_is_quiet(tmp_path):
     run = _closed_pipe("eval", "traj", str(gt), str(gt))
     assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
     assert run.returncode == 128 + signal.SIGPIPE
+
+
+# ---------------------------------------------------------------------------------------------- datasets
+def _seven_scenes(root: Path, n: int = 8) -> Path:
+    from PIL import Image
+
+    root.mkdir(parents=True)
+    for i in range(n):
+        Image.fromarray(np.full((12, 16, 3), 10 * i, np.uint8)).save(root / f"frame-{i:06d}.color.jpg")
+        Image.fromarray(np.full((12, 16), 1500, np.uint16)).save(root / f"frame-{i:06d}.depth.png")
+        pose = np.eye(4)
+        pose[:3, 3] = [0.1 * i, np.sin(i / 5), 0.0]  # the path _tum writes
+        np.savetxt(root / f"frame-{i:06d}.pose.txt", pose)
+    return root
+
+
+def test_missing_depth_in_a_7scenes_copy_is_named_not_renumbered(tmp_path):
+    seq = _seven_scenes(tmp_path / "seq")
+    (seq / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
+    est = _tum(tmp_path / "est.txt", 8)
+    (seq / "frame-000005.depth.png").unlink()
+    assert_user_error(slc2("eval", "traj", str(est), str(seq)), "frame-000005.depth.png: file not found")
+    (seq / "frame-000005.color.jpg").unlink()
+    (seq / "frame-000005.pose.txt").unlink()  # the whole frame gone: still a gap, not a shift
+    assert_user_error(slc2("eval", "traj", str(est), str(seq)), "frame-000005.color.jpg: file not found")
+
+
+def test_7scenes_without_intrinsics_file_says_so_once(tmp_path):
+    seq = _seven_scenes(tmp_path / "seq")
+    est = _tum(tmp_path / "est.txt", 8)
+    run = slc2("eval", "traj", str(est), str(seq), "--json")
+    assert run.returncode == 0, run.stderr
+    lines = run.stderr.splitlines()
+    assert lines == [f"slc2 eval: warning: {seq / 'camera-intrinsics.txt'} not found: using the published 7-Scenes "
+                     "intrinsics fx=fy=585, cx=320, cy=240"]
+    assert json.loads(run.stdout)["ate_rmse_m"] < 1e-6

@@ -52,7 +52,7 @@ def test_reads_fixture(tmp_path):
 
 def test_default_intrinsics_only_for_replica_size(tmp_path):
     root = make_replica(tmp_path / "r", cam=False, semantic=False)
-    with pytest.raises(DatasetError, match="pass K="):
+    with pytest.raises(DatasetError, match="add cam_params.json"):
         open_dataset(root)
     K = np.array([[20.0, 0, 15], [0, 20, 10], [0, 0, 1]])
     np.testing.assert_allclose(open_dataset(root, K=K).K, K)
@@ -101,7 +101,7 @@ def test_traj_validation(tmp_path):
     root = make_replica(tmp_path / "r", n=4)
     lines = (root / "traj.txt").read_text().splitlines()
     (root / "traj.txt").write_text("\n".join(lines[:3]) + "\n")
-    with pytest.raises(DatasetError, match=r"traj\.txt: has 3 poses but results/ has 4 depth images"):
+    with pytest.raises(DatasetError, match=r"traj\.txt: has 3 poses but results/ numbers 4 frames"):
         open_dataset(root)
     lines[1] = " ".join(["nan"] * 16)
     lines[2] = "1 2 3"
@@ -146,3 +146,15 @@ def test_kind_and_options_errors(tmp_path):
     (empty / "traj.txt").write_text("")
     with pytest.raises(DatasetError, match="empty sequence"):
         open_dataset(empty, kind="replica", K=np.eye(3))
+
+
+def test_missing_depth_keeps_index_timestamp_and_pose(tmp_path):
+    root = make_replica(tmp_path / "r", n=6)
+    (root / "results" / "depth000002.png").unlink()
+    with pytest.raises(DatasetError, match=r"depth000002\.png: file not found"):
+        open_dataset(root)
+    with pytest.warns(UserWarning, match="skipping frame 2"):
+        ds = open_dataset(root, on_bad_frame="skip")
+    assert [ds.source_index(i) for i in range(len(ds))] == [0, 1, 3, 4, 5]
+    np.testing.assert_allclose(ds.timestamps(), np.array([0, 1, 3, 4, 5]) / 30.0)
+    np.testing.assert_allclose(ds.poses()[:, 0, 3], [0.0, 0.1, 0.3, 0.4, 0.5])  # traj.txt line i is frame i

@@ -78,3 +78,14 @@ def test_missing_intrinsics_and_bad_tsv(tmp_path):
     (root / "intrinsic" / "intrinsic_depth.txt").unlink()
     with pytest.raises(DatasetError, match=r"intrinsic_depth\.txt: file not found"):
         open_dataset(root, kind="scannet")
+
+
+def test_missing_depth_keeps_index_and_timestamp(tmp_path):
+    root = make_scannet(tmp_path / "scene0000_00", n=4, labels=False)
+    (root / "depth" / "1.png").unlink()
+    with pytest.raises(DatasetError, match=r"depth/1\.png: file not found"):
+        open_dataset(root)
+    with pytest.warns(UserWarning, match="skipping frame 1"):
+        ds = open_dataset(root, on_bad_frame="skip")
+    assert [ds.source_index(i) for i in range(len(ds))] == [0, 2, 3]
+    np.testing.assert_allclose(ds.timestamps(), np.array([0, 2, 3]) / 30.0)

@@ -123,3 +123,44 @@ def test_scene_folder_of_sequences_named_in_error(tmp_path):
         open_dataset(tmp_path / "chess")
     ds = open_dataset(tmp_path / "chess" / "seq-02")
     assert ds.info.name == "7scenes/chess/seq-02" and len(ds) == 2
+
+
+def test_missing_depth_keeps_later_frames_index_and_timestamp(tmp_path):
+    root = make_7scenes(tmp_path / "seq", n=6, ext="jpg")
+    (root / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
+    (root / "frame-000003.depth.png").unlink()
+    with pytest.raises(DatasetError, match=r"frame-000003\.depth\.png: file not found"):
+        open_dataset(root)
+    with pytest.warns(UserWarning, match="skipping frame 3"):
+        ds = open_dataset(root, on_bad_frame="skip")
+    assert [ds.source_index(i) for i in range(len(ds))] == [0, 1, 2, 4, 5]
+    np.testing.assert_allclose(ds.timestamps(), np.array([0, 1, 2, 4, 5]) / 30.0)
+    np.testing.assert_allclose(ds.poses()[:, 0, 3], [0.0, 0.1, 0.2, 0.4, 0.5])  # GT stays with its frame
+    assert [i for i, _ in ds.info.skipped] == [3]
+    # every file of frame 3 gone: the gap is still a frame, reported as missing, never renumbered
+    for p in root.glob("frame-000003.*"):
+        p.unlink()
+    with pytest.raises(DatasetError, match=r"frame-000003\.color\.jpg: file not found"):
+        open_dataset(root)
+    with pytest.warns(UserWarning, match="skipping frame 3"):
+        assert open_dataset(root, on_bad_frame="skip").timestamps()[3] == pytest.approx(4 / 30)
+
+
+def test_missing_colour_named_with_the_sequence_extension(tmp_path):
+    root = make_7scenes(tmp_path / "seq", ext="jpg")
+    (root / "frame-000002.color.jpg").unlink()
+    with pytest.raises(DatasetError, match=r"frame-000002\.color\.jpg: file not found"):
+        open_dataset(root)
+
+
+def test_missing_intrinsics_file_warns_once(tmp_path):
+    root = make_7scenes(tmp_path / "seq")
+    with pytest.warns(UserWarning, match=r"camera-intrinsics\.txt not found: using the published") as rec:
+        open_dataset(root)
+    assert len([w for w in rec if "camera-intrinsics" in str(w.message)]) == 1
+    (root / "camera-intrinsics.txt").write_text("500 0 16\n0 500 12\n0 0 1\n")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert open_dataset(root).K[0, 0] == 500

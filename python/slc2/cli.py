@@ -9,6 +9,7 @@ import os
 import signal
 import sys
 import threading
+import warnings
 
 from ._version import __version__
 
@@ -47,6 +48,13 @@ def _silence_stdout() -> None:
         pass
 
 
+def _one_line_warning(command: str):
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"slc2 {command}: warning: {message}", file=sys.stderr, flush=True)
+
+    return show
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -54,10 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     # Signal handlers can only be set from the main thread (tests may call main() from others).
-    previous = signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
-        status = int(args.func(args) or 0)
-        sys.stdout.flush()  # inside the try: a reader that closed the pipe (| head) is not an error
+        with warnings.catch_warnings():
+            # library warnings (a skipped frame, default intrinsics) as one stderr line, not file:line + source
+            warnings.showwarning = _one_line_warning(args.command)
+            status = int(args.func(args) or 0)
+            sys.stdout.flush()  # inside the try: a reader that closed the pipe (| head) is not an error
         return status
     except CLIError as exc:
         print(f"slc2 {args.command}: error: {exc}", file=sys.stderr)

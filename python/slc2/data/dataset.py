@@ -144,6 +144,31 @@ def natural_key(path: Path) -> tuple:
     return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name))
 
 
+def frame_numbers(names: dict[int, str]) -> list[str]:
+    """Every frame number from the lowest to the highest found, as zero-padded text like the files'.
+
+    Why: a frame whose files are all missing must still take its place (its index and timestamp), or every
+    later frame is renumbered and pairs with the wrong ground truth; the base class then reports the gap as a
+    missing file (``on_bad_frame="error"``) or skips and counts it (``"skip"``).
+
+    Args:
+        names: number -> its text as found in a file name (``{0: "000000", 2: "000002"}``).
+    Returns:
+        ``["000000", "000001", "000002"]``.
+    """
+    if not names:
+        return []
+    width = len(names[min(names)])
+    return [names.get(n, f"{n:0{width}d}") for n in range(min(names), max(names) + 1)]
+
+
+def majority_suffix(paths: list[Path], choices: tuple[str, ...]) -> str:
+    """The suffix among ``choices`` that most existing ``paths`` end with (the first choice on a tie or none),
+    so a missing file is named with the extension its sequence uses."""
+    counts = [sum(1 for p in paths if p.name.endswith(c)) for c in choices]
+    return choices[counts.index(max(counts))]
+
+
 def list_masks(folder: Path) -> list[Path]:
     """The semantic masks of a folder (``*.png`` or ``*.npy``), in natural order."""
     if not folder.is_dir():

@@ -6,6 +6,9 @@ Layout: ``results/frameXXXXXX.jpg``, ``results/depthXXXXXX.png`` (uint16, 6553.5
 frame, see :func:`slc2.data.imageio.read_labels`), ``scene.json`` (written by ``slc2 synth``: intrinsics,
 class names, bounds, mesh), ``cam_params.json`` (Co-SLAM style ``{"camera": {w, h, fx, fy, cx, cy, scale}}``,
 here or one folder up).
+
+Frames are numbered by their file names (``traj.txt`` line ``i`` is frame ``i``): a missing depth or colour
+file keeps its frame's place and timestamp and is reported by the bad-frame policy, never renumbered.
 """
 
 from __future__ import annotations
@@ -16,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import FrameFiles, RGBDDataset, list_masks
+from .dataset import FrameFiles, RGBDDataset, frame_numbers, list_masks, majority_suffix
 from .errors import DatasetError
 from .frame import DatasetInfo
 
 #: NICE-SLAM's Replica camera (1200x680).
 REPLICA_K = np.array([[600.0, 0.0, 599.5], [0.0, 600.0, 339.5], [0.0, 0.0, 1.0]])
 REPLICA_DEPTH_SCALE = 6553.5
-_DEPTH = re.compile(r"^depth(\d+)\.png$")
+_ANY = re.compile(r"^(depth|frame)(\d+)\.(?:png|jpg)$")
 
 
 def _load_json(path: Path) -> dict:
@@ -80,11 +83,20 @@ class ReplicaDataset(RGBDDataset):
         res = root / "results"
         if not res.is_dir():
             raise DatasetError(res, "folder not found (Replica layout needs results/)")
-        numbered = sorted((int(m.group(1)), m.group(1), p) for p in res.iterdir() if (m := _DEPTH.match(p.name)))
+        found: dict[int, str] = {}
+        colours = []
+        for p in res.iterdir():
+            if m := _ANY.match(p.name):
+                found[int(m.group(2))] = m.group(2)
+                if m.group(1) == "frame":
+                    colours.append(p)
+        numbered = frame_numbers(found)
+        ext = majority_suffix(colours, (".jpg", ".png"))
         traj_path = root / "traj.txt"
         traj = read_traj(traj_path)
         if numbered and len(traj) != len(numbered):
-            raise DatasetError(traj_path, f"has {len(traj)} poses but results/ has {len(numbered)} depth images")
+            raise DatasetError(traj_path, f"has {len(traj)} poses but results/ numbers {len(numbered)} frames "
+                               f"({numbered[0]} to {numbered[-1]})")
 
         meta: dict = {}
         info = DatasetInfo(name=f"replica/{root.name}", root=root)
@@ -121,11 +133,13 @@ class ReplicaDataset(RGBDDataset):
             raise DatasetError(sem_dir, f"has {len(masks)} masks but results/ has {len(numbered)} frames")
 
         files = []
-        for i, (_, num, depth) in enumerate(numbered):
+        for i, num in enumerate(numbered):
             pose = traj[i]
+            color = res / f"frame{num}{ext}"
+            other = res / f"frame{num}{'.png' if ext == '.jpg' else '.jpg'}"
             files.append(FrameFiles(
-                color=res / f"frame{num}.jpg" if not (res / f"frame{num}.png").is_file() else res / f"frame{num}.png",
-                depth=depth, timestamp=i / float(fps),
+                color=other if not color.is_file() and other.is_file() else color,
+                depth=res / f"depth{num}.png", timestamp=i / float(fps),
                 pose=pose if isinstance(pose, np.ndarray) else None,
                 pose_error=pose if isinstance(pose, str) else None,
                 pose_source=f"{traj_path} line {i + 1}",
@@ -134,7 +148,11 @@ class ReplicaDataset(RGBDDataset):
         if K is None:
             from .imageio import image_size
 
-            if files and image_size(files[0].depth) != (680, 1200):
-                raise DatasetError(root, "no scene.json or cam_params.json and images are not 1200x680: pass K=")
+            first = next((f.depth for f in files if f.depth.is_file()), None)
+            if first is not None and image_size(first) != (680, 1200):
+                h, w = image_size(first)
+                raise DatasetError(root, f"images are {w}x{h}, not NICE-SLAM's 1200x680, and there is no intrinsics "
+                                   "file: add cam_params.json with {\"camera\": {\"w\", \"h\", \"fx\", \"fy\", "
+                                   "\"cx\", \"cy\", \"scale\"}} to this folder or its parent")
             K = REPLICA_K
         super().__init__(info, files, K, depth_scale=depth_scale, **options)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import FrameFiles, RGBDDataset, read_matrix, read_pose_file
+from .dataset import FrameFiles, RGBDDataset, frame_numbers, read_matrix, read_pose_file
 from .errors import DatasetError
 from .frame import DatasetInfo
 
@@ -28,7 +28,7 @@ NYU40_CLASSES = [
     "otherfurniture", "otherprop",
 ]
 TSV_NAME = "scannetv2-labels.combined.tsv"
-_NUM = re.compile(r"^(\d+)\.png$")
+_NUM = re.compile(r"^(\d+)\.(?:png|jpg|txt)$")
 
 
 def read_label_tsv(path: Path) -> np.ndarray:
@@ -77,7 +77,10 @@ class ScanNetDataset(RGBDDataset):
                 raise DatasetError(root / d, "folder not found (ScanNet layout)")
         if K is None:
             K = read_matrix(root / "intrinsic" / "intrinsic_depth.txt", 4, 4)[:3, :3]
-        numbered = sorted((int(m.group(1)), p) for p in (root / "depth").iterdir() if (m := _NUM.match(p.name)))
+        # Numbers from every per-frame folder, so a frame missing one file keeps its place (and timestamp).
+        found = {int(m.group(1)): m.group(1) for d in ("color", "depth", "pose") for p in (root / d).iterdir()
+                 if (m := _NUM.match(p.name))}
+        numbered = frame_numbers(found)
         lab_dir = root / "label-filt"
         use_labels = lab_dir.is_dir() and options.get("semantics") is None
         lut = None
@@ -93,11 +96,12 @@ class ScanNetDataset(RGBDDataset):
                 lut = np.arange(65536, dtype=np.int32)
             lut[0] = -1
         files = []
-        for i, (num, depth) in enumerate(numbered):
+        for i, num in enumerate(numbered):
             pose_path = root / "pose" / f"{num}.txt"
             pose, err = read_pose_file(pose_path)
             files.append(FrameFiles(
-                color=root / "color" / f"{num}.jpg", depth=depth, timestamp=i / float(fps), pose=pose,
+                color=root / "color" / f"{num}.jpg", depth=root / "depth" / f"{num}.png", timestamp=i / float(fps),
+                pose=pose,
                 pose_source=str(pose_path), pose_error=err,
                 labels=(lab_dir / f"{num}.png") if use_labels else None,
             ))
