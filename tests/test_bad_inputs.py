@@ -215,3 +215,42 @@ def test_7scenes_without_intrinsics_file_says_so_once(tmp_path):
     assert lines == [f"slc2 eval: warning: {seq / 'camera-intrinsics.txt'} not found: using the published 7-Scenes "
                      "intrinsics fx=fy=585, cx=320, cy=240"]
     assert json.loads(run.stdout)["ate_rmse_m"] < 1e-6
+
+
+# ---------------------------------------------------------------------------------------------- eval loops
+@pytest.mark.parametrize("args, culprit", [
+    (["--method", "orb-bow", "--vocab", "0"], "--vocab must be >= 1, got 0"),
+    (["--stride", "0"], "--stride must be >= 1, got 0"),
+    (["--max-frames", "0"], "--max-frames must be >= 1, got 0"),
+    (["--keyframe-every", "0"], "--keyframe-every must be >= 1, got 0"),
+    (["--exclude-window", "-1"], "--exclude-window must be >= 0, got -1"),
+    (["--place-overlap", "0"], "--place-overlap must be in (0, 1], got 0"),
+    (["--true-dist", "0"], "--true-dist must be > 0, got 0"),
+])
+def test_loops_option_out_of_range(tmp_path, args, culprit):
+    seq = _seven_scenes(tmp_path / "seq")
+    assert_user_error(slc2("eval", "loops", str(seq), *args), culprit)
+
+
+def test_loops_missing_folder_is_the_only_line(tmp_path):
+    assert_user_error(slc2("eval", "loops", str(tmp_path / "nope")), str(tmp_path / "nope"), "not found")
+
+
+def test_loops_bad_ground_truth_names_the_file_and_the_frame_number(tmp_path):
+    seq = _seven_scenes(tmp_path / "seq")
+    (seq / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
+    (seq / "frame-000004.pose.txt").unlink()
+    # with --stride 2 frame 4 is keyframe 2: the message names the file's own number
+    run = slc2("eval", "loops", str(seq), "--stride", "2", "--keyframe-every", "1", "--method", "random")
+    assert_user_error(run, "frame-000004.pose.txt: frame 4 (keyframe 2) has no valid ground-truth pose (file not found)")
+
+
+def test_loops_without_true_places_says_so(tmp_path):
+    seq = _seven_scenes(tmp_path / "seq")  # a straight line: nothing is revisited
+    (seq / "camera-intrinsics.txt").write_text("20 0 8\n0 20 6\n0 0 1\n")
+    run = slc2("eval", "loops", str(seq), "--keyframe-every", "1", "--true-dist", "0.05", "--method", "random",
+               "--json")
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    assert out["positives"] == 0 and out["methods"]["random"]["f1"] == 0.0
+    assert "warning: no query has a true place" in run.stderr and "Traceback" not in run.stderr

@@ -39,7 +39,10 @@ def register(sub) -> None:
     m.add_argument("--json", action="store_true", help="print one JSON object")
     m.set_defaults(func=run_mesh)
 
-    lp = esub.add_parser("loops", help="loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol)")
+    lp = esub.add_parser("loops", help="loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol)",
+                         description="Loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol). A "
+                         "sequence without revisits has no positives: the command then warns on stderr and exits 0 "
+                         "with \"positives\": 0 and zero recall/F1.")
     lp.add_argument("dataset", help="dataset folder with depth and ground-truth poses")
     lp.add_argument("--method", default="all", help="random, hsv, orb-bow or all; comma-separated list allowed")
     lp.add_argument("--true-dist", type=float, default=1.0, help="a retrieval is correct within this many m (1.0)")
@@ -158,6 +161,7 @@ def run_mesh(args) -> int:
 
 def run_loops(args) -> int:
     from ..cli import CLIError
+    from .checks import check_range
     from ..eval.baselines import METHOD_NAMES
     from ..eval.loops import LoopProtocol, run_loop_benchmark
 
@@ -166,6 +170,14 @@ def run_loops(args) -> int:
     if unknown or not names:
         raise CLIError(f"--method: unknown method {', '.join(unknown) or repr(args.method)} "
                        f"(choose from {', '.join(METHOD_NAMES)}, all)")
+    check_range("--keyframe-every", args.keyframe_every, 1)
+    check_range("--exclude-window", args.exclude_window, 0)
+    check_range("--place-overlap", args.place_overlap, 0, 1, low_open=True)
+    check_range("--true-dist", args.true_dist, 0, low_open=True)
+    check_range("--true-angle", args.true_angle, 0, 180, low_open=True)
+    check_range("--vocab", args.vocab, 1)
+    check_range("--stride", args.stride, 1)
+    check_range("--max-frames", args.max_frames, 1)
     try:
         proto = LoopProtocol(
             keyframe_every=args.keyframe_every,
@@ -178,6 +190,10 @@ def run_loops(args) -> int:
                                  stride=args.stride, max_frames=args.max_frames, progress=_progress)
     except _user_errors() as exc:
         raise CLIError(str(exc)) from None
+    if out["positives"] == 0:
+        _progress(f"slc2 eval loops: warning: no query has a true place (within --true-dist {args.true_dist:g} m and "
+                  f"--true-angle {args.true_angle:g} deg, beyond --exclude-window {args.exclude_window}), so recall "
+                  "and F1 are 0 by definition: the sequence needs to revisit places")
     if args.json:
         print(json.dumps(out, indent=2))
         return 0

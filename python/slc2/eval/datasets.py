@@ -50,13 +50,28 @@ def load_keyframes(
     max_frames: int | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> list:
-    """Frames ``0, every, 2 every, ...`` of the sequence read with ``stride``/``max_frames``."""
+    """Frames ``0, every, 2 every, ...`` of the sequence read with ``stride``/``max_frames``.
+
+    The folder is opened (and checked) before the first progress line. A keyframe without a valid ground-truth
+    pose raises ValueError naming its pose file (or line) and its own frame number in the dataset, e.g.
+    ``frame-000050.pose.txt: frame 50 (keyframe 5) ...`` with ``stride=2``: the loop protocol needs every
+    keyframe's pose, and neither judging nor skipping it would be fair."""
     from ..data import open_dataset
 
     from .loops import keyframe_positions
 
     ds = open_dataset(path, stride=stride, max_frames=max_frames)
     pos = keyframe_positions(len(ds), every)
+    why = dict(ds.info.invalid_poses)
+    for n, i in enumerate(pos):
+        f = ds.files(int(i))
+        if f.pose is None:
+            src = ds.source_index(int(i))
+            reason = why.get(src, "no pose").split(": ")[-1]
+            raise ValueError(f"{f.pose_source or path}: frame {src} (keyframe {n}) has no valid ground-truth pose "
+                             f"({reason}); the loop protocol needs one for every keyframe")
+    if progress:
+        progress(f"reading {len(pos)} keyframes (every {every}) of {path} ...")
     frames = []
     for n, i in enumerate(pos):
         frames.append(ds[int(i)])

@@ -371,7 +371,5 @@ def run_loop_benchmark(
     for m in methods:
         if hasattr(m, "progress"):
             m.progress = progress
-    if progress:
-        progress(f"reading keyframes (every {proto.keyframe_every}) of {dataset} ...")
     frames = load_keyframes(dataset, proto.keyframe_every, stride=stride, max_frames=max_frames, progress=progress)
     return evaluate_loops(frames, methods, proto, progress)
