@@ -254,3 +254,30 @@ def test_loops_without_true_places_says_so(tmp_path):
     out = json.loads(run.stdout)
     assert out["positives"] == 0 and out["methods"]["random"]["f1"] == 0.0
     assert "warning: no query has a true place" in run.stderr and "Traceback" not in run.stderr
+
+
+# ---------------------------------------------------------------------------------------------- eval mesh
+def _ply(path: Path) -> Path:
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                    "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    return path
+
+
+@pytest.mark.parametrize("args, culprit", [
+    (["--samples", "0"], "--samples must be >= 1, got 0"),
+    (["--threshold", "0"], "--threshold must be > 0, got 0"),
+    (["--cull-stride", "0"], "--cull-stride must be >= 1, got 0"),
+])
+def test_mesh_option_out_of_range(tmp_path, args, culprit):
+    m = _ply(tmp_path / "m.ply")
+    assert_user_error(slc2("eval", "mesh", str(m), str(m), *args), culprit)
+
+
+def test_mesh_bad_file_keeps_stdout_for_the_result(tmp_path):
+    m = _ply(tmp_path / "m.ply")
+    bad = tmp_path / "bad.ply"
+    bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+    run = slc2("eval", "mesh", str(bad), str(m), "--json")
+    assert_user_error(run, "bad.ply: not a readable triangle mesh")
+    assert run.stdout == ""
+    assert_user_error(slc2("eval", "mesh", str(tmp_path), str(m)), f"{tmp_path}: is a folder")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from slc2.cli import main as cli_main
-from slc2.eval.mesh import CullConfig, MeshData, evaluate_mesh, load_mesh, sample_surface
+from slc2.eval.mesh import CullConfig, MeshData, evaluate_mesh, load_mesh, sample_surface, subdivide
 
 N = 20_000  # enough for the known answers below; the default 200k is exercised once in the CLI test
 
@@ -52,20 +52,49 @@ def test_sampling_is_uniform_and_seeded():
     np.testing.assert_array_equal(p, sample_surface(m, 30_000, np.random.default_rng(3)))
 
 
-def test_mesh_against_itself(tmp_path):
+def test_mesh_against_itself_scores_the_floor(tmp_path):
+    # The two meshes are sampled from independent seeds, so this measures the metric's floor, not a shared
+    # draw: point-to-triangle distance has no sample-spacing floor, only float32 rounding (< 1e-4 cm here).
     m = _concat(_plane(0, 1, 0, 1, 0, n=3), _plane(0, 1, 0, 1, 0.5))
     r = evaluate_mesh(m, m, n_samples=N)
-    assert r.accuracy_cm == 0.0 and r.completion_cm == 0.0
+    assert r.accuracy_cm < 1e-4 and r.completion_cm < 1e-4
     assert r.completion_ratio_pct == 100.0
+    re = evaluate_mesh(subdivide(m, 0.2), m, n_samples=N)  # the same surface, other triangles
+    assert re.accuracy_cm < 1e-4 and re.completion_cm < 1e-4
+
+
+def test_independent_sampling_seeds():
+    from slc2.eval.mesh import sampling_rngs
+
+    a, b = sampling_rngs(0)
+    assert not np.array_equal(a.random(8), b.random(8))
+    c, _ = sampling_rngs(0)
+    a2, _ = sampling_rngs(0)
+    assert np.array_equal(c.random(8), a2.random(8))  # still seeded
+
+
+def test_default_synthetic_scene_floor_below_3_mm(tmp_path):
+    # Nearest-sample distances had a 1.6 cm floor on this 260 m^2 scene (a re-triangulated perfect mesh scored
+    # 1.59 cm, a 1 cm-shifted copy 0.93 cm); point-to-triangle keeps the floor under 0.3 cm at the defaults.
+    from slc2.data.synth import SynthConfig, synthesize
+
+    out = synthesize(tmp_path / "s", SynthConfig(frames=2, width=16, height=12))
+    gt = load_mesh(out / "mesh.ply")
+    same = evaluate_mesh(subdivide(gt, 1.0), gt)
+    assert len(subdivide(gt, 1.0).triangles) > 2 * len(gt.triangles)
+    assert same.accuracy_cm < 0.3 and same.completion_cm < 0.3
+    shifted = MeshData(gt.vertices + np.array([0.0, 0.0, 0.01]), gt.triangles)
+    moved = evaluate_mesh(shifted, gt)
+    assert same.accuracy_cm < 0.05 < moved.accuracy_cm <= 1.0 + 1e-3
 
 
 def test_one_centimetre_shift():
     gt = _plane(0, 1, 0, 1, 0.0)
     rec = _plane(0, 1, 0, 1, 0.01)
     r = evaluate_mesh(rec, gt, n_samples=N)
-    # Every point is 1 cm off the GT plane; sampling adds a small in-plane offset to the nearest sample.
-    assert 1.0 <= r.accuracy_cm < 1.15
-    assert 1.0 <= r.completion_cm < 1.15
+    # Every point is exactly 1 cm off the GT plane (to float32 rounding).
+    assert r.accuracy_cm == pytest.approx(1.0, abs=1e-3)
+    assert r.completion_cm == pytest.approx(1.0, abs=1e-3)
     assert r.completion_ratio_pct == 100.0
     r = evaluate_mesh(_plane(0, 1, 0, 1, 0.07), gt, n_samples=N)
     assert r.completion_ratio_pct == 0.0 and r.accuracy_cm == pytest.approx(7.0, abs=0.2)
@@ -137,7 +166,7 @@ def test_cli_mesh(tmp_path, capsys):
     assert cli_main(["eval", "mesh", str(rec), str(gt), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["samples"] == 200_000 and out["culled"] is False
-    assert 1.0 <= out["accuracy_cm"] < 1.05 and out["completion_ratio_pct"] == 100.0
+    assert out["accuracy_cm"] == pytest.approx(1.0, abs=1e-3) and out["completion_ratio_pct"] == 100.0
     assert cli_main(["eval", "mesh", str(tmp_path / "missing.ply"), str(gt)]) == 2
     assert "missing.ply" in capsys.readouterr().err
 
@@ -186,3 +215,21 @@ def test_culling_a_barely_seen_mesh_draws_bounded_batches_and_reports_its_sample
     with pytest.raises(ValueError, match="no part of the mesh is seen"):
         evaluate_mesh(_plane(-0.5, 0.5, -0.5, 0.5, -1.0), gt, n_samples=n, cull=CullConfig(cams, occlusion=False))
     assert max(draws) <= mesh_mod._MAX_DRAW_FACTOR * n
+
+
+def test_subdivide_keeps_the_surface_and_bounds_edges():
+    m = _concat(_plane(0, 1, 0, 1, 0), _plane(0, 2, 0, 1, 1))
+    fine = subdivide(m, 0.1)
+    c = fine.vertices[fine.triangles]
+    assert np.linalg.norm(c - np.roll(c, 1, axis=1), axis=2).max() <= 0.1
+    area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1).sum()
+    assert area == pytest.approx(3.0)
+
+
+def test_bad_ply_keeps_stdout_clean(tmp_path, capfd):
+    bad = tmp_path / "bad.ply"
+    bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+    gt = _write(_plane(0, 1, 0, 1, 0.0), tmp_path / "gt.ply")
+    assert cli_main(["eval", "mesh", str(bad), str(gt), "--json"]) == 2
+    cap = capfd.readouterr()
+    assert cap.out == "" and "\x1b[" not in cap.err and "bad.ply: not a readable triangle mesh" in cap.err

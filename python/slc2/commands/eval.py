@@ -26,12 +26,17 @@ def register(sub) -> None:
     t.add_argument("--json", action="store_true", help="print one JSON object")
     t.set_defaults(func=run_traj)
 
-    m = esub.add_parser("mesh", help="accuracy, completion and completion ratio of a reconstructed mesh")
+    m = esub.add_parser("mesh", help="accuracy, completion and completion ratio of a reconstructed mesh",
+                        description="Accuracy (reconstruction samples to the GT surface), completion (GT samples "
+                        "to the reconstructed surface) and completion ratio, in cm, by exact point-to-triangle "
+                        "distance; the two meshes are sampled with independent seeds.")
     m.add_argument("rec", help="reconstructed mesh (ply/obj/...)")
     m.add_argument("gt", help="ground-truth mesh")
     m.add_argument("--dataset", metavar="PATH",
                    help="cull the reconstruction to what this dataset's cameras saw (frustum + occlusion)")
-    m.add_argument("--samples", type=int, default=200_000, help="points sampled per mesh (200000)")
+    m.add_argument("--samples", type=int, default=200_000,
+                   help="points sampled per mesh (200000); distances are point-to-triangle, so this sets only the "
+                   "variance of the means")
     m.add_argument("--seed", type=int, default=0, help="sampling seed (0)")
     m.add_argument("--threshold", type=float, default=0.05, help="completion-ratio distance, m (0.05)")
     m.add_argument("--cull-stride", type=int, default=10, help="use every N-th dataset camera for culling (10)")
@@ -138,7 +143,11 @@ def run_traj(args) -> int:
 def run_mesh(args) -> int:
     from ..cli import CLIError
     from ..eval.mesh import CullConfig, evaluate_mesh
+    from .checks import check_range
 
+    check_range("--samples", args.samples, 1)
+    check_range("--threshold", args.threshold, 0, low_open=True)
+    check_range("--cull-stride", args.cull_stride, 1)
     try:
         cull = None
         if args.dataset:

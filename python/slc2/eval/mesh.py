@@ -1,10 +1,17 @@
 """Mesh reconstruction metrics: accuracy, completion and completion ratio, as NICE-SLAM and Co-SLAM report them.
 
-Both meshes are sampled uniformly on their surface (``n_samples`` points each, seeded); accuracy is the mean
-distance from reconstruction samples to their nearest ground-truth sample, completion the mean distance from
-ground-truth samples to their nearest reconstruction sample, and completion ratio the percentage of
+Each mesh is sampled uniformly on its surface (``n_samples`` points, the two meshes from independent seeds);
+accuracy is the mean distance from reconstruction samples to the ground-truth *surface*, completion the mean
+distance from ground-truth samples to the reconstruction's surface, and completion ratio the percentage of
 ground-truth samples closer than ``threshold`` (5 cm) to the reconstruction (Zhu et al., "NICE-SLAM", CVPR
 2022; Wang et al., "Co-SLAM", CVPR 2023). Distances are reported in centimetres.
+
+Why point-to-triangle and not nearest sample: NICE-SLAM's script measures to the nearest *sample* of the other
+mesh, whose spacing sets a floor under the metric (200k samples on the 260 m^2 default synthetic scene are
+3.6 cm apart: a perfect but re-triangulated mesh scored 1.59 cm, worse than a copy shifted by 1 cm). The exact
+distance to the other mesh's triangles (Open3D's ``RaycastingScene.compute_distance``) has no such floor: a
+mesh against itself, or a re-triangulation of it, scores ~0 (float32 rounding, < 0.001 cm on a 20 m scene
+measured about its centre), so ``n_samples`` only sets the variance of the means, not their bias.
 
 Optional culling keeps only what the dataset's cameras saw, as Co-SLAM's evaluation does before measuring
 (following Wang et al.'s neural_slam_eval): a surface point survives when it projects inside the image of at
@@ -13,16 +20,20 @@ that camera (depth of the GT mesh rendered by ray casting, plus ``occlusion_eps`
 to the sampled points rather than to whole faces, which equals culling an infinitely subdivided mesh (their
 script subdivides to 1.5 cm edges for the same reason); points are resampled until ``n_samples`` survive
 (in a few bounded rounds; a mesh the cameras barely see can end with fewer, reported as ``samples``).
+Completion then measures to the seen part of the reconstruction's surface (:func:`seen_surface`).
 
 Surface sampling is done here in numpy (area-weighted triangle choice, uniform barycentric coordinates,
-``numpy.random.default_rng(seed)``) instead of Open3D's sampler, which draws from a process-global seed.
-Open3D reads the meshes and casts the occlusion rays.
+``numpy.random.default_rng``) instead of Open3D's sampler, which draws from a process-global seed.
+Open3D reads the meshes (its warnings silenced and kept off stdout), casts the occlusion rays and measures
+point-to-triangle distances.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -46,9 +57,14 @@ def load_mesh(path: str | os.PathLike) -> MeshData:
     import open3d as o3d
 
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, expected a mesh file")
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
-    mesh = o3d.io.read_triangle_mesh(str(path))
+    # Open3D and RPly print warnings (with ANSI colours) on stdout, which --json consumers read: silence them,
+    # and send anything left to stderr. A bad file is reported below in one line.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), stdout_to_stderr():
+        mesh = o3d.io.read_triangle_mesh(str(path))
     v = np.asarray(mesh.vertices, dtype=np.float64)
     t = np.asarray(mesh.triangles, dtype=np.int64)
     if len(v) == 0 or len(t) == 0:
@@ -58,6 +74,23 @@ def load_mesh(path: str | os.PathLike) -> MeshData:
     if t.min() < 0 or t.max() >= len(v):
         raise ValueError(f"{path}: triangle indices out of range")
     return MeshData(v, t, str(path))
+
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Point file descriptor 1 at stderr for the block (native libraries write there, not to ``sys.stdout``)."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no stdout at all
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def sample_surface(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -75,6 +108,30 @@ def sample_surface(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarr
     return w0[:, None] * a[tri] + w1[:, None] * b[tri] + w2[:, None] * c[tri]
 
 
+class SurfaceDistance:
+    """Exact distance from points to a triangle mesh (Open3D ray-casting scene, float32).
+
+    Coordinates are taken about the mesh's centre first, so float32 keeps ~1e-6 m resolution on scenes tens
+    of metres from the origin."""
+
+    def __init__(self, mesh: MeshData, triangles: np.ndarray | None = None):
+        import open3d as o3d
+
+        self._o3d = o3d
+        tris = mesh.triangles if triangles is None else mesh.triangles[triangles]
+        if not len(tris):
+            raise ValueError(f"{mesh.source}: no triangles to measure against")
+        self.centre = mesh.vertices.mean(axis=0)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor((mesh.vertices - self.centre).astype(np.float32)),
+                                 o3d.core.Tensor(tris.astype(np.uint32)))
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        """``float64 [N]`` metres from each of ``pts [N, 3]`` to the nearest point of the surface."""
+        q = self._o3d.core.Tensor((np.asarray(pts, np.float64) - self.centre).astype(np.float32))
+        return self.scene.compute_distance(q).numpy().astype(np.float64)
+
+
 @dataclass
 class CullConfig:
     """Culling to the dataset's view.
@@ -87,6 +144,9 @@ class CullConfig:
             still counts as seen).
         render_scale: resolution factor of the GT depth rendered for the occlusion test.
         cull_gt: cull the ground-truth samples the same way, so unseen GT is not counted as incomplete.
+        edge_m: completion measures to the seen part of the reconstruction: its triangles are split until no
+            edge is longer than this, and those whose centre is seen are kept (Co-SLAM's script subdivides to
+            1.5 cm for the same reason); the seen boundary is then exact to this length.
     """
 
     cameras: Sequence
@@ -94,6 +154,7 @@ class CullConfig:
     occlusion_eps: float = 0.03
     render_scale: float = 0.25
     cull_gt: bool = True
+    edge_m: float = 0.05
 
 
 class _Visibility:
@@ -169,6 +230,35 @@ class _Visibility:
 _MAX_DRAW_FACTOR = 10  # largest resampling draw, in multiples of the samples wanted
 
 
+_MAX_TRIANGLES = 8_000_000  # subdivision stops here (about 1 GB of float64 corners)
+
+
+def subdivide(mesh: MeshData, edge_m: float) -> MeshData:
+    """The same surface with every triangle split at its edge midpoints until no edge exceeds ``edge_m`` (or
+    the mesh reaches ``_MAX_TRIANGLES``). Vertices are not shared between the new triangles (distance queries
+    do not need a connected mesh)."""
+    corners = mesh.vertices[mesh.triangles]  # [T, 3, 3]
+    while len(corners) < _MAX_TRIANGLES:
+        longest = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+        big = longest > edge_m
+        if not big.any() or len(corners) + 3 * int(big.sum()) > _MAX_TRIANGLES:
+            break
+        a, b, c = corners[big, 0], corners[big, 1], corners[big, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        split = np.stack([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))], 1)
+        corners = np.concatenate([corners[~big], split.reshape(-1, 3, 3)])
+    return MeshData(corners.reshape(-1, 3), np.arange(3 * len(corners)).reshape(-1, 3), mesh.source)
+
+
+def seen_surface(mesh: MeshData, vis: _Visibility) -> MeshData:
+    """The part of ``mesh`` the cameras see: triangles (after :func:`subdivide`) whose centre is seen."""
+    fine = subdivide(mesh, vis.cfg.edge_m)
+    keep = vis.seen(fine.vertices[fine.triangles].mean(axis=1))
+    if not keep.any():
+        raise ValueError(f"{mesh.source}: no part of the mesh is seen by the dataset's cameras")
+    return MeshData(fine.vertices, fine.triangles[keep], mesh.source)
+
+
 def _sample_seen(mesh: MeshData, n: int, rng: np.random.Generator, vis: _Visibility | None,
                  progress: Callable[[str], None] | None) -> np.ndarray:
     pts = sample_surface(mesh, n, rng)
@@ -218,6 +308,13 @@ class MeshResult:
         }
 
 
+def sampling_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """Independent generators for the reconstruction's and the ground truth's samples. With one shared seed a
+    mesh against itself drew identical points and scored exactly 0, hiding the sampling floor."""
+    a, b = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(a), np.random.default_rng(b)
+
+
 def evaluate_mesh(
     rec: str | os.PathLike | MeshData,
     gt: str | os.PathLike | MeshData,
@@ -232,13 +329,12 @@ def evaluate_mesh(
     Args:
         rec, gt: mesh files or :class:`MeshData`.
         n_samples: surface samples per mesh.
-        seed: each mesh is sampled from ``default_rng(seed)``, so a mesh against itself gives exactly 0.
+        seed: the two meshes are sampled from independent streams spawned from ``seed``
+            (:func:`sampling_rngs`), so a mesh against itself measures the metric's floor (~0 here).
         threshold: m, completion-ratio distance.
         cull: keep only what the dataset's cameras saw (see :class:`CullConfig`), or None.
         progress: called with progress lines.
     """
-    from scipy.spatial import cKDTree
-
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
     if not threshold > 0:
@@ -250,11 +346,12 @@ def evaluate_mesh(
         if progress:
             progress(f"culling to {len(cull.cameras)} cameras (occlusion: {cull.occlusion}) ...")
         vis = _Visibility(cull, gt_m)
-    p_rec = _sample_seen(rec_m, n_samples, np.random.default_rng(seed), vis, progress)
-    p_gt = _sample_seen(gt_m, n_samples, np.random.default_rng(seed), vis if (cull and cull.cull_gt) else None,
-                        progress)
-    d_acc, _ = cKDTree(p_gt).query(p_rec)
-    d_comp, _ = cKDTree(p_rec).query(p_gt)
+    rng_rec, rng_gt = sampling_rngs(seed)
+    p_rec = _sample_seen(rec_m, n_samples, rng_rec, vis, progress)
+    p_gt = _sample_seen(gt_m, n_samples, rng_gt, vis if (cull and cull.cull_gt) else None, progress)
+    d_acc = SurfaceDistance(gt_m)(p_rec)
+    # culled: completion measures to the part of the reconstruction that was seen
+    d_comp = SurfaceDistance(rec_m if vis is None else seen_surface(rec_m, vis))(p_gt)
     return MeshResult(
         accuracy_cm=float(d_acc.mean() * 100.0),
         completion_cm=float(d_comp.mean() * 100.0),
