@@ -61,9 +61,9 @@ def load_mesh(path: str | os.PathLike) -> MeshData:
         raise ValueError(f"{path}: is a folder, expected a mesh file")
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
-    # Open3D and RPly print warnings (with ANSI colours) on stdout, which --json consumers read: silence them,
-    # and send anything left to stderr. A bad file is reported below in one line.
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), stdout_to_stderr():
+    # Open3D and RPly print warnings (with ANSI colours) on stdout, which --json consumers read, and on stderr:
+    # silence them; a bad file is reported below in one line.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), native_output_silenced():
         mesh = o3d.io.read_triangle_mesh(str(path))
     v = np.asarray(mesh.vertices, dtype=np.float64)
     t = np.asarray(mesh.triangles, dtype=np.int64)
@@ -77,20 +77,26 @@ def load_mesh(path: str | os.PathLike) -> MeshData:
 
 
 @contextlib.contextmanager
-def stdout_to_stderr():
-    """Point file descriptor 1 at stderr for the block (native libraries write there, not to ``sys.stdout``)."""
+def native_output_silenced():
+    """Point file descriptors 1 and 2 at /dev/null for the block: native libraries (RPly) print there
+    directly, past ``sys.stdout``, and the error that follows already says what is wrong in one line."""
     sys.stdout.flush()
+    sys.stderr.flush()
     try:
-        saved = os.dup(1)
-    except OSError:  # no stdout at all
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:  # no such descriptors: nothing to protect
         yield
         return
+    null = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(2, 1)
+        os.dup2(null, 1)
+        os.dup2(null, 2)
         yield
     finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, null):
+            os.close(fd)
 
 
 def sample_surface(mesh: MeshData, n: int, rng: np.random.Generator) -> np.ndarray:
