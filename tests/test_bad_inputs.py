@@ -281,3 +281,43 @@ def test_mesh_bad_file_keeps_stdout_for_the_result(tmp_path):
     assert_user_error(run, "bad.ply: not a readable triangle mesh")
     assert run.stdout == ""
     assert_user_error(slc2("eval", "mesh", str(tmp_path), str(m)), f"{tmp_path}: is a folder")
+
+
+def test_mesh_dataset_missing_is_the_only_line(tmp_path):
+    m = _ply(tmp_path / "m.ply")
+    assert_user_error(slc2("eval", "mesh", str(m), str(m), "--dataset", str(tmp_path / "nope")),
+                      str(tmp_path / "nope"), "not found")
+
+
+def test_unknown_layout_hints_only_at_what_the_command_can_do(tmp_path):
+    # the Python-only "pass kind=" / "pass K=" hints meant nothing to a command-line user
+    (tmp_path / "scene" / "seq-01").mkdir(parents=True)
+    _seven_scenes(tmp_path / "scene" / "seq-02")
+    gt = _tum(tmp_path / "gt.txt", 5)
+    line = assert_user_error(slc2("eval", "traj", str(gt), str(tmp_path / "scene")), "unknown dataset layout",
+                             "give one of them: seq-02")
+    assert "pass kind" not in line
+
+
+def test_tum_folder_without_camera_name(tmp_path):
+    seq = tmp_path / "my_tum_copy"
+    seq.mkdir()
+    (seq / "rgb.txt").write_text("0.0 rgb/0.png\n")
+    (seq / "depth.txt").write_text("0.0 depth/0.png\n")
+    gt = _tum(tmp_path / "gt.txt", 5)
+    line = assert_user_error(slc2("eval", "traj", str(gt), str(seq)), "unknown TUM camera", "freiburg1/2/3")
+    assert "pass camera" not in line
+
+
+def test_replica_without_intrinsics_names_the_file_to_add(tmp_path):
+    from PIL import Image
+
+    res = tmp_path / "room" / "results"
+    res.mkdir(parents=True)
+    for i in range(3):
+        Image.fromarray(np.zeros((12, 16, 3), np.uint8)).save(res / f"frame{i:06d}.jpg")
+        Image.fromarray(np.full((12, 16), 6553, np.uint16)).save(res / f"depth{i:06d}.png")
+    (tmp_path / "room" / "traj.txt").write_text("\n".join(" ".join(["1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"]) for _ in range(3)))
+    gt = _tum(tmp_path / "gt.txt", 3)
+    line = assert_user_error(slc2("eval", "traj", str(gt), str(tmp_path / "room")), "add cam_params.json")
+    assert "pass K" not in line

@@ -51,7 +51,7 @@ def test_reads_fixture(tmp_path):
 
 def test_camera_choice(tmp_path):
     root = make_tum(tmp_path / "sequence")
-    with pytest.raises(DatasetError, match="unknown TUM camera None: pass camera="):
+    with pytest.raises(DatasetError, match="unknown TUM camera None: the folder name must contain freiburg1/2/3"):
         open_dataset(root)
     ds = open_dataset(root, camera="fr3")
     assert ds.K[0, 0] == pytest.approx(535.4)

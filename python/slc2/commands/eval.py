@@ -153,9 +153,9 @@ def run_mesh(args) -> int:
         if args.dataset:
             from ..eval.datasets import dataset_cameras
 
-            _progress(f"reading cameras of {args.dataset} ...")
-            cull = CullConfig(cameras=dataset_cameras(Path(args.dataset), stride=args.cull_stride),
-                              occlusion=not args.no_occlusion)
+            cams = dataset_cameras(Path(args.dataset), stride=args.cull_stride)  # checks the folder first
+            _progress(f"read {len(cams)} cameras of {args.dataset}")
+            cull = CullConfig(cameras=cams, occlusion=not args.no_occlusion)
         res = evaluate_mesh(args.rec, args.gt, n_samples=args.samples, seed=args.seed,
                             threshold=args.threshold, cull=cull, progress=_progress)
     except _user_errors() as exc:

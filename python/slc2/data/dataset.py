@@ -466,9 +466,10 @@ def detect_kind(path: str | Path) -> str:
     if not found:
         # a scene folder holding sequence folders (7-Scenes seq-01, ...) is a common slip: name them
         inner = sorted(p.name for p in root.iterdir() if p.is_dir() and any(c.detect(p) for c in _readers().values()))
-        hint = f"; these subfolders are datasets: {', '.join(inner[:5])}" if inner else ""
-        raise DatasetError(root, f"unknown dataset layout (known layouts: {layouts}); or pass kind={hint}")
-    raise DatasetError(root, f"layout matches several kinds {found}; pass kind= to choose")
+        hint = f"; these subfolders are datasets, give one of them: {', '.join(inner[:5])}" if inner else ""
+        raise DatasetError(root, f"unknown dataset layout (known layouts: {layouts}){hint}")
+    raise DatasetError(root, f"layout matches several kinds {found}: keep one layout's files in the folder "
+                       "(Python API: open_dataset(path, kind=...))")
 
 
 def open_dataset(path: str | Path, kind: str | None = None, **options) -> RGBDDataset:

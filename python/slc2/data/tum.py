@@ -99,7 +99,8 @@ class TUMDataset(RGBDDataset):
             cam = camera or camera_of(root)
             if cam not in TUM_INTRINSICS:
                 raise DatasetError(
-                    root, f"unknown TUM camera {cam!r}: pass camera= one of {sorted(TUM_INTRINSICS)} or K="
+                    root, f"unknown TUM camera {cam!r}: the folder name must contain freiburg1/2/3 (or fr1/2/3) to "
+                    f"choose the intrinsics (Python API: camera= one of {sorted(TUM_INTRINSICS)}, or K=)"
                 )
             fx, fy, cx, cy = TUM_INTRINSICS[cam]
             K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
