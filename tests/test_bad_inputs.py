@@ -52,11 +52,15 @@ def leftovers(folder: Path) -> list[str]:
     (["--noise", "grazing_deg=100"], "--noise: grazing_deg must be in [0, 90], got 100"),
     (["--noise", "color_sigma=1000"], "--noise: color_sigma must be in [0, 64], got 1000"),
     (["--rooms", "100000"], "--rooms 100000"),  # ~4 TB: refused on any machine
+    # 5 TB of output (or, on a small machine, 2.6 GB of memory): refused from the estimates, before writing
+    (["--frames", "2000000", "--size", "1000x1000"], "--frames 2000000"),
 ])
 def test_synth_option_out_of_range(tmp_path, args, culprit):
     line = assert_user_error(slc2("synth", "--out", str(tmp_path / "s"), "--quiet", *args), culprit)
     if "100000" in args:
-        assert "GB of memory" in line  # refused from the estimate, before anything is allocated
+        assert "GB of memory" in line
+    if "2000000" in args:
+        assert "GB of memory" in line or "writes about 5000.0 GB" in line  # refused from the estimate, before anything is allocated
     assert leftovers(tmp_path) == []
 
 

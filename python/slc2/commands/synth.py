@@ -61,15 +61,26 @@ def parse_noise(text: str):
     return noise
 
 
-def check_memory(cfg) -> None:
-    """Refuse a request whose estimated peak memory exceeds what the machine has free, before allocating."""
-    from ..data.synth.writer import available_memory_bytes, estimate_memory_bytes
+def check_resources(cfg, out: str) -> None:
+    """Refuse a request whose estimated peak memory or output size exceeds what the machine has free, before
+    anything is allocated or written."""
+    import shutil
+    from pathlib import Path
+
+    from ..data.synth.writer import available_memory_bytes, estimate_disk_bytes, estimate_memory_bytes
 
     need, free = estimate_memory_bytes(cfg), available_memory_bytes()
     if free is not None and need > free:
-        raise CLIError(f"--rooms {cfg.rooms} --size {cfg.width}x{cfg.height} --ssaa {cfg.ssaa} needs about "
-                       f"{need / 1e9:.1f} GB of memory, {free / 1e9:.1f} GB is available: use fewer rooms, a "
-                       "smaller --size or a lower --ssaa")
+        raise CLIError(f"--rooms {cfg.rooms} --size {cfg.width}x{cfg.height} --ssaa {cfg.ssaa} --frames {cfg.frames} "
+                       f"needs about {need / 1e9:.1f} GB of memory, {free / 1e9:.1f} GB is available: use fewer "
+                       "rooms, a smaller --size or a lower --ssaa")
+    base = Path(out).absolute()
+    while not base.exists():
+        base = base.parent
+    disk, room = estimate_disk_bytes(cfg), shutil.disk_usage(base).free
+    if disk > room:
+        raise CLIError(f"--frames {cfg.frames} --size {cfg.width}x{cfg.height} writes about {disk / 1e9:.1f} GB, "
+                       f"{room / 1e9:.1f} GB is free under {base}")
 
 
 def run(args) -> int:
@@ -94,8 +105,8 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as exc:
         raise CLIError(str(exc)) from None
-    check_memory(cfg)
     check_out_dir(args.out, "--out", replace=args.force)
+    check_resources(cfg, args.out)
     out = Path(args.out)
     t0 = time.perf_counter()
     try:

@@ -100,13 +100,22 @@ class SynthConfig:
 
 #: Peak memory of :func:`synthesize`, measured with /usr/bin/time (maxrss) on 2026-12-15: about 165 MB of
 #: fixed cost, 36 MB per room (geometry, textures and their mipmaps, the ray-casting structure) and 290 bytes
-#: per rendered ray (``width * height * ssaa^2``); the constants below round those up.
-_MEM_FIXED, _MEM_PER_ROOM, _MEM_PER_RAY = 250e6, 40e6, 320.0
+#: per rendered ray (``width * height * ssaa^2``); the constants below round those up. Frames stream to disk;
+#: only their poses stay in memory (1 KB per frame covers the camera path's arrays).
+_MEM_FIXED, _MEM_PER_ROOM, _MEM_PER_RAY, _MEM_PER_FRAME = 250e6, 40e6, 320.0, 1e3
+#: Disk per frame and pixel: 1.96 bytes measured (colour JPEG + depth PNG + labels PNG, kinect noise, 320x240).
+_DISK_PER_PIXEL = 2.5
 
 
 def estimate_memory_bytes(cfg: SynthConfig) -> float:
-    """Peak bytes :func:`synthesize` needs for ``cfg`` (independent of the frame count: frames stream)."""
-    return _MEM_FIXED + _MEM_PER_ROOM * cfg.rooms + _MEM_PER_RAY * cfg.width * cfg.height * cfg.ssaa**2
+    """Peak bytes of memory :func:`synthesize` needs for ``cfg``."""
+    return (_MEM_FIXED + _MEM_PER_ROOM * cfg.rooms + _MEM_PER_RAY * cfg.width * cfg.height * cfg.ssaa**2
+            + _MEM_PER_FRAME * cfg.frames)
+
+
+def estimate_disk_bytes(cfg: SynthConfig) -> float:
+    """Bytes of disk the output of ``cfg`` takes, about (the mesh, a few MB, aside)."""
+    return _DISK_PER_PIXEL * cfg.width * cfg.height * cfg.frames
 
 
 def available_memory_bytes() -> float | None:
