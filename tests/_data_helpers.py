@@ -51,3 +51,24 @@ def write_pose(path, pose):
 def truncate(path, keep: float = 0.5):
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
+
+
+def assert_frame_gap(root, missing: str, gap: int, n: int, fps: float = 30.0):
+    """A sequence of ``n`` frames whose frame ``gap`` lacks the file ``missing``: the default policy names the
+    file; ``on_bad_frame="skip"`` drops only that frame, counts it, and keeps every other frame's source index
+    and timestamp (nothing renumbered). Returns the skipping dataset for reader-specific checks."""
+    import re
+
+    import pytest
+
+    from slc2.data import DatasetError, open_dataset
+
+    with pytest.raises(DatasetError, match=re.escape(missing) + ": file not found"):
+        open_dataset(root)
+    with pytest.warns(UserWarning, match=f"skipping frame {gap}"):
+        ds = open_dataset(root, on_bad_frame="skip")
+    kept = [i for i in range(n) if i != gap]
+    assert [ds.source_index(i) for i in range(len(ds))] == kept
+    np.testing.assert_allclose(ds.timestamps(), np.array(kept) / fps)
+    assert [i for i, _ in ds.info.skipped] == [gap]
+    return ds

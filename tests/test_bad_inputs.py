@@ -17,11 +17,16 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def slc2(*args: str, cwd: Path | None = None, timeout: float = 300, **popen) -> subprocess.CompletedProcess:
+def _env() -> dict:
+    """This checkout's code first on the path, whatever slc2 the interpreter has installed."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=env,
-                          cwd=cwd, timeout=timeout, **popen)
+    return env
+
+
+def slc2(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=_env(),
+                          cwd=cwd, timeout=timeout)
 
 
 def assert_user_error(run: subprocess.CompletedProcess, *culprits: str) -> str:
@@ -78,10 +83,8 @@ def test_synth_out_is_a_file_or_empty_or_unwritable(tmp_path):
 @pytest.mark.parametrize("sig, status, word", [(signal.SIGTERM, 128 + 15, "terminated"),
                                                (signal.SIGINT, 130, "interrupted")])
 def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), env.get("PYTHONPATH", "")])
     proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "s"), "--frames", "2000",
-                             "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True, env=env)
+                             "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True, env=_env())
     deadline = time.time() + 120
     while time.time() < deadline and not any(p.name.startswith(".s.tmp-") for p in tmp_path.iterdir()):
         time.sleep(0.05)
@@ -126,10 +129,8 @@ def test_demo_out_is_a_file_or_unwritable(tmp_path):
 # ---------------------------------------------------------------------------------------------- pipes
 def _closed_pipe(*args: str) -> subprocess.CompletedProcess:
     """Run with stdout a pipe whose reader has gone (``| head`` after its line), as a shell would."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), env.get("PYTHONPATH", "")])
     proc = subprocess.Popen([sys.executable, "-m", "slc2", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+                            text=True, env=_env())
     proc.stdout.close()  # before the command has written anything: its write gets EPIPE
     err = proc.stderr.read()
     proc.wait(timeout=300)

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from _data_helpers import write_depth, write_rgb
+from _data_helpers import assert_frame_gap, write_depth, write_rgb
 from PIL import Image
 
 from slc2.data import DatasetError, detect_kind, open_dataset
@@ -151,10 +151,5 @@ def test_kind_and_options_errors(tmp_path):
 def test_missing_depth_keeps_index_timestamp_and_pose(tmp_path):
     root = make_replica(tmp_path / "r", n=6)
     (root / "results" / "depth000002.png").unlink()
-    with pytest.raises(DatasetError, match=r"depth000002\.png: file not found"):
-        open_dataset(root)
-    with pytest.warns(UserWarning, match="skipping frame 2"):
-        ds = open_dataset(root, on_bad_frame="skip")
-    assert [ds.source_index(i) for i in range(len(ds))] == [0, 1, 3, 4, 5]
-    np.testing.assert_allclose(ds.timestamps(), np.array([0, 1, 3, 4, 5]) / 30.0)
+    ds = assert_frame_gap(root, "depth000002.png", 2, 6)
     np.testing.assert_allclose(ds.poses()[:, 0, 3], [0.0, 0.1, 0.3, 0.4, 0.5])  # traj.txt line i is frame i

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _data_helpers import write_depth, write_rgb
+from _data_helpers import assert_frame_gap, write_depth, write_rgb
 from PIL import Image
 
 from slc2.data import DatasetError, open_dataset
@@ -83,9 +83,4 @@ def test_missing_intrinsics_and_bad_tsv(tmp_path):
 def test_missing_depth_keeps_index_and_timestamp(tmp_path):
     root = make_scannet(tmp_path / "scene0000_00", n=4, labels=False)
     (root / "depth" / "1.png").unlink()
-    with pytest.raises(DatasetError, match=r"depth/1\.png: file not found"):
-        open_dataset(root)
-    with pytest.warns(UserWarning, match="skipping frame 1"):
-        ds = open_dataset(root, on_bad_frame="skip")
-    assert [ds.source_index(i) for i in range(len(ds))] == [0, 2, 3]
-    np.testing.assert_allclose(ds.timestamps(), np.array([0, 2, 3]) / 30.0)
+    assert_frame_gap(root, "depth/1.png", 1, 4)

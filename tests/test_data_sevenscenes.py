@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _data_helpers import reprojection_residuals, truncate, write_depth, write_pose, write_rgb
+from _data_helpers import assert_frame_gap, reprojection_residuals, truncate, write_depth, write_pose, write_rgb
 
 from slc2.data import DatasetError, open_dataset
 from slc2.data.sevenscenes import SevenScenesDataset
@@ -119,7 +119,7 @@ def test_redkitchen_scaled(redkitchen):
 def test_scene_folder_of_sequences_named_in_error(tmp_path):
     make_7scenes(tmp_path / "chess" / "seq-01", n=2)
     make_7scenes(tmp_path / "chess" / "seq-02", n=2)
-    with pytest.raises(DatasetError, match="these subfolders are datasets: seq-01, seq-02"):
+    with pytest.raises(DatasetError, match="these subfolders are datasets, give one of them: seq-01, seq-02"):
         open_dataset(tmp_path / "chess")
     ds = open_dataset(tmp_path / "chess" / "seq-02")
     assert ds.info.name == "7scenes/chess/seq-02" and len(ds) == 2
@@ -129,21 +129,12 @@ def test_missing_depth_keeps_later_frames_index_and_timestamp(tmp_path):
     root = make_7scenes(tmp_path / "seq", n=6, ext="jpg")
     (root / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
     (root / "frame-000003.depth.png").unlink()
-    with pytest.raises(DatasetError, match=r"frame-000003\.depth\.png: file not found"):
-        open_dataset(root)
-    with pytest.warns(UserWarning, match="skipping frame 3"):
-        ds = open_dataset(root, on_bad_frame="skip")
-    assert [ds.source_index(i) for i in range(len(ds))] == [0, 1, 2, 4, 5]
-    np.testing.assert_allclose(ds.timestamps(), np.array([0, 1, 2, 4, 5]) / 30.0)
+    ds = assert_frame_gap(root, "frame-000003.depth.png", 3, 6)
     np.testing.assert_allclose(ds.poses()[:, 0, 3], [0.0, 0.1, 0.2, 0.4, 0.5])  # GT stays with its frame
-    assert [i for i, _ in ds.info.skipped] == [3]
     # every file of frame 3 gone: the gap is still a frame, reported as missing, never renumbered
     for p in root.glob("frame-000003.*"):
         p.unlink()
-    with pytest.raises(DatasetError, match=r"frame-000003\.color\.jpg: file not found"):
-        open_dataset(root)
-    with pytest.warns(UserWarning, match="skipping frame 3"):
-        assert open_dataset(root, on_bad_frame="skip").timestamps()[3] == pytest.approx(4 / 30)
+    assert_frame_gap(root, "frame-000003.color.jpg", 3, 6)
 
 
 def test_missing_colour_named_with_the_sequence_extension(tmp_path):
