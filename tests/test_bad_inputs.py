@@ -86,10 +86,9 @@ def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
     proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "s"), "--frames", "2000",
                              "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True, env=_env())
     deadline = time.time() + 120
-    while time.time() < deadline and not any(p.name.startswith(".s.tmp-") for p in tmp_path.iterdir()):
-        time.sleep(0.05)
-    time.sleep(0.5)  # well inside the frame loop
-    assert any(p.name.startswith(".s.tmp-") for p in tmp_path.iterdir())
+    while time.time() < deadline and not any(tmp_path.glob(".s.tmp-*/results/depth000001.png")):
+        time.sleep(0.05)  # until frames are being written
+    assert any(tmp_path.glob(".s.tmp-*/results/depth000001.png"))
     proc.send_signal(sig)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == status, err
@@ -326,3 +325,17 @@ def test_replica_without_intrinsics_names_the_file_to_add(tmp_path):
     gt = _tum(tmp_path / "gt.txt", 3)
     line = assert_user_error(slc2("eval", "traj", str(gt), str(tmp_path / "room")), "add cam_params.json")
     assert "pass K" not in line
+
+
+def test_interruption_found_through_an_import_error():
+    # a signal that lands inside a C extension's import surfaces as ImportError raised from our exception
+    from slc2.cli import _interruption
+
+    try:
+        try:
+            raise SystemExit(143)
+        except SystemExit as inner:
+            raise ImportError("initialization failed") from inner
+    except ImportError as exc:
+        assert isinstance(_interruption(exc), SystemExit) and _interruption(exc).code == 143
+    assert _interruption(ValueError("x")) is None

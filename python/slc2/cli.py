@@ -48,6 +48,17 @@ def _silence_stdout() -> None:
         pass
 
 
+def _interruption(exc: BaseException) -> BaseException | None:
+    """The KeyboardInterrupt or SystemExit that ``exc`` is or was raised from, if any."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def _one_line_warning(command: str):
     def show(message, category, filename, lineno, file=None, line=None):
         print(f"slc2 {command}: warning: {message}", file=sys.stderr, flush=True)
@@ -77,12 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         _silence_stdout()
         return 128 + signal.SIGPIPE
-    except KeyboardInterrupt:
-        print(f"slc2 {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except SystemExit as exc:
-        if exc.code == 128 + signal.SIGTERM:
+    except (KeyboardInterrupt, SystemExit, Exception) as exc:
+        # A signal that lands inside a C extension's import comes back as "ImportError: initialization
+        # failed" caused by our exception: look through the chain for the interruption.
+        cause = _interruption(exc)
+        if isinstance(cause, KeyboardInterrupt):
+            print(f"slc2 {args.command}: interrupted", file=sys.stderr)
+            return 130
+        if isinstance(cause, SystemExit) and cause.code == 128 + signal.SIGTERM:
             print(f"slc2 {args.command}: terminated", file=sys.stderr)
+            return 128 + signal.SIGTERM
         raise
     finally:
         if previous is not None:
