@@ -65,7 +65,7 @@ def test_synth_option_out_of_range(tmp_path, args, culprit):
     if "100000" in args:
         assert "GB of memory" in line
     if "2000000" in args:
-        assert "GB of memory" in line or "writes about 5000.0 GB" in line  # refused from the estimate, before anything is allocated
+        assert "GB of memory" in line or "writes about 5000.0 GB" in line  # refused before allocating
     assert leftovers(tmp_path) == []
 
 
@@ -99,7 +99,8 @@ def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
 # ---------------------------------------------------------------------------------------------- pgo, demo
 def _tiny_g2o(path: Path) -> Path:
     info = " ".join(["1 0 0 0 0 0", "1 0 0 0 0", "1 0 0 0", "1 0 0", "1 0", "1"])
-    path.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 1\nVERTEX_SE3:QUAT 2 2 0 0 0 0 0 1\n"
+    path.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 1\n"
+                    "VERTEX_SE3:QUAT 2 2 0 0 0 0 0 1\n"
                     f"EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {info}\nEDGE_SE3:QUAT 1 2 1 0 0 0 0 0 1 {info}\nFIX 0\n")
     return path
 
@@ -246,7 +247,8 @@ def test_loops_bad_ground_truth_names_the_file_and_the_frame_number(tmp_path):
     (seq / "frame-000004.pose.txt").unlink()
     # with --stride 2 frame 4 is keyframe 2: the message names the file's own number
     run = slc2("eval", "loops", str(seq), "--stride", "2", "--keyframe-every", "1", "--method", "random")
-    assert_user_error(run, "frame-000004.pose.txt: frame 4 (keyframe 2) has no valid ground-truth pose (file not found)")
+    assert_user_error(run, "frame-000004.pose.txt: frame 4 (keyframe 2) has no valid ground-truth pose "
+                      "(file not found)")
 
 
 def test_loops_without_true_places_says_so(tmp_path):
@@ -263,7 +265,8 @@ def test_loops_without_true_places_says_so(tmp_path):
 # ---------------------------------------------------------------------------------------------- eval mesh
 def _ply(path: Path) -> Path:
     path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-                    "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+                    "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     return path
 
 
@@ -321,7 +324,7 @@ def test_replica_without_intrinsics_names_the_file_to_add(tmp_path):
     for i in range(3):
         Image.fromarray(np.zeros((12, 16, 3), np.uint8)).save(res / f"frame{i:06d}.jpg")
         Image.fromarray(np.full((12, 16), 6553, np.uint16)).save(res / f"depth{i:06d}.png")
-    (tmp_path / "room" / "traj.txt").write_text("\n".join(" ".join(["1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"]) for _ in range(3)))
+    (tmp_path / "room" / "traj.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n" * 3)
     gt = _tum(tmp_path / "gt.txt", 3)
     line = assert_user_error(slc2("eval", "traj", str(gt), str(tmp_path / "room")), "add cam_params.json")
     assert "pass K" not in line

@@ -283,7 +283,8 @@ def test_delta_longer_than_the_trajectory_is_an_error(tmp_path, capsys):
     gt = _random_walk(10, 19)
     write_tum(tmp_path / "gt.txt", gt)
     write_tum(tmp_path / "est.txt", gt)
-    assert cli_main(["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--delta", "20", "--json"]) == 2
+    args = ["eval", "traj", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--delta", "20", "--json"]
+    assert cli_main(args) == 2
     cap = capsys.readouterr()
     assert cap.out == "" and "--delta 20 must be smaller than the 10 associated poses" in cap.err
 
