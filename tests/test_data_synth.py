@@ -305,3 +305,24 @@ def test_memory_estimate_grows_with_rooms_and_rays():
     small = estimate_memory_bytes(SynthConfig(rooms=2))
     assert estimate_memory_bytes(SynthConfig(rooms=1000)) > 30e9 > small  # the 1000-room request that was killed
     assert estimate_memory_bytes(SynthConfig(rooms=2, ssaa=3)) > small
+
+
+def test_replacing_restores_the_old_output_when_interrupted(tmp_path, monkeypatch):
+    from slc2.data.synth import writer
+
+    out = synthesize(tmp_path / "seq", SynthConfig(rooms=1, frames=2, width=16, height=12))
+    (out / "marker").write_text("old")
+    real = os.replace
+    calls = []
+
+    def interrupted_second_rename(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:  # the old output has been moved aside; now the new one would go in
+            raise KeyboardInterrupt
+        real(src, dst)
+
+    monkeypatch.setattr(writer.os, "replace", interrupted_second_rename)
+    with pytest.raises(KeyboardInterrupt):
+        synthesize(out, SynthConfig(rooms=1, frames=3, width=16, height=12), overwrite=True)
+    monkeypatch.setattr(writer.os, "replace", real)
+    assert (out / "marker").read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["seq"]

@@ -293,14 +293,26 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
         }
         (tmp / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         os.chmod(tmp, 0o755)
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=_temp_prefix(out, "old", os.getpid()), dir=out.parent))
-            os.replace(out, trash / "old")
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        _swap_in(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _swap_in(tmp: Path, out: Path) -> None:
+    """Rename ``tmp`` to ``out``, replacing an existing ``out``; interrupted between the two renames (a signal),
+    the old ``out`` is put back, so the target always holds one complete sequence or none."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    trash = Path(tempfile.mkdtemp(prefix=_temp_prefix(out, "old", os.getpid()), dir=out.parent))
+    try:
+        os.replace(out, trash / "old")
+        os.replace(tmp, out)
+    except BaseException:
+        if not out.exists() and (trash / "old").exists():
+            os.replace(trash / "old", out)
+        raise
+    finally:
+        shutil.rmtree(trash, ignore_errors=True)
