@@ -342,3 +342,13 @@ def test_interruption_found_through_an_import_error():
     except ImportError as exc:
         assert isinstance(_interruption(exc), SystemExit) and _interruption(exc).code == 143
     assert _interruption(ValueError("x")) is None
+
+
+@pytest.mark.parametrize("args, culprit", [
+    (["synth", "--out", "x", "--frames", "abc"], "slc2 synth: error: argument --frames: invalid int value: 'abc'"),
+    (["eval", "traj", "a.txt"], "slc2 eval traj: error: the following arguments are required: gt"),
+    (["eval", "loops", "d", "--no-such-option"], "unrecognized arguments: --no-such-option"),
+])
+def test_argument_errors_are_one_line(tmp_path, args, culprit):
+    assert_user_error(slc2(*args, cwd=tmp_path), culprit, "--help")
+    assert leftovers(tmp_path) == []

@@ -21,8 +21,16 @@ class CLIError(Exception):
     """An error meant for the user: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in one stderr line (argparse prints the usage block first), exit status 2.
+    Subcommand parsers are made of the same class (``add_subparsers`` uses the parent's type)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="slc2",
         description="SLC2-SLAM: NeRF SLAM with semantic-guided loop closure on shared latent codes.",
     )
