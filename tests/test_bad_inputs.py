@@ -274,6 +274,7 @@ def _ply(path: Path) -> Path:
     (["--samples", "0"], "--samples must be >= 1, got 0"),
     (["--threshold", "0"], "--threshold must be > 0, got 0"),
     (["--cull-stride", "0"], "--cull-stride must be >= 1, got 0"),
+    (["--samples", "100000000000000"], "--samples 100000000000000 needs about"),  # 60 PB: refused, not OOM-killed
 ])
 def test_mesh_option_out_of_range(tmp_path, args, culprit):
     m = _ply(tmp_path / "m.ply")

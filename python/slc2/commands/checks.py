@@ -88,3 +88,24 @@ def check_out_dir(value: str, option: str = "--out", *, replace: bool = False, r
             _probe_writable(path, option)
             return
     _check_parent(path, option, create_parents=True)
+
+
+def available_memory_bytes() -> float | None:
+    """``MemAvailable`` of /proc/meminfo in bytes, or None where there is no such file."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(request: str, need_bytes: float, advice: str) -> None:
+    """CLIError ``"<request> needs about X GB of memory, Y GB is available: <advice>"`` when it will not fit,
+    checked before anything is allocated (the kernel would kill the process later, with no message)."""
+    free = available_memory_bytes()
+    if free is not None and need_bytes > free:
+        raise CLIError(f"{request} needs about {need_bytes / 1e9:.1f} GB of memory, {free / 1e9:.1f} GB is "
+                       f"available: {advice}")

@@ -140,12 +140,19 @@ def run_traj(args) -> int:
     return 0
 
 
+#: Peak bytes per requested sample of ``eval mesh``: 148 B measured without culling (/usr/bin/time maxrss,
+#: 4M samples 696 MB vs 200k 134 MB, 2026-12-15); culling draws up to 10x the request, hence the margin.
+MESH_BYTES_PER_SAMPLE = 600
+
+
 def run_mesh(args) -> int:
     from ..cli import CLIError
     from ..eval.mesh import CullConfig, evaluate_mesh
-    from .checks import check_range
+    from .checks import check_memory, check_range
 
     check_range("--samples", args.samples, 1)
+    # points, distances and the culling's resampling rounds (up to 10x the request), float64
+    check_memory(f"--samples {args.samples}", MESH_BYTES_PER_SAMPLE * args.samples, "use fewer --samples")
     check_range("--threshold", args.threshold, 0, low_open=True)
     check_range("--cull-stride", args.cull_stride, 1)
     try:

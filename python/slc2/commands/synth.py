@@ -7,7 +7,7 @@ import sys
 import time
 
 from ..cli import CLIError
-from .checks import check_out_dir, check_range
+from .checks import check_memory, check_out_dir, check_range
 
 
 def register(sub) -> None:
@@ -67,13 +67,10 @@ def check_resources(cfg, out: str) -> None:
     import shutil
     from pathlib import Path
 
-    from ..data.synth.writer import available_memory_bytes, estimate_disk_bytes, estimate_memory_bytes
+    from ..data.synth.writer import estimate_disk_bytes, estimate_memory_bytes
 
-    need, free = estimate_memory_bytes(cfg), available_memory_bytes()
-    if free is not None and need > free:
-        raise CLIError(f"--rooms {cfg.rooms} --size {cfg.width}x{cfg.height} --ssaa {cfg.ssaa} --frames {cfg.frames} "
-                       f"needs about {need / 1e9:.1f} GB of memory, {free / 1e9:.1f} GB is available: use fewer "
-                       "rooms, a smaller --size or a lower --ssaa")
+    check_memory(f"--rooms {cfg.rooms} --size {cfg.width}x{cfg.height} --ssaa {cfg.ssaa} --frames {cfg.frames}",
+                 estimate_memory_bytes(cfg), "use fewer rooms, a smaller --size or a lower --ssaa")
     base = Path(out).absolute()
     while not base.exists():
         base = base.parent

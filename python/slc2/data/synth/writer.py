@@ -118,18 +118,6 @@ def estimate_disk_bytes(cfg: SynthConfig) -> float:
     return _DISK_PER_PIXEL * cfg.width * cfg.height * cfg.frames
 
 
-def available_memory_bytes() -> float | None:
-    """``MemAvailable`` of /proc/meminfo in bytes, or None where there is no such file."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return float(line.split()[1]) * 1024.0
-    except OSError:
-        pass
-    return None
-
-
 def write_ply(path: Path, vertices: np.ndarray, colours: np.ndarray, labels: np.ndarray, triangles: np.ndarray):
     """Binary little-endian PLY with ``x y z`` float, ``red green blue`` uchar, ``label`` int per vertex."""
     vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
