@@ -83,12 +83,14 @@ def test_synth_out_is_a_file_or_empty_or_unwritable(tmp_path):
 @pytest.mark.parametrize("sig, status, word", [(signal.SIGTERM, 128 + 15, "terminated"),
                                                (signal.SIGINT, 130, "interrupted")])
 def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
-    proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "s"), "--frames", "2000",
-                             "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True, env=_env())
+    # into folders that do not exist yet: they are made, and removed again with the temp folder
+    proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "a" / "b" / "s"),
+                             "--frames", "2000", "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True,
+                            env=_env())
     deadline = time.time() + 120
-    while time.time() < deadline and not any(tmp_path.glob(".s.tmp-*/results/depth000001.png")):
+    while time.time() < deadline and not any(tmp_path.glob("a/b/.s.tmp-*/results/depth000001.png")):
         time.sleep(0.05)  # until frames are being written
-    assert any(tmp_path.glob(".s.tmp-*/results/depth000001.png"))
+    assert any(tmp_path.glob("a/b/.s.tmp-*/results/depth000001.png"))
     proc.send_signal(sig)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == status, err

@@ -240,6 +240,7 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: already exists (pass overwrite=True / --force)")
+    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # removed again on failure
     out.parent.mkdir(parents=True, exist_ok=True)
     layout = SceneLayout(**{**asdict(cfg.layout), "rooms": cfg.rooms})
     noise = cfg.resolved_noise()
@@ -284,6 +285,11 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
         _swap_in(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        for p in made:  # innermost first; a folder something else wrote into since stays
+            try:
+                p.rmdir()
+            except OSError:
+                break
         raise
     return out
 
