@@ -98,11 +98,11 @@ def run(args) -> int:
     import numpy as np
 
     from ..cli import CLIError
-    from .checks import check_out_dir
     from ..data import open_dataset
     from ..data.synth import SynthConfig, synthesize
     from ..eval import LoopProtocol, Trajectory, evaluate_trajectory, run_loop_benchmark
     from ..ops.posegraph import optimize
+    from .checks import check_out_dir
 
     if args.frames < 60:
         raise CLIError(f"--frames must be at least 60 for a sequence with a revisit (got {args.frames})")

@@ -22,7 +22,9 @@ class Frame:
         pose: ground-truth ``float64 [4, 4]`` camera-to-world (OpenCV axes), or None where unknown/invalid.
             For evaluation only: the SLAM core never reads it.
         source_index: index of the frame in the dataset's full file list (before start, stride and skipped
-            frames), e.g. the ``XXXXXX`` of a 7-Scenes file name; -1 where not from a file list.
+            frames), e.g. the ``XXXXXX`` of a 7-Scenes file name. Numbered readers count from their lowest
+            file number and keep a place for every number up to the highest, so a frame with missing files
+            never shifts the ones after it; -1 where not from a file list.
     """
 
     index: int
