@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _data_helpers import write_depth, write_rgb
+from _data_helpers import assert_frame_gap, write_depth, write_rgb
 from PIL import Image
 
 from slc2.data import DatasetError, open_dataset
@@ -78,3 +78,9 @@ def test_missing_intrinsics_and_bad_tsv(tmp_path):
     (root / "intrinsic" / "intrinsic_depth.txt").unlink()
     with pytest.raises(DatasetError, match=r"intrinsic_depth\.txt: file not found"):
         open_dataset(root, kind="scannet")
+
+
+def test_missing_depth_keeps_index_and_timestamp(tmp_path):
+    root = make_scannet(tmp_path / "scene0000_00", n=4, labels=False)
+    (root / "depth" / "1.png").unlink()
+    assert_frame_gap(root, "depth/1.png", 1, 4)

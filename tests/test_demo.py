@@ -36,4 +36,4 @@ def test_demo_rejects_bad_options(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     run = subprocess.run([sys.executable, "-m", "slc2", "demo", "--out", str(f)], capture_output=True, text=True)
-    assert run.returncode == 2 and "not a folder" in run.stderr
+    assert run.returncode == 2 and "is a file" in run.stderr

@@ -53,6 +53,7 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 def run(args) -> int:
     from ..cli import CLIError
+    from .checks import check_out_dir
 
     if args.frames < 10:
         raise CLIError(f"--frames: must be at least 10 (got {args.frames})")
@@ -61,9 +62,8 @@ def run(args) -> int:
     if args.threads < 0:
         raise CLIError(f"--threads: must be >= 0 (got {args.threads})")
     w, h = _parse_size(args.size)
+    check_out_dir(args.out, "--out", reuse=True)  # the demo writes into its folder and reuses its scene
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out}: exists and is not a folder")
 
     from .._atomic import atomic_write
     from ..data.synth import SynthConfig, synthesize

@@ -26,12 +26,17 @@ def register(sub) -> None:
     t.add_argument("--json", action="store_true", help="print one JSON object")
     t.set_defaults(func=run_traj)
 
-    m = esub.add_parser("mesh", help="accuracy, completion and completion ratio of a reconstructed mesh")
+    m = esub.add_parser("mesh", help="accuracy, completion and completion ratio of a reconstructed mesh",
+                        description="Accuracy (reconstruction samples to the GT surface), completion (GT samples "
+                        "to the reconstructed surface) and completion ratio, in cm, by exact point-to-triangle "
+                        "distance; the two meshes are sampled with independent seeds.")
     m.add_argument("rec", help="reconstructed mesh (ply/obj/...)")
     m.add_argument("gt", help="ground-truth mesh")
     m.add_argument("--dataset", metavar="PATH",
                    help="cull the reconstruction to what this dataset's cameras saw (frustum + occlusion)")
-    m.add_argument("--samples", type=int, default=200_000, help="points sampled per mesh (200000)")
+    m.add_argument("--samples", type=int, default=200_000,
+                   help="points sampled per mesh (200000); distances are point-to-triangle, so this sets only the "
+                   "variance of the means")
     m.add_argument("--seed", type=int, default=0, help="sampling seed (0)")
     m.add_argument("--threshold", type=float, default=0.05, help="completion-ratio distance, m (0.05)")
     m.add_argument("--cull-stride", type=int, default=10, help="use every N-th dataset camera for culling (10)")
@@ -39,7 +44,10 @@ def register(sub) -> None:
     m.add_argument("--json", action="store_true", help="print one JSON object")
     m.set_defaults(func=run_mesh)
 
-    lp = esub.add_parser("loops", help="loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol)")
+    lp = esub.add_parser("loops", help="loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol)",
+                         description="Loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol). A "
+                         "sequence without revisits has no positives: the command then warns on stderr and exits 0 "
+                         "with \"positives\": 0 and zero recall/F1.")
     lp.add_argument("dataset", help="dataset folder with depth and ground-truth poses")
     lp.add_argument("--method", default="all", help="random, hsv, orb-bow or all; comma-separated list allowed")
     lp.add_argument("--true-dist", type=float, default=1.0, help="a retrieval is correct within this many m (1.0)")
@@ -78,43 +86,83 @@ def load_ground_truth(path: str):
     return read_tum(p, allow_invalid=True)
 
 
+#: Timestamp association that pairs fewer of the estimate's poses than this is reported on stderr ...
+WARN_MATCHED = 0.9
+#: ... and below this it is refused: the ATE of a small, arbitrary subset is not the estimate's.
+FAIL_MATCHED = 0.5
+
+
+def check_association(r, args) -> None:
+    """Warn (stderr) or refuse (CLIError) an association that matched too few estimate poses."""
+    from ..cli import CLIError
+
+    frac = r.matched_fraction
+    n = r.pairs + r.excluded + r.unmatched
+    what = (f"{r.pairs + r.excluded} of {n} estimate poses ({frac * 100:.1f} %) matched a ground-truth stamp "
+            f"within --max-diff {args.max_diff:g} s")
+    if frac < FAIL_MATCHED:
+        raise CLIError(f"only {what}; check the timestamps, raise --max-diff, or pair rows with --assoc index")
+    if frac < WARN_MATCHED:
+        print(f"slc2 eval traj: warning: only {what}; the metrics cover those only", file=sys.stderr)
+
+
 def run_traj(args) -> int:
     from ..cli import CLIError
-    from ..eval.trajectory import evaluate_trajectory, plot_trajectory, read_tum
+    from ..eval.trajectory import DeltaTooLongError, evaluate_trajectory, plot_trajectory, read_tum
+    from .checks import check_out_file, check_range
 
+    check_range("--delta", args.delta, 1)
+    check_range("--max-diff", args.max_diff, 0)
+    if args.plot is not None:
+        check_out_file(args.plot, "--plot")
     align = "sim3" if args.sim3 else ("none" if args.no_align else "se3")
     try:
         est = read_tum(args.est)
         gt = load_ground_truth(args.gt)
         ev = evaluate_trajectory(est, gt, align=align, assoc=args.assoc, max_diff=args.max_diff, delta=args.delta)
+        check_association(ev.result, args)
         if args.plot:
             plot_trajectory(ev, args.plot, up_axis="xyz".index(args.up_axis), title=Path(args.est).name)
+            _progress(f"slc2 eval traj: plot written to {args.plot}")
+    except DeltaTooLongError as exc:
+        raise CLIError(f"--delta {exc.delta} must be smaller than the {exc.n} associated poses") from None
     except _user_errors() as exc:
         raise CLIError(str(exc)) from None
     r = ev.result
     if args.json:
-        print(json.dumps(r.to_json(), indent=2))
+        print(json.dumps({**r.to_json(), "alignment": align, "scale": ev.scale}, indent=2))
         return 0
-    print(f"pairs {r.pairs} (excluded {r.excluded} with invalid ground truth), alignment {align}"
-          + (f", scale {ev.scale:.4f}" if align == "sim3" else ""))
+    print(f"pairs {r.pairs} (excluded {r.excluded} with invalid ground truth, {r.unmatched} estimate poses "
+          f"unmatched), alignment {align}" + (f", scale {ev.scale:.4f}" if align == "sim3" else ""))
     print(f"ATE  rmse {r.ate_rmse_m*100:.3f} cm  mean {r.ate_mean_m*100:.3f}  median {r.ate_median_m*100:.3f}"
           f"  max {r.ate_max_m*100:.3f}")
     print(f"RPE  (delta {args.delta}) trans {r.rpe_trans_m*100:.3f} cm  rot {r.rpe_rot_deg:.3f} deg")
     return 0
 
 
+#: Peak bytes per requested sample of ``eval mesh``: 148 B measured without culling (/usr/bin/time maxrss,
+#: 4M samples 696 MB vs 200k 134 MB, 2026-12-15); culling draws up to 10x the request, hence the margin.
+MESH_BYTES_PER_SAMPLE = 600
+
+
 def run_mesh(args) -> int:
     from ..cli import CLIError
     from ..eval.mesh import CullConfig, evaluate_mesh
+    from .checks import check_memory, check_range
 
+    check_range("--samples", args.samples, 1)
+    # points, distances and the culling's resampling rounds (up to 10x the request), float64
+    check_memory(f"--samples {args.samples}", MESH_BYTES_PER_SAMPLE * args.samples, "use fewer --samples")
+    check_range("--threshold", args.threshold, 0, low_open=True)
+    check_range("--cull-stride", args.cull_stride, 1)
     try:
         cull = None
         if args.dataset:
             from ..eval.datasets import dataset_cameras
 
-            _progress(f"reading cameras of {args.dataset} ...")
-            cull = CullConfig(cameras=dataset_cameras(Path(args.dataset), stride=args.cull_stride),
-                              occlusion=not args.no_occlusion)
+            cams = dataset_cameras(Path(args.dataset), stride=args.cull_stride)  # checks the folder first
+            _progress(f"read {len(cams)} cameras of {args.dataset}")
+            cull = CullConfig(cameras=cams, occlusion=not args.no_occlusion)
         res = evaluate_mesh(args.rec, args.gt, n_samples=args.samples, seed=args.seed,
                             threshold=args.threshold, cull=cull, progress=_progress)
     except _user_errors() as exc:
@@ -129,6 +177,7 @@ def run_mesh(args) -> int:
 
 def run_loops(args) -> int:
     from ..cli import CLIError
+    from .checks import check_range
     from ..eval.baselines import METHOD_NAMES
     from ..eval.loops import LoopProtocol, run_loop_benchmark
 
@@ -137,6 +186,14 @@ def run_loops(args) -> int:
     if unknown or not names:
         raise CLIError(f"--method: unknown method {', '.join(unknown) or repr(args.method)} "
                        f"(choose from {', '.join(METHOD_NAMES)}, all)")
+    check_range("--keyframe-every", args.keyframe_every, 1)
+    check_range("--exclude-window", args.exclude_window, 0)
+    check_range("--place-overlap", args.place_overlap, 0, 1, low_open=True)
+    check_range("--true-dist", args.true_dist, 0, low_open=True)
+    check_range("--true-angle", args.true_angle, 0, 180, low_open=True)
+    check_range("--vocab", args.vocab, 1)
+    check_range("--stride", args.stride, 1)
+    check_range("--max-frames", args.max_frames, 1)
     try:
         proto = LoopProtocol(
             keyframe_every=args.keyframe_every,
@@ -149,6 +206,10 @@ def run_loops(args) -> int:
                                  stride=args.stride, max_frames=args.max_frames, progress=_progress)
     except _user_errors() as exc:
         raise CLIError(str(exc)) from None
+    if out["positives"] == 0:
+        _progress(f"slc2 eval loops: warning: no query has a true place (within --true-dist {args.true_dist:g} m and "
+                  f"--true-angle {args.true_angle:g} deg, beyond --exclude-window {args.exclude_window}), so recall "
+                  "and F1 are 0 by definition: the sequence needs to revisit places")
     if args.json:
         print(json.dumps(out, indent=2))
         return 0

@@ -75,12 +75,15 @@ def run(args) -> int:
 
         if not torch.cuda.is_available():
             raise CLIError("--device cuda: no CUDA device is available to torch")
+    from .checks import check_out_dir
+
     out = Path(args.resume) if args.resume else Path(args.out)
-    if not args.resume and out.exists():
-        if not out.is_dir():
-            raise CLIError(f"--out {out}: exists and is not a folder")
-        if any(out.iterdir()) and not args.overwrite:
-            raise CLIError(f"--out {out}: folder is not empty (use --overwrite, --resume {out}, or another --out)")
+    if args.resume:
+        check_out_dir(args.resume, "--resume", reuse=True)
+    else:
+        if out.is_dir() and any(out.iterdir()) and not args.overwrite:
+            raise CLIError(f"--out: {out} is not empty (use --overwrite, --resume {out}, or another --out)")
+        check_out_dir(args.out, "--out", reuse=True)
 
     from ..data.errors import DatasetError
     from ..slam.checkpoint import CheckpointError
