@@ -16,13 +16,21 @@ struct GraphArrays {
   carray<double> measurements, information;
   carray<int8_t> kinds;
 
-  posegraph::GraphView view(py::ssize_t num_nodes) const {
+  // `poses` [N, 7] (SE(3)) or [N, 3] (planar SE(2)) decides the kind of graph.
+  posegraph::GraphView view(const carray<double>& poses) const {
+    if (poses.ndim() != 2 || (poses.shape(1) != 7 && poses.shape(1) != 3))
+      throw std::invalid_argument("poses: expected shape [N, 7] (SE(3)) or [N, 3] (SE(2))");
+    const py::ssize_t num_nodes = poses.shape(0);
+    const bool planar = poses.shape(1) == 3;
+    const py::ssize_t d = planar ? 3 : 6;
     const py::ssize_t m = edge_i.shape(0);
+    check_shape(edge_i, "edge_i", {-1});
     check_shape(edge_j, "edge_j", {m});
-    check_shape(measurements, "measurements", {m, 7});
-    check_shape(information, "information", {m, 6, 6});
+    check_shape(measurements, "measurements", {m, poses.shape(1)});
+    check_shape(information, "information", {m, d, d});
     check_shape(kinds, "kinds", {m});
     posegraph::GraphView g;
+    g.planar = planar;
     g.num_nodes = num_nodes;
     g.num_edges = m;
     g.edge_i = edge_i.data();
@@ -37,7 +45,8 @@ struct GraphArrays {
 posegraph::SolveOptions make_options(int max_iterations, int num_threads, const std::string& robust,
                                      double robust_scale, const std::string& jacobian,
                                      const std::string& sparse_library, double function_tolerance,
-                                     double gradient_tolerance, double parameter_tolerance, bool verbose) {
+                                     double gradient_tolerance, double parameter_tolerance,
+                                     const std::string& strategy, double initial_trust_region_radius, bool verbose) {
   posegraph::SolveOptions o;
   o.max_iterations = max_iterations;
   o.num_threads = num_threads;
@@ -48,6 +57,8 @@ posegraph::SolveOptions make_options(int max_iterations, int num_threads, const 
   o.function_tolerance = function_tolerance;
   o.gradient_tolerance = gradient_tolerance;
   o.parameter_tolerance = parameter_tolerance;
+  o.strategy = strategy;
+  o.initial_trust_region_radius = initial_trust_region_radius;
   o.verbose = verbose;
   return o;
 }
@@ -63,15 +74,15 @@ void bind_posegraph(py::module_& m) {
          const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds,
          const carray<int64_t>& fixed, int max_iterations, int num_threads, const std::string& robust,
          double robust_scale, const std::string& jacobian, const std::string& sparse_library,
-         double function_tolerance, double gradient_tolerance, double parameter_tolerance, bool verbose) {
-        check_shape(poses, "poses", {-1, 7});
+         double function_tolerance, double gradient_tolerance, double parameter_tolerance,
+         const std::string& strategy, double initial_trust_region_radius, bool verbose) {
         check_shape(fixed, "fixed", {-1});
-        check_shape(edge_i, "edge_i", {-1});
         GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
-        const posegraph::GraphView g = ga.view(poses.shape(0));
+        const posegraph::GraphView g = ga.view(poses);
         const auto opt = make_options(max_iterations, num_threads, robust, robust_scale, jacobian, sparse_library,
-                                      function_tolerance, gradient_tolerance, parameter_tolerance, verbose);
-        carray<double> out({poses.shape(0), py::ssize_t(7)});
+                                      function_tolerance, gradient_tolerance, parameter_tolerance, strategy,
+                                      initial_trust_region_radius, verbose);
+        carray<double> out({poses.shape(0), poses.shape(1)});
         std::copy(poses.data(), poses.data() + poses.size(), out.mutable_data());
         posegraph::SolveSummary s;
         {
@@ -97,9 +108,12 @@ void bind_posegraph(py::module_& m) {
       py::arg("kinds"), py::arg("fixed"), py::arg("max_iterations") = 100, py::arg("num_threads") = 1,
       py::arg("robust") = "none", py::arg("robust_scale") = 1.0, py::arg("jacobian") = "analytic",
       py::arg("sparse_library") = "auto", py::arg("function_tolerance") = 1e-6,
-      py::arg("gradient_tolerance") = 1e-10, py::arg("parameter_tolerance") = 1e-8, py::arg("verbose") = false,
-      "Levenberg-Marquardt on an SE(3) pose graph with Ceres (sparse normal Cholesky).\n\n"
-      "poses [N,7] (t, quat xyzw), edge_i/edge_j [M] int64, measurements [M,7], information [M,6,6],\n"
+      py::arg("gradient_tolerance") = 1e-10, py::arg("parameter_tolerance") = 1e-8,
+      py::arg("strategy") = "levenberg_marquardt", py::arg("initial_trust_region_radius") = 1e4,
+      py::arg("verbose") = false,
+      "Trust-region solve of an SE(3) or SE(2) pose graph with Ceres (sparse normal Cholesky).\n\n"
+      "poses [N,7] (t, quat xyzw) or [N,3] (x, y, theta), edge_i/edge_j [M] int64, measurements [M,7] / [M,3],\n"
+      "information [M,6,6] / [M,3,3],\n"
       "kinds [M] int8 (0 odometry, 1 loop; the robust loss applies to loops), fixed [F] int64.\n"
       "Returns (optimised poses [N,7], summary dict). Cost = 0.5 * sum rho(|U e|^2), Omega = U^T U.");
 
@@ -108,14 +122,12 @@ void bind_posegraph(py::module_& m) {
       [](const carray<double>& poses, const carray<int64_t>& edge_i, const carray<int64_t>& edge_j,
          const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds,
          const std::string& robust, double robust_scale) {
-        check_shape(poses, "poses", {-1, 7});
-        check_shape(edge_i, "edge_i", {-1});
         GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
-        const posegraph::GraphView g = ga.view(poses.shape(0));
+        const posegraph::GraphView g = ga.view(poses);
         posegraph::SolveOptions opt;
         opt.robust = robust;
         opt.robust_scale = robust_scale;
-        carray<double> res({edge_i.shape(0), py::ssize_t(6)});
+        carray<double> res({edge_i.shape(0), py::ssize_t(posegraph::residual_size(g))});
         double cost;
         {
           py::gil_scoped_release nogil;
@@ -125,16 +137,14 @@ void bind_posegraph(py::module_& m) {
       },
       py::arg("poses"), py::arg("edge_i"), py::arg("edge_j"), py::arg("measurements"), py::arg("information"),
       py::arg("kinds"), py::arg("robust") = "none", py::arg("robust_scale") = 1.0,
-      "Cost and whitened residuals [M,6] (after Ceres' robust-loss correction when robust != 'none').");
+      "Cost and whitened residuals [M,6] / [M,3] (after Ceres' robust-loss correction when robust != 'none').");
 
   m.def(
       "posegraph_jacobian_check",
       [](const carray<double>& poses, const carray<int64_t>& edge_i, const carray<int64_t>& edge_j,
          const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds) {
-        check_shape(poses, "poses", {-1, 7});
-        check_shape(edge_i, "edge_i", {-1});
         GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
-        const posegraph::GraphView g = ga.view(poses.shape(0));
+        const posegraph::GraphView g = ga.view(poses);
         double scale = 0.0;
         const double worst = posegraph::jacobian_discrepancy(g, poses.data(), &scale);
         return py::make_tuple(worst, scale);

@@ -10,6 +10,12 @@
 // whitened as r = U e with U = L^T, Omega = L L^T, so that |r|^2 = e^T Omega e exactly, also for
 // non-diagonal Omega (the Ceres pose_graph_3d example uses L e, which is e^T L^T L e != e^T Omega e).
 // Cost = 0.5 * sum_edges rho(|r|^2), rho the identity except on loop edges when a robust loss is set.
+//
+// Planar graphs (GraphView::planar, g2o's VERTEX_SE2 / EDGE_SE2): poses [N, 3] (x, y, theta), measurements
+// [M, 3], information [M, 3, 3]; g2o's SE(2) error
+//   e = [ R(theta_z)^T (R(theta_i)^T (p_j - p_i) - p_z) ; wrap(theta_j - theta_i - theta_z) ],  wrap to [-pi, pi)
+// whitened the same way. Solved natively in 3 parameters per pose (not embedded in SE(3), whose rotation
+// error 2 sin(theta/2) would move the optimum).
 #pragma once
 
 #include <cstdint>
@@ -28,7 +34,9 @@ struct SolveOptions {
   double function_tolerance = 1e-6;  // Ceres' defaults
   double gradient_tolerance = 1e-10;
   double parameter_tolerance = 1e-8;
-  bool verbose = false;
+  std::string strategy = "levenberg_marquardt";  // | "dogleg" (Ceres' trust-region strategies)
+  double initial_trust_region_radius = 1e4;      // Ceres' default; larger starts nearer Gauss-Newton
+  bool verbose = false;  // Ceres' per-iteration log and glog messages on stderr (silent otherwise)
 };
 
 struct SolveSummary {
@@ -55,17 +63,22 @@ struct GraphView {
   const double* measurements = nullptr; // [M, 7]
   const double* information = nullptr;  // [M, 6, 6], symmetric positive definite
   const int8_t* kinds = nullptr;        // [M], 0 odometry, 1 loop
+  bool planar = false;                  // SE(2): poses/measurements [*, 3], information [M, 3, 3]
 };
 
-// Optimises `poses` ([N, 7], in place) with the nodes in `fixed` held constant.
+// Values per pose / residual entries per edge of the graph's kind.
+inline int pose_size(const GraphView& g) { return g.planar ? 3 : 7; }
+inline int residual_size(const GraphView& g) { return g.planar ? 3 : 6; }
+
+// Optimises `poses` ([N, 7], or [N, 3] planar; in place) with the nodes in `fixed` held constant.
 // Throws std::invalid_argument on bad indices / non-SPD information / unknown options.
 SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int64_t num_fixed,
                    const SolveOptions& opt);
 
-// Cost (0.5 * sum rho(|r|^2)) at `poses` and the whitened residuals r ([M, 6], may be null).
+// Cost (0.5 * sum rho(|r|^2)) at `poses` and the whitened residuals r ([M, 6] / [M, 3], may be null).
 double evaluate(const GraphView& g, const double* poses, const SolveOptions& opt, double* residuals);
 
-// Largest |analytic - autodiff| entry over all edges' ambient Jacobians [6, 7] at `poses` (a self-check of
+// Largest |analytic - autodiff| entry over all edges' ambient Jacobians ([6, 7] / [3, 3]) at `poses` (a self-check of
 // the hand-written derivatives); `max_abs` receives the largest |autodiff| entry for scale.
 double jacobian_discrepancy(const GraphView& g, const double* poses, double* max_abs);
 

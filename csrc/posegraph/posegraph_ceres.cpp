@@ -2,6 +2,7 @@
 #include "posegraph/posegraph.h"
 
 #include <ceres/ceres.h>
+#include <glog/logging.h>
 
 #include <Eigen/Cholesky>
 #include <Eigen/Core>
@@ -9,9 +10,12 @@
 #include <algorithm>
 #include <cmath>
 #include <memory>
+#include <mutex>
 #include <sstream>
 #include <stdexcept>
 #include <vector>
+
+#include "posegraph/se2_cost.h"
 
 namespace slc2 {
 namespace posegraph {
@@ -184,16 +188,53 @@ EdgeData edge_data(const GraphView& g, int64_t k) {
   return d;
 }
 
-// Builds the problem over `poses` (normalising its quaternions in place).
-Built build(const GraphView& g, double* poses, const SolveOptions& opt) {
-  check_graph(g);
+EdgeData2 edge_data2(const GraphView& g, int64_t k) {
+  EdgeData2 d;
+  const double* z = g.measurements + 3 * k;
+  d.pz = Eigen::Vector2d(z[0], z[1]);
+  d.theta_z = z[2];
+  const Eigen::Map<const Eigen::Matrix<double, 3, 3, Eigen::RowMajor>> omega(g.information + 9 * k);
+  if (!omega.allFinite() || (omega - omega.transpose()).cwiseAbs().maxCoeff() > 1e-9 * (1.0 + omega.cwiseAbs().maxCoeff()))
+    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not finite and symmetric"));
+  const Eigen::LLT<Eigen::Matrix3d> llt(omega.transpose());
+  if (llt.info() != Eigen::Success)
+    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not positive definite"));
+  d.u = llt.matrixU();
+  return d;
+}
+
+void check_poses(const GraphView& g, double* poses) {
+  const int ps = pose_size(g);
   for (int64_t n = 0; n < g.num_nodes; ++n) {
-    Eigen::Map<Eigen::Vector4d> q(poses + 7 * n + 3);
+    double* p = poses + ps * n;
+    if (g.planar) {
+      if (!Eigen::Map<Vec3>(p).allFinite()) throw std::invalid_argument(bad("node " + std::to_string(n) + " has a non-finite pose"));
+      continue;
+    }
+    Eigen::Map<Eigen::Vector4d> q(p + 3);
     const double norm = q.norm();
-    if (!(norm > 1e-12) || !std::isfinite(norm) || !Eigen::Map<Vec3>(poses + 7 * n).allFinite())
+    if (!(norm > 1e-12) || !std::isfinite(norm) || !Eigen::Map<Vec3>(p).allFinite())
       throw std::invalid_argument(bad("node " + std::to_string(n) + " has a non-finite pose or zero quaternion"));
     q /= norm;
   }
+}
+
+// Ceres reports problems through glog; without initialisation glog prefixes a warning and dumps every
+// message to stderr. Initialised once, then its threshold follows `verbose` per call.
+void configure_logging(bool verbose) {
+  static std::once_flag once;
+  std::call_once(once, [] {
+    if (!google::IsGoogleLoggingInitialized()) google::InitGoogleLogging("slc2");
+    FLAGS_logtostderr = true;
+  });
+  FLAGS_minloglevel = verbose ? google::GLOG_INFO : google::GLOG_FATAL;
+  FLAGS_v = verbose ? 1 : 0;
+}
+
+// Builds the problem over `poses` (normalising its quaternions in place).
+Built build(const GraphView& g, double* poses, const SolveOptions& opt) {
+  check_graph(g);
+  check_poses(g, poses);
   Built b;
   if (opt.robust == "huber") {
     b.loss = std::make_unique<ceres::HuberLoss>(opt.robust_scale);
@@ -213,18 +254,24 @@ Built build(const GraphView& g, double* poses, const SolveOptions& opt) {
   po.enable_fast_removal = false;
   b.problem = std::make_unique<ceres::Problem>(po);
   b.manifold = std::make_unique<PoseManifold>(ceres::EuclideanManifold<3>{}, ceres::EigenQuaternionManifold{});
+  const int ps = pose_size(g);
+  const bool analytic = opt.jacobian == "analytic";
   for (int64_t k = 0; k < g.num_edges; ++k) {
-    const EdgeData d = edge_data(g, k);
     ceres::CostFunction* cf;
-    if (opt.jacobian == "analytic") {
-      cf = new EdgeAnalytic(d);
+    if (g.planar) {
+      const EdgeData2 d = edge_data2(g, k);
+      cf = analytic ? static_cast<ceres::CostFunction*>(new Edge2Analytic(d))
+                    : new ceres::AutoDiffCostFunction<Edge2Autodiff, 3, 3, 3>(new Edge2Autodiff(d));
     } else {
-      cf = new ceres::AutoDiffCostFunction<EdgeAutodiff, 6, 7, 7>(new EdgeAutodiff(d));
+      const EdgeData d = edge_data(g, k);
+      cf = analytic ? static_cast<ceres::CostFunction*>(new EdgeAnalytic(d))
+                    : new ceres::AutoDiffCostFunction<EdgeAutodiff, 6, 7, 7>(new EdgeAutodiff(d));
     }
-    double* ti = poses + 7 * g.edge_i[k];
-    double* tj = poses + 7 * g.edge_j[k];
+    double* ti = poses + ps * g.edge_i[k];
+    double* tj = poses + ps * g.edge_j[k];
     b.problem->AddResidualBlock(cf, g.kinds[k] == 1 ? b.loss.get() : nullptr, ti, tj);
   }
+  if (g.planar) return b;  // (x, y, theta) is Euclidean: the residual wraps the angle
   for (int64_t n = 0; n < g.num_nodes; ++n) {
     double* t = poses + 7 * n;
     if (b.problem->HasParameterBlock(t)) b.problem->SetManifold(t, b.manifold.get());
@@ -240,15 +287,26 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   for (int64_t f = 0; f < num_fixed; ++f) {
     if (fixed[f] < 0 || fixed[f] >= g.num_nodes)
       throw std::invalid_argument(bad("fixed node " + std::to_string(fixed[f]) + " is outside [0, " + std::to_string(g.num_nodes) + ")"));
-    double* t = poses + 7 * fixed[f];
+    double* t = poses + pose_size(g) * fixed[f];
     if (b.problem->HasParameterBlock(t)) {
       b.problem->SetParameterBlockConstant(t);
     }
   }
 
+  configure_logging(opt.verbose);
   ceres::Solver::Options so;
   so.minimizer_type = ceres::TRUST_REGION;
-  so.trust_region_strategy_type = ceres::LEVENBERG_MARQUARDT;
+  if (opt.strategy == "levenberg_marquardt") {
+    so.trust_region_strategy_type = ceres::LEVENBERG_MARQUARDT;
+  } else if (opt.strategy == "dogleg") {
+    so.trust_region_strategy_type = ceres::DOGLEG;
+  } else {
+    throw std::invalid_argument(bad("unknown strategy '" + opt.strategy + "' (levenberg_marquardt, dogleg)"));
+  }
+  if (!(opt.initial_trust_region_radius > 0.0) || !std::isfinite(opt.initial_trust_region_radius))
+    throw std::invalid_argument(bad("initial_trust_region_radius must be finite and > 0"));
+  so.initial_trust_region_radius = opt.initial_trust_region_radius;
+  so.max_trust_region_radius = std::max(so.max_trust_region_radius, opt.initial_trust_region_radius);
   so.linear_solver_type = ceres::SPARSE_NORMAL_CHOLESKY;
   ceres::SparseLinearAlgebraLibraryType lib;
   if (opt.sparse_library == "auto") {
@@ -268,7 +326,7 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   so.function_tolerance = opt.function_tolerance;
   so.gradient_tolerance = opt.gradient_tolerance;
   so.parameter_tolerance = opt.parameter_tolerance;
-  so.minimizer_progress_to_stdout = opt.verbose;
+  so.minimizer_progress_to_stdout = false;  // stdout carries the CLI's JSON; progress goes to glog (stderr)
   so.logging_type = opt.verbose ? ceres::PER_MINIMIZER_ITERATION : ceres::SILENT;
 
   ceres::Solver::Summary sum;
@@ -296,7 +354,8 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
 }
 
 double evaluate(const GraphView& g, const double* poses, const SolveOptions& opt, double* residuals) {
-  std::vector<double> copy(poses, poses + 7 * g.num_nodes);
+  configure_logging(opt.verbose);
+  std::vector<double> copy(poses, poses + pose_size(g) * g.num_nodes);
   Built b = build(g, copy.data(), opt);
   if (g.num_edges == 0) return 0.0;
   double cost = 0.0;
@@ -308,27 +367,44 @@ double evaluate(const GraphView& g, const double* poses, const SolveOptions& opt
   return cost;
 }
 
+namespace {
+
+// Largest |a - b| over the residuals and Jacobians of two cost functions of R residuals and 2 blocks of P.
+template <int R, int P>
+void compare_edge(const ceres::CostFunction& a, const ceres::CostFunction& b, const double* const* params,
+                  double* worst, double* scale) {
+  double ra[R], rb[R], ja[2][R * P], jb[2][R * P];
+  double* jpa[2] = {ja[0], ja[1]};
+  double* jpb[2] = {jb[0], jb[1]};
+  a.Evaluate(params, ra, jpa);
+  b.Evaluate(params, rb, jpb);
+  for (int r = 0; r < R; ++r) *worst = std::max(*worst, std::abs(ra[r] - rb[r]));
+  for (int k = 0; k < 2; ++k) {
+    for (int e = 0; e < R * P; ++e) {
+      *worst = std::max(*worst, std::abs(ja[k][e] - jb[k][e]));
+      *scale = std::max(*scale, std::abs(jb[k][e]));
+    }
+  }
+}
+
+}  // namespace
+
 double jacobian_discrepancy(const GraphView& g, const double* poses, double* max_abs) {
   check_graph(g);
-  std::vector<double> x(poses, poses + 7 * g.num_nodes);
-  for (int64_t n = 0; n < g.num_nodes; ++n) Eigen::Map<Eigen::Vector4d>(x.data() + 7 * n + 3).normalize();
+  const int ps = pose_size(g);
+  std::vector<double> x(poses, poses + ps * g.num_nodes);
+  check_poses(g, x.data());
   double worst = 0.0, scale = 0.0;
   for (int64_t k = 0; k < g.num_edges; ++k) {
-    const EdgeData d = edge_data(g, k);
-    EdgeAnalytic analytic(d);
-    ceres::AutoDiffCostFunction<EdgeAutodiff, 6, 7, 7> autodiff(new EdgeAutodiff(d));
-    const double* params[2] = {x.data() + 7 * g.edge_i[k], x.data() + 7 * g.edge_j[k]};
-    double ra[6], rb[6], ja[2][42], jb[2][42];
-    double* jpa[2] = {ja[0], ja[1]};
-    double* jpb[2] = {jb[0], jb[1]};
-    analytic.Evaluate(params, ra, jpa);
-    autodiff.Evaluate(params, rb, jpb);
-    for (int r = 0; r < 6; ++r) worst = std::max(worst, std::abs(ra[r] - rb[r]));
-    for (int b = 0; b < 2; ++b) {
-      for (int e = 0; e < 42; ++e) {
-        worst = std::max(worst, std::abs(ja[b][e] - jb[b][e]));
-        scale = std::max(scale, std::abs(jb[b][e]));
-      }
+    const double* params[2] = {x.data() + ps * g.edge_i[k], x.data() + ps * g.edge_j[k]};
+    if (g.planar) {
+      const EdgeData2 d = edge_data2(g, k);
+      ceres::AutoDiffCostFunction<Edge2Autodiff, 3, 3, 3> autodiff(new Edge2Autodiff(d));
+      compare_edge<3, 3>(Edge2Analytic(d), autodiff, params, &worst, &scale);
+    } else {
+      const EdgeData d = edge_data(g, k);
+      ceres::AutoDiffCostFunction<EdgeAutodiff, 6, 7, 7> autodiff(new EdgeAutodiff(d));
+      compare_edge<6, 7>(EdgeAnalytic(d), autodiff, params, &worst, &scale);
     }
   }
   if (max_abs) *max_abs = scale;

@@ -16,6 +16,11 @@ All three minimise the same cost. For an edge ``i -> j`` with measured relative 
 
 ``e`` is the quaternion form of ``Log(T_err)`` (equal to first order); ``rho`` is Ceres' Huber or Cauchy loss
 on loop edges when ``robust`` is set, the identity otherwise.
+
+Planar graphs (g2o ``VERTEX_SE2`` / ``EDGE_SE2``; poses ``[N, 3]`` = x, y, theta) use g2o's SE(2) error
+``e = [R_z^T (R_i^T (p_j - p_i) - p_z) ; wrap(theta_j - theta_i - theta_z)]`` with ``[M, 3, 3]`` information,
+solved in 3 parameters per pose by every backend (see :mod:`slc2.ops.posegraph2d_torch`). Embedding them in
+SE(3) was not chosen: its rotation error ``2 sin(theta/2)`` is not ``theta``, so it would move the optimum.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from .. import _backend
 
 KINDS = ("odometry", "loop")
 ROBUST = ("huber", "cauchy")
+# Largest accepted |entry| of a pose or measurement: its square (and sums of a few) stays finite in float64.
+MAX_MAGNITUDE = 1e150
 
 
 def _as_numpy(a, name: str) -> np.ndarray:
@@ -43,11 +50,12 @@ def _as_numpy(a, name: str) -> np.ndarray:
 
 
 def _poses7(a, name: str) -> np.ndarray:
-    """``[K, 4, 4]`` (or ``[K, 3, 4]``) matrices or ``[K, 7]`` vectors to ``[K, 7]`` float64."""
+    """``[K, 4, 4]`` (or ``[K, 3, 4]``) matrices or ``[K, 7]`` vectors to ``[K, 7]`` float64; planar
+    ``[K, 3]`` (x, y, theta) are passed through."""
     from ..geometry.se3 import rotmat_to_quat
 
     a = _as_numpy(a, name)
-    if a.ndim == 2 and a.shape[1] == 7:
+    if a.ndim == 2 and a.shape[1] in (7, 3):  # SE(3) (t, quat xyzw) or SE(2) (x, y, theta)
         return a.copy()
     if a.ndim == 3 and a.shape[1:] in ((4, 4), (3, 4)):
         if not np.all(np.isfinite(a)):
@@ -57,18 +65,18 @@ def _poses7(a, name: str) -> np.ndarray:
         if err > 1e-6:
             raise ValueError(f"{name}: rotation blocks are not orthonormal (max |R^T R - I| = {err:.2e})")
         return np.concatenate([a[:, :3, 3], rotmat_to_quat(rot)], axis=1)
-    raise ValueError(f"{name}: expected shape [K, 4, 4] or [K, 7], got {list(a.shape)}")
+    raise ValueError(f"{name}: expected shape [K, 4, 4], [K, 7] or (SE(2)) [K, 3], got {list(a.shape)}")
 
 
 @dataclass
 class PoseGraph:
-    """An SE(3) pose graph.
+    """An SE(3) pose graph, or a planar SE(2) one (``poses [N, 3]``; then ``D = 3`` below, else ``D = 6``).
 
     Attributes:
-        poses: ``[N, 7]`` node poses (c2w: t, quat xyzw), float64.
+        poses: ``[N, 7]`` node poses (c2w: t, quat xyzw), or ``[N, 3]`` (x, y, theta), float64.
         edge_i, edge_j: ``[M]`` int64 node indices of each edge ``i -> j``.
-        measurements: ``[M, 7]`` measured relative poses ``Z_ij = T_i^-1 T_j``.
-        information: ``[M, 6, 6]`` symmetric positive-definite information (translation block first).
+        measurements: ``[M, 7]`` (``[M, 3]``) measured relative poses ``Z_ij = T_i^-1 T_j``.
+        information: ``[M, D, D]`` symmetric positive-definite information (translation block first).
         kinds: ``[M]`` int8, 0 ``odometry`` / 1 ``loop`` (the robust loss applies to loops).
         fixed: node indices held constant by default (e.g. a g2o file's ``FIX``); empty means "the first".
         node_ids: ``[N]`` external ids (g2o vertex ids), ``arange(N)`` by default.
@@ -88,9 +96,12 @@ class PoseGraph:
         self.edge_i = np.asarray(self.edge_i, dtype=np.int64).reshape(-1)
         self.edge_j = np.asarray(self.edge_j, dtype=np.int64).reshape(-1)
         self.measurements = (
-            _poses7(self.measurements, "measurements") if np.size(self.measurements) else np.zeros((0, 7))
+            _poses7(self.measurements, "measurements") if np.size(self.measurements)
+            else np.zeros((0, self.poses.shape[1]))
         )
         self.information = _as_numpy(self.information, "information")
+        if self.information.size == 0:
+            self.information = np.zeros((0, self.dof, self.dof))
         self.kinds = np.asarray(self.kinds, dtype=np.int8).reshape(-1)
         self.fixed = tuple(int(f) for f in self.fixed)
         if self.node_ids is None:
@@ -103,10 +114,10 @@ class PoseGraph:
         """Build a graph from nodes and edge lists.
 
         Args:
-            poses: ``[N, 4, 4]`` c2w matrices or ``[N, 7]`` (numpy or torch).
+            poses: ``[N, 4, 4]`` c2w matrices or ``[N, 7]`` (numpy or torch); ``[N, 3]`` for an SE(2) graph.
             edges: ``[M, 2]`` node indices ``(i, j)``.
-            measurements: ``[M, 4, 4]`` or ``[M, 7]`` relative poses ``T_i^-1 T_j``.
-            information: ``[M, 6, 6]``, one ``[6, 6]`` for all edges, or None (identity).
+            measurements: ``[M, 4, 4]`` or ``[M, 7]`` relative poses ``T_i^-1 T_j`` (``[M, 3]`` for SE(2)).
+            information: ``[M, D, D]``, one ``[D, D]`` for all edges, or None (identity).
             kinds: ``[M]`` strings ``"odometry"`` / ``"loop"`` or ints 0 / 1; None: all odometry.
             fixed: default fixed node indices.
         """
@@ -116,18 +127,20 @@ class PoseGraph:
         if edges.ndim != 2 or edges.shape[1] != 2:
             raise ValueError(f"edges: expected shape [M, 2], got {list(edges.shape)}")
         m = edges.shape[0]
-        meas = _poses7(measurements, "measurements") if m else np.zeros((0, 7))
+        poses = _poses7(poses, "poses")
+        d = 3 if poses.shape[1] == 3 else 6
+        meas = _poses7(measurements, "measurements") if m else np.zeros((0, poses.shape[1]))
         if information is None:
-            info = np.broadcast_to(np.eye(6), (m, 6, 6)).copy()
+            info = np.broadcast_to(np.eye(d), (m, d, d)).copy()
         else:
             info = _as_numpy(information, "information")
-            if info.shape == (6, 6):
-                info = np.broadcast_to(info, (m, 6, 6)).copy()
+            if info.shape == (d, d):
+                info = np.broadcast_to(info, (m, d, d)).copy()
         if kinds is None:
             kind_arr = np.zeros(m, np.int8)
         else:
             kind_arr = np.array([_kind_code(k, n) for n, k in enumerate(kinds)], dtype=np.int8).reshape(-1)
-        return cls(_poses7(poses, "poses"), edges[:, 0], edges[:, 1], meas, info, kind_arr, tuple(fixed))
+        return cls(poses, edges[:, 0], edges[:, 1], meas, info, kind_arr, tuple(fixed))
 
     @classmethod
     def from_g2o(cls, path: str | os.PathLike, unknown: str = "error") -> "PoseGraph":
@@ -155,6 +168,16 @@ class PoseGraph:
 
     # ---- views ----------------------------------------------------------------------------------
     @property
+    def planar(self) -> bool:
+        """An SE(2) graph (poses ``[N, 3]``)."""
+        return self.poses.shape[1] == 3
+
+    @property
+    def dof(self) -> int:
+        """Degrees of freedom per pose, D: 3 (SE(2)) or 6 (SE(3))."""
+        return 3 if self.planar else 6
+
+    @property
     def num_nodes(self) -> int:
         return int(self.poses.shape[0])
 
@@ -163,29 +186,26 @@ class PoseGraph:
         return int(self.edge_i.shape[0])
 
     def c2w(self) -> np.ndarray:
-        """Node poses as ``[N, 4, 4]`` matrices."""
-        from ..geometry.se3 import pose_from_tq
-
-        return pose_from_tq(self.poses[:, :3], self.poses[:, 3:])
+        """Node poses as ``[N, 4, 4]`` matrices (SE(2) poses lie in the plane z = 0)."""
+        return _c2w(self.poses)
 
     # ---- checks ---------------------------------------------------------------------------------
     def validate(self, fixed: tuple[int, ...] | None = None) -> None:
-        """Raise one ``ValueError`` naming the first problem: shapes, NaN, bad indices, self-loops,
-        non-SPD information, unknown kinds, fixed indices, or a connected component without a fixed node
-        (its poses would be undetermined)."""
-        n, m = self.num_nodes, self.num_edges
+        """Raise one ``ValueError`` naming the first problem: shapes, NaN, magnitudes beyond
+        ``MAX_MAGNITUDE``, bad indices, self-loops, non-SPD information, unknown kinds, fixed indices, or a
+        connected component without a fixed node (its poses would be undetermined)."""
+        n, m, d, w = self.num_nodes, self.num_edges, self.dof, self.poses.shape[1]
         if n == 0:
             raise ValueError("pose graph: no nodes")
-        if not np.all(np.isfinite(self.poses)):
-            bad = np.flatnonzero(~np.all(np.isfinite(self.poses), axis=1))
-            raise ValueError(f"pose graph: node {int(bad[0])} has a NaN/inf pose ({bad.size} such nodes)")
-        qn = np.linalg.norm(self.poses[:, 3:], axis=1)
-        if np.any(qn < 1e-12):
-            raise ValueError(f"pose graph: node {int(np.argmax(qn < 1e-12))} has a zero quaternion")
+        _check_values("node", "pose", self.poses)
+        if not self.planar:
+            qn = np.linalg.norm(self.poses[:, 3:], axis=1)
+            if np.any(qn < 1e-12):
+                raise ValueError(f"pose graph: node {int(np.argmax(qn < 1e-12))} has a zero quaternion")
         for name, arr, shape in (
             ("edge_j", self.edge_j, (m,)),
-            ("measurements", self.measurements, (m, 7)),
-            ("information", self.information, (m, 6, 6)),
+            ("measurements", self.measurements, (m, w)),
+            ("information", self.information, (m, d, d)),
             ("kinds", self.kinds, (m,)),
         ):
             if arr.shape != shape:
@@ -202,25 +222,31 @@ class PoseGraph:
             if np.any(selfl):
                 k = int(np.argmax(selfl))
                 raise ValueError(f"pose graph: edge {k} connects node {int(self.edge_i[k])} to itself")
-            finite = np.all(np.isfinite(self.measurements), axis=1)
-            if not np.all(finite):
-                raise ValueError(f"pose graph: edge {int(np.argmax(~finite))} has a NaN/inf measurement")
-            if np.any(np.linalg.norm(self.measurements[:, 3:], axis=1) < 1e-12):
+            _check_values("edge", "measurement", self.measurements)
+            if not self.planar and np.any(np.linalg.norm(self.measurements[:, 3:], axis=1) < 1e-12):
                 raise ValueError("pose graph: an edge measurement has a zero quaternion")
             info = self.information
             finite = np.all(np.isfinite(info), axis=(1, 2))
             if not np.all(finite):
                 raise ValueError(f"pose graph: edge {int(np.argmax(~finite))} has a NaN/inf information matrix")
+            big = np.abs(info).max(axis=(1, 2)) > MAX_MAGNITUDE
+            if np.any(big):
+                k = int(np.argmax(big))
+                raise ValueError(f"pose graph: edge {k} has an information entry of magnitude "
+                                 f"{np.abs(info[k]).max():.3e}, above {MAX_MAGNITUDE:.0e}")
             asym = np.abs(info - info.transpose(0, 2, 1)).max(axis=(1, 2))
             scale = 1.0 + np.abs(info).max(axis=(1, 2))
             if np.any(asym > 1e-9 * scale):
                 raise ValueError(f"pose graph: edge {int(np.argmax(asym > 1e-9 * scale))} has a non-symmetric information matrix")
             low = np.linalg.eigvalsh(info)[:, 0]
-            if np.any(low <= 1e-12 * scale):
-                k = int(np.argmax(low <= 1e-12 * scale))
+            bad_pd = low <= 1e-12 * scale
+            if np.any(bad_pd):
+                k = int(np.argmax(bad_pd))
                 raise ValueError(
                     f"pose graph: edge {k} ({int(self.edge_i[k])} -> {int(self.edge_j[k])}) has an information "
-                    f"matrix that is not positive definite (smallest eigenvalue {low[k]:.3e})"
+                    f"matrix that is not positive definite (smallest eigenvalue {low[k]:.3e}; {int(bad_pd.sum())} "
+                    f"such edges); `slc2 pgo --repair-information` (PoseGraph.repaired()) projects them to the "
+                    f"nearest positive-definite matrices"
                 )
             if np.any((self.kinds != 0) & (self.kinds != 1)):
                 raise ValueError(f"pose graph: kinds must be 0 (odometry) or 1 (loop), got {sorted(set(self.kinds.tolist()))}")
@@ -232,46 +258,68 @@ class PoseGraph:
             raise ValueError(f"pose graph: fixed node(s) {bad} outside [0, {n})")
         self._check_connected(fixed)
 
+    def repaired(self) -> tuple["PoseGraph", int]:
+        """A copy whose indefinite (or nearly singular) information matrices are replaced by the nearest
+        positive-definite ones, and how many were replaced.
+
+        Each such matrix ``V diag(l) V^T`` becomes ``V diag(max(l, floor)) V^T`` (Frobenius-nearest with
+        eigenvalues >= floor), ``floor = 1e-9 * max(1, |l|_max)``: comfortably above :meth:`validate`'s
+        threshold, so the result is accepted and its Cholesky factor is well defined.
+        """
+        info = self.information.copy()
+        if self.num_edges:
+            sym = 0.5 * (info + info.transpose(0, 2, 1))
+            lam, vec = np.linalg.eigh(sym)
+            scale = 1.0 + np.abs(info).max(axis=(1, 2))
+            bad = np.flatnonzero(lam[:, 0] <= 1e-12 * scale)
+            if bad.size:
+                floor = 1e-9 * np.maximum(1.0, np.abs(lam[bad]).max(axis=1))
+                lam_b = np.maximum(lam[bad], floor[:, None])
+                info[bad] = np.einsum("mij,mj,mkj->mik", vec[bad], lam_b, vec[bad])
+        else:
+            bad = np.zeros(0, np.int64)
+        g = PoseGraph(self.poses, self.edge_i, self.edge_j, self.measurements, info, self.kinds, self.fixed,
+                      self.node_ids)
+        return g, int(bad.size)
+
     def default_fixed(self) -> tuple[int, ...]:
         """``self.fixed`` if set, else the first node."""
         return self.fixed if self.fixed else (0,)
 
     def _check_connected(self, fixed) -> None:
-        import scipy.sparse as sp
-        from scipy.sparse.csgraph import connected_components
-
-        n = self.num_nodes
-        adj = sp.coo_matrix((np.ones(self.num_edges), (self.edge_i, self.edge_j)), shape=(n, n))
-        ncomp, label = connected_components(adj, directed=False)
-        anchored = np.zeros(ncomp, dtype=bool)
-        anchored[label[list(fixed)]] = True
+        label = _components(self.num_nodes, self.edge_i, self.edge_j)
+        anchored_roots = set(label[list(fixed)].tolist())
+        anchored = np.isin(label, list(anchored_roots))
         if not anchored.all():
-            loose = np.flatnonzero(~anchored[label])
+            ncomp = np.unique(label).size
+            loose = np.flatnonzero(~anchored)
+            n_loose = np.unique(label[loose]).size
             raise ValueError(
-                f"pose graph is disconnected: {ncomp} connected components, {int((~anchored).sum())} without a "
+                f"pose graph is disconnected: {ncomp} connected components, {n_loose} without a "
                 f"fixed node; e.g. node(s) {loose[:8].tolist()} are not connected to any of the fixed nodes "
                 f"{list(fixed)[:8]} (add edges or fix a node in every component)"
             )
 
     def sqrt_information(self) -> np.ndarray:
-        """``[M, 6, 6]`` upper factors ``U = L^T`` with ``Omega = L L^T = U^T U`` (the whitening)."""
+        """``[M, D, D]`` upper factors ``U = L^T`` with ``Omega = L L^T = U^T U`` (the whitening)."""
         if self.num_edges == 0:
-            return np.zeros((0, 6, 6))
+            return np.zeros((0, self.dof, self.dof))
         return np.linalg.cholesky(self.information).transpose(0, 2, 1).copy()
 
     def residuals(self, poses=None) -> np.ndarray:
-        """Whitened residuals ``U e`` ``[M, 6]`` at ``poses`` (default: the graph's), computed in torch."""
+        """Whitened residuals ``U e`` ``[M, D]`` at ``poses`` (default: the graph's), computed in torch."""
         import torch
 
-        from .posegraph_torch import edge_residuals
-
         p = self.poses if poses is None else _poses7(poses, "poses")
-        p = torch.as_tensor(p)
-        p = _unit_quat7(p)
-        z = torch.as_tensor(self.measurements)
-        z = _unit_quat7(z)
-        r, _, _ = edge_residuals(p, torch.as_tensor(self.edge_i), torch.as_tensor(self.edge_j), z,
-                                 torch.as_tensor(self.sqrt_information()))
+        p, z = torch.as_tensor(p), torch.as_tensor(self.measurements)
+        if self.planar:
+            from .posegraph2d_torch import edge_residuals2d as residual_fn
+        else:
+            from .posegraph_torch import edge_residuals as residual_fn
+
+            p, z = _unit_quat7(p), _unit_quat7(z)
+        r, _, _ = residual_fn(p, torch.as_tensor(self.edge_i), torch.as_tensor(self.edge_j), z,
+                              torch.as_tensor(self.sqrt_information()))
         return r.numpy()
 
     def cost(self, poses=None, robust: str | None = None, robust_scale: float = 1.0) -> float:
@@ -285,6 +333,53 @@ class PoseGraph:
         rho, _ = robust_rho(s, robust, robust_scale)
         rho = torch.where(torch.as_tensor(self.kinds == 1), rho, s)
         return 0.5 * float(rho.sum())
+
+
+def _check_values(what: str, name: str, a: np.ndarray) -> None:
+    """Rows of ``a [K, W]`` must be finite and within ``MAX_MAGNITUDE`` (squares stay finite)."""
+    finite = np.all(np.isfinite(a), axis=1)
+    if not np.all(finite):
+        bad = np.flatnonzero(~finite)
+        raise ValueError(f"pose graph: {what} {int(bad[0])} has a NaN/inf {name} ({bad.size} such {what}s)")
+    big = np.abs(a).max(axis=1, initial=0.0) > MAX_MAGNITUDE
+    if np.any(big):
+        k = int(np.argmax(big))
+        raise ValueError(f"pose graph: {what} {k} has a {name} entry of magnitude {np.abs(a[k]).max():.3e}, "
+                         f"above {MAX_MAGNITUDE:.0e} ({int(big.sum())} such {what}s)")
+
+
+def _components(n: int, edge_i: np.ndarray, edge_j: np.ndarray) -> np.ndarray:
+    """Connected-component label ``[N]`` (a representative node) of every node, by union-find.
+
+    Plain Python rather than scipy.sparse.csgraph: importing scipy costs more than this on the SLAM's small
+    graphs, and a pass over the edges stays fast on benchmark-sized ones.
+    """
+    parent = list(range(n))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in zip(edge_i.tolist(), edge_j.tolist()):
+        ra, rb = root(a), root(b)
+        if ra != rb:
+            parent[ra] = rb
+    return np.array([root(a) for a in range(n)], dtype=np.int64)
+
+
+def _c2w(poses: np.ndarray) -> np.ndarray:
+    """``[N, 4, 4]`` matrices of ``[N, 7]`` or planar ``[N, 3]`` poses."""
+    from ..geometry.se3 import pose_from_tq
+
+    if poses.shape[1] == 3:
+        out = np.tile(np.eye(4), (poses.shape[0], 1, 1))
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
+        out[:, :2, 3] = poses[:, :2]
+        return out
+    return pose_from_tq(poses[:, :3], poses[:, 3:])
 
 
 def _unit_quat7(p):
@@ -322,8 +417,14 @@ class SolverOptions:
         threads: Ceres threads (None: ``os.cpu_count()``).
         jacobian: Ceres residual Jacobians, ``"analytic"`` (faster, see benchmarks/RESULTS.md) or ``"autodiff"``.
         sparse_library: Ceres sparse Cholesky, ``"auto"`` (SuiteSparse, else Eigen), ``"suitesparse"``, ``"eigen"``.
+        strategy: Ceres' trust-region strategy, ``"levenberg_marquardt"`` or ``"dogleg"``.
+        initial_trust_region_radius: Ceres' first radius (the torch backend starts at damping 1 / radius).
+            Ceres' default 1e4 damps the first steps heavily; 1e12 starts near Gauss-Newton, as GTSAM's LM
+            does (its initial lambda 1e-5), and takes 2-5x fewer iterations on the standard graphs, where the
+            odometry start is good. A far-off start may then settle in a worse minimum (torus3D: 26375 vs 22556
+            at 1e4, benchmarks/RESULTS.md): pass 1e4 for such graphs.
         pypose_max_memory_mb: refuse the pypose backend when its dense Jacobian would need more.
-        verbose: per-iteration progress (stderr for torch; Ceres prints to stdout).
+        verbose: per-iteration progress and solver messages on stderr.
     """
 
     function_tolerance: float = 1e-6
@@ -332,6 +433,8 @@ class SolverOptions:
     threads: int | None = None
     jacobian: str = "analytic"
     sparse_library: str = "auto"
+    strategy: str = "levenberg_marquardt"
+    initial_trust_region_radius: float = 1e12
     pypose_max_memory_mb: float = 2048.0
     verbose: bool = False
 
@@ -358,9 +461,7 @@ class PoseGraphResult:
 
     def c2w(self) -> np.ndarray:
         """Optimised poses ``[N, 4, 4]``."""
-        from ..geometry.se3 import pose_from_tq
-
-        return pose_from_tq(self.poses[:, :3], self.poses[:, 3:])
+        return _c2w(self.poses)
 
     def summary(self) -> dict:
         return {
@@ -400,6 +501,8 @@ def optimize(
     name = _backend.resolve("posegraph", backend)
     if int(max_iters) < 0:
         raise ValueError(f"max_iters must be >= 0, got {max_iters}")
+    if not (np.isfinite(opts.initial_trust_region_radius) and opts.initial_trust_region_radius > 0):
+        raise ValueError(f"initial_trust_region_radius must be finite and > 0, got {opts.initial_trust_region_radius}")
     _check_robust(robust, robust_scale)
     fixed_t = graph.default_fixed() if fixed is None else tuple(int(f) for f in fixed)
     graph.validate(fixed_t)
@@ -412,6 +515,14 @@ def optimize(
         res = _solve_pypose(graph, fixed_t, int(max_iters), robust, robust_scale, opts)
     res.solver_seconds = res.seconds
     res.seconds = time.perf_counter() - t0
+    # An overflowing cost (huge information times a large error) leaves no usable solution: fail loudly
+    # rather than hand back poses and a cost that is not valid JSON.
+    for label, value in (("initial cost", res.initial_cost), ("final cost", res.final_cost)):
+        if not np.isfinite(value):
+            raise RuntimeError(f"{name} pose-graph solve failed: the {label} is {value} (overflow: information "
+                               f"entries or errors too large for float64)")
+    if not np.all(np.isfinite(res.poses)):
+        raise RuntimeError(f"{name} pose-graph solve failed: non-finite poses")
     return res
 
 
@@ -425,7 +536,8 @@ def _solve_ceres(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGra
         max_iterations=max_iters, num_threads=int(threads), robust=robust or "none", robust_scale=float(robust_scale),
         jacobian=opts.jacobian, sparse_library=opts.sparse_library,
         function_tolerance=opts.function_tolerance, gradient_tolerance=opts.gradient_tolerance,
-        parameter_tolerance=opts.parameter_tolerance, verbose=opts.verbose,
+        parameter_tolerance=opts.parameter_tolerance, strategy=opts.strategy,
+        initial_trust_region_radius=float(opts.initial_trust_region_radius), verbose=opts.verbose,
     )
     if not s["usable"]:
         # Ceres hands back its last iterate even on FAILURE; those poses must not reach a map or a file.
@@ -439,6 +551,7 @@ def _solve_torch(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGra
 
     lm = LMOptions(max_iters=max_iters, function_tolerance=opts.function_tolerance,
                    gradient_tolerance=opts.gradient_tolerance, parameter_tolerance=opts.parameter_tolerance,
+                   initial_lambda=1.0 / float(opts.initial_trust_region_radius),
                    robust=robust, robust_scale=robust_scale, verbose=opts.verbose)
     r = solve_lm(graph.poses, graph.edge_i, graph.edge_j, graph.measurements, graph.sqrt_information(),
                  graph.kinds == 1, np.asarray(fixed, dtype=np.int64), lm)
@@ -446,11 +559,13 @@ def _solve_torch(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGra
                            "torch", r.message)
 
 
-def pypose_memory_mb(num_nodes: int, num_edges: int, num_fixed: int = 1) -> float:
+def pypose_memory_mb(num_nodes: int, num_edges: int, num_fixed: int = 1, planar: bool = False) -> float:
     """Estimated peak memory of the pypose backend (dense ``[6M, 7F]`` Jacobian built by a vectorised
-    reverse pass over ``6M`` outputs, whose per-edge intermediates are ``[6M, M, 7]``)."""
-    rows = 6 * num_edges
-    cols = 7 * max(num_nodes - num_fixed, 1)
+    reverse pass over ``6M`` outputs, whose per-edge intermediates are ``[6M, M, 7]``; ``[3M, 3F]`` and
+    ``[3M, M, 3]`` for a planar graph)."""
+    d, w = (3, 3) if planar else (6, 7)
+    rows = d * num_edges
+    cols = w * max(num_nodes - num_fixed, 1)
     return 8.0 * rows * (cols + 16 * num_edges) / 2**20
 
 
@@ -478,12 +593,13 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
 
     from ..geometry.lie import log_to_quat_error
 
-    need = pypose_memory_mb(graph.num_nodes, graph.num_edges, len(fixed))
+    need = pypose_memory_mb(graph.num_nodes, graph.num_edges, len(fixed), graph.planar)
     if need > opts.pypose_max_memory_mb:
         raise ValueError(
             f"backend 'pypose' builds a dense Jacobian: this graph ({graph.num_nodes} nodes, {graph.num_edges} "
-            f"edges) needs about {need:.0f} MB, above SolverOptions.pypose_max_memory_mb="
-            f"{opts.pypose_max_memory_mb:.0f}; use backend 'ceres' or 'torch'"
+            f"edges) needs about {need:.0f} MB, above the limit of {opts.pypose_max_memory_mb:.0f} MB "
+            f"(`slc2 pgo --pypose-max-memory-mb`, SolverOptions.pypose_max_memory_mb); use backend 'ceres' "
+            f"or 'torch', or raise the limit"
         )
     t0 = time.perf_counter()
     if graph.num_edges == 0 or len(set(fixed)) == graph.num_nodes:
@@ -492,7 +608,8 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
     f64 = torch.float64
     n = graph.num_nodes
     p = torch.as_tensor(graph.poses, dtype=f64)
-    p = _unit_quat7(p)
+    if not graph.planar:
+        p = _unit_quat7(p)
     fixed_idx = np.asarray(sorted(set(fixed)), dtype=np.int64)
     free_idx = np.setdiff1d(np.arange(n), fixed_idx)
     # Position of each node in cat([free, fixed]).
@@ -500,23 +617,45 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
     where[free_idx] = np.arange(free_idx.size)
     where[fixed_idx] = free_idx.size + np.arange(fixed_idx.size)
     z = torch.as_tensor(graph.measurements, dtype=f64)
-    z = pp.SE3(_unit_quat7(z))
     u = torch.as_tensor(graph.sqrt_information(), dtype=f64)
     ii = torch.as_tensor(where[graph.edge_i])
     jj = torch.as_tensor(where[graph.edge_j])
     groups = [torch.as_tensor(np.flatnonzero(graph.kinds == k)) for k in (0, 1)]
     groups = [(k, g) for k, g in enumerate(groups) if g.numel()]
 
+    if graph.planar:
+        from .posegraph2d_torch import edge_residuals2d
+
+        # PyPose has no SE(2) group: (x, y, theta) is a plain parameter, updated additively (the residual
+        # wraps the angle), the parameterisation of the other planar backends.
+        def residuals(nodes):
+            return edge_residuals2d(nodes, ii, jj, z, u)[0]
+
+        def parameter(x):
+            return torch.nn.Parameter(x)
+
+        def group(x):
+            return x
+    else:
+        z = pp.SE3(_unit_quat7(z))
+
+        def residuals(nodes):
+            err = (z.Inv() @ nodes[ii].Inv() @ nodes[jj]).Log().tensor()
+            return (u @ log_to_quat_error(err)[:, :, None])[:, :, 0]
+
+        def parameter(x):
+            return pp.Parameter(pp.SE3(x))
+
+        group = pp.SE3
+
     class Graph(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            self.nodes = pp.Parameter(pp.SE3(p[free_idx].clone()))
+            self.nodes = parameter(p[free_idx].clone())
             self.register_buffer("anchor", p[fixed_idx].clone())
 
         def forward(self, _input):
-            nodes = torch.cat([self.nodes, pp.SE3(self.anchor)], 0)
-            err = (z.Inv() @ nodes[ii].Inv() @ nodes[jj]).Log().tensor()
-            r = (u @ log_to_quat_error(err)[:, :, None])[:, :, 0]
+            r = residuals(torch.cat([self.nodes, group(self.anchor)], 0))
             return tuple(r[g] for _, g in groups)
 
     model = Graph()
@@ -534,7 +673,8 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
 
     def current() -> np.ndarray:
         out = p.clone()
-        out[free_idx] = model.nodes.detach().tensor()
+        nodes = model.nodes.detach()
+        out[free_idx] = nodes if graph.planar else nodes.tensor()
         return out.numpy()
 
     best = current()

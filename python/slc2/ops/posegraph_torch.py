@@ -3,7 +3,8 @@
 Residuals and their analytic 6x6 Jacobians are computed batched over edges in torch; the block-sparse
 normal equations ``(H + lambda D) dx = -g`` (6x6 blocks, one per node and one per edge) are assembled with
 ``index_add_`` and solved by a sparse LU of the symmetric matrix (SuperLU with a symmetric minimum-degree
-ordering and no pivoting, i.e. a Cholesky-like factorisation; CHOLMOD is not available here).
+ordering and no pivoting, i.e. a Cholesky-like factorisation; CHOLMOD is not available here), or densely in
+numpy up to ``DENSE_MAX_UNKNOWNS`` unknowns, so small graphs never pay scipy's import.
 
 Residual (the same as the Ceres core, ``csrc/posegraph/posegraph.h``): for an edge ``i -> j`` with
 measurement ``Z`` and information ``Omega = U^T U``::
@@ -163,50 +164,64 @@ def _cost_of(r, loop_mask, robust, scale):
     return 0.5 * float(rho.sum()), w
 
 
+# Up to this many unknowns the normal equations are solved densely in numpy: small graphs (the SLAM's, at
+# every loop closure) then never import scipy, whose first import costs more than the whole solve.
+DENSE_MAX_UNKNOWNS = 1200
+
+
+def _block_positions(b: int, vi: np.ndarray, vj: np.ndarray):
+    """Rows and columns of every entry of the ``b x b`` blocks (i, i), (j, j), (i, j), (j, i) of H, in the
+    order :meth:`_Normal.values` concatenates them, and the edge subsets they come from."""
+    mi = np.flatnonzero(vi >= 0)
+    mj = np.flatnonzero(vj >= 0)
+    both = np.flatnonzero((vi >= 0) & (vj >= 0))
+    a, c = np.meshgrid(np.arange(b), np.arange(b), indexing="ij")
+    a, c = a.ravel(), c.ravel()
+
+    def block(r_nodes, c_nodes):
+        return (b * r_nodes[:, None] + a).ravel(), (b * c_nodes[:, None] + c).ravel()
+
+    parts = [block(vi[mi], vi[mi]), block(vj[mj], vj[mj]), block(vi[both], vj[both]), block(vj[both], vi[both])]
+    rows = np.concatenate([p[0] for p in parts])
+    cols = np.concatenate([p[1] for p in parts])
+    return rows, cols, mi, mj, both
+
+
 class _Normal:
-    """The block pattern of H (fixed for a graph) and its assembly into a scipy CSC matrix.
+    """The block pattern of H (fixed for a graph), its assembly and the damped solve.
 
     Every edge contributes the blocks (i, i), (j, j), (i, j), (j, i) of its free nodes. Their positions in the
-    CSC value array are found once, so each assembly is one ``bincount`` (duplicates summed) instead of a
-    COO -> CSC conversion.
+    value array (scipy CSC, or a dense row-major matrix for small graphs) are found once, so each assembly is
+    one ``bincount`` (duplicates summed).
     """
 
-    def __init__(self, num_free: int, vi: np.ndarray, vj: np.ndarray):
+    def __init__(self, num_free: int, vi: np.ndarray, vj: np.ndarray, block: int = 6):
+        size = block * num_free
+        rows, cols, self.mi, self.mj, self.both = _block_positions(block, vi, vj)
+        diag = np.arange(size)
+        self.size = size
+        self.dense = size <= DENSE_MAX_UNKNOWNS
+        if self.dense:
+            self.dest = rows.astype(np.int64) * size + cols
+            self.diag_pos = diag * size + diag
+            self.nnz = size * size
+            return
         import scipy.sparse as sp
 
-        self.n = num_free
-        size = 6 * num_free
-        self.mi = np.flatnonzero(vi >= 0)
-        self.mj = np.flatnonzero(vj >= 0)
-        self.both = np.flatnonzero((vi >= 0) & (vj >= 0))
-        a, b = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
-        a, b = a.ravel(), b.ravel()
-
-        def block(r_nodes, c_nodes):
-            return (6 * r_nodes[:, None] + a).ravel(), (6 * c_nodes[:, None] + b).ravel()
-
-        parts = [
-            block(vi[self.mi], vi[self.mi]),
-            block(vj[self.mj], vj[self.mj]),
-            block(vi[self.both], vj[self.both]),
-            block(vj[self.both], vi[self.both]),
-        ]
-        diag = np.arange(size)
-        rows = np.concatenate([p[0] for p in parts] + [diag])  # the diagonal keeps every column non-empty
-        cols = np.concatenate([p[1] for p in parts] + [diag])
-        pat = sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=(size, size))
+        rows_d = np.concatenate([rows, diag])  # the diagonal keeps every column non-empty
+        cols_d = np.concatenate([cols, diag])
+        pat = sp.csc_matrix((np.ones(rows_d.size), (rows_d, cols_d)), shape=(size, size))
         pat.sum_duplicates()
         pat.sort_indices()
         self.indices, self.indptr = pat.indices, pat.indptr
         col_of = np.repeat(np.arange(size), np.diff(pat.indptr))
         keys = col_of.astype(np.int64) * size + pat.indices
-        self.dest = np.searchsorted(keys, cols[: rows.size - size].astype(np.int64) * size + rows[: rows.size - size])
+        self.dest = np.searchsorted(keys, cols.astype(np.int64) * size + rows)
         self.diag_pos = np.searchsorted(keys, diag.astype(np.int64) * size + diag)
         self.nnz = keys.size
-        self.size = size
 
     def values(self, hii: torch.Tensor, hjj: torch.Tensor, hij: torch.Tensor) -> np.ndarray:
-        """CSC values of H from the per-edge blocks ``hii [Mi,6,6]``, ``hjj [Mj,6,6]``, ``hij [Mb,6,6]``."""
+        """Values of H from the per-edge blocks ``hii [Mi,b,b]``, ``hjj [Mj,b,b]``, ``hij [Mb,b,b]``."""
         data = np.concatenate(
             [
                 hii.reshape(-1).numpy(),
@@ -217,10 +232,22 @@ class _Normal:
         )
         return np.bincount(self.dest, weights=data, minlength=self.nnz)
 
-    def matrix(self, values: np.ndarray):
+    def solve(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """``H^-1 rhs`` for H given by ``values``; None where the factorisation fails (damp harder)."""
+        if self.dense:
+            try:
+                return np.linalg.solve(values.reshape(self.size, self.size), rhs)
+            except np.linalg.LinAlgError:
+                return None
         import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
 
-        return sp.csc_matrix((values, self.indices, self.indptr), shape=(self.size, self.size))
+        a = sp.csc_matrix((values, self.indices, self.indptr), shape=(self.size, self.size))
+        try:
+            lu = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except RuntimeError:  # singular factor
+            return None
+        return lu.solve(rhs)
 
 
 def solve_lm(
@@ -239,6 +266,9 @@ def solve_lm(
         poses: ``[N, 7]`` initial poses. edge_i, edge_j: ``[M]``. measurements: ``[M, 7]``.
         sqrt_info: ``[M, 6, 6]`` upper Cholesky factors of the information matrices.
         loop_mask: ``[M]`` bool, edges the robust loss applies to. fixed: ``[F]`` node indices held constant.
+
+    Planar graphs (:mod:`slc2.ops.posegraph2d_torch`) pass ``poses [N, 3]``, ``measurements [M, 3]`` and
+    ``sqrt_info [M, 3, 3]``: the same loop with 3x3 blocks.
     """
     before = torch.get_num_threads()
     if options.threads:
@@ -250,15 +280,21 @@ def solve_lm(
 
 
 def _solve_lm(poses, edge_i, edge_j, measurements, sqrt_info, loop_mask, fixed, options):
-    import scipy.sparse.linalg as spla
-
     t0 = time.perf_counter()
     f64 = torch.float64
+    planar = poses.shape[1] == 3
+    if planar:
+        from .posegraph2d_torch import edge_residuals2d as residual_fn
+        from .posegraph2d_torch import retract2d as retract_fn
+    else:
+        residual_fn, retract_fn = edge_residuals, retract
     x = torch.as_tensor(poses, dtype=f64).clone()
-    x[:, 3:] = x[:, 3:] / x[:, 3:].norm(dim=-1, keepdim=True)
-    ei, ej = torch.as_tensor(edge_i, dtype=torch.long), torch.as_tensor(edge_j, dtype=torch.long)
     z = torch.as_tensor(measurements, dtype=f64).clone()
-    z[:, 3:] = z[:, 3:] / z[:, 3:].norm(dim=-1, keepdim=True)
+    if not planar:
+        x[:, 3:] = x[:, 3:] / x[:, 3:].norm(dim=-1, keepdim=True)
+        z[:, 3:] = z[:, 3:] / z[:, 3:].norm(dim=-1, keepdim=True)
+    block = 3 if planar else 6
+    ei, ej = torch.as_tensor(edge_i, dtype=torch.long), torch.as_tensor(edge_j, dtype=torch.long)
     u = torch.as_tensor(sqrt_info, dtype=f64)
     loops = torch.as_tensor(loop_mask, dtype=torch.bool)
     n = x.shape[0]
@@ -270,23 +306,24 @@ def _solve_lm(poses, edge_i, edge_j, measurements, sqrt_info, loop_mask, fixed, 
     nf = free_np.size
     vi_np, vj_np = var[np.asarray(edge_i)], var[np.asarray(edge_j)]
     vi, vj = torch.as_tensor(vi_np), torch.as_tensor(vj_np)
-    pattern = _Normal(nf, vi_np, vj_np)
+    pattern = _Normal(nf, vi_np, vj_np, block)
     mi, mj, both = (torch.as_tensor(k) for k in (pattern.mi, pattern.mj, pattern.both))
 
     def linearise(xc):
-        r, ji, jj = edge_residuals(xc, ei, ej, z, u, jacobians=True)
+        r, ji, jj = residual_fn(xc, ei, ej, z, u, jacobians=True)
         cost, w = _cost_of(r, loops, options.robust, options.robust_scale)
         # IRLS weights rho'(s): the gradient is exact, so fixed points are stationary points of the robust cost.
         wji_t = (w[:, None, None] * ji).transpose(1, 2)
         wjj_t = (w[:, None, None] * jj).transpose(1, 2)
-        g = torch.zeros(nf, 6, dtype=f64)
+        g = torch.zeros(nf, block, dtype=f64)
         g.index_add_(0, vi[mi], (wji_t[mi] @ r[mi, :, None])[:, :, 0])
         g.index_add_(0, vj[mj], (wjj_t[mj] @ r[mj, :, None])[:, :, 0])
         h = pattern.values(wji_t[mi] @ ji[mi], wjj_t[mj] @ jj[mj], wji_t[both] @ jj[both])
         return cost, g.reshape(-1).numpy(), h
 
     if edge_i.size == 0 or nf == 0:
-        c = 0.0 if edge_i.size == 0 else graph_cost(x, ei, ej, z, u, loops, options.robust, options.robust_scale)
+        c = 0.0 if edge_i.size == 0 else _cost_of(residual_fn(x, ei, ej, z, u)[0], loops, options.robust,
+                                                  options.robust_scale)[0]
         return LMResult(x.numpy(), c, c, 0, time.perf_counter() - t0, "CONVERGENCE", "nothing to optimise")
 
     cost, g, h = linearise(x)
@@ -303,17 +340,12 @@ def _solve_lm(poses, edge_i, edge_j, measurements, sqrt_info, loop_mask, fixed, 
         damp = lam * np.clip(h[pattern.diag_pos], 1e-6, 1e32)
         hd = h.copy()
         hd[pattern.diag_pos] += damp
-        try:
-            lu = spla.splu(pattern.matrix(hd), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                           options={"SymmetricMode": True})
-            dx_np = lu.solve(-g)
-        except RuntimeError:  # singular factor: damp harder
-            dx_np = None
+        dx_np = pattern.solve(hd, -g)
         if dx_np is None or not np.all(np.isfinite(dx_np)):
             lam *= nu
             nu *= 2.0
             continue
-        dx = torch.from_numpy(dx_np).reshape(nf, 6)
+        dx = torch.from_numpy(dx_np).reshape(nf, block)
         x_norm = float(x[free].norm())
         if float(np.linalg.norm(dx_np)) <= options.parameter_tolerance * (x_norm + options.parameter_tolerance):
             termination, message = "CONVERGENCE", "parameter tolerance reached"
@@ -321,8 +353,8 @@ def _solve_lm(poses, edge_i, edge_j, measurements, sqrt_info, loop_mask, fixed, 
         # Decrease predicted by the Gauss-Newton model 0.5 |r + J dx|^2; with (H + D) dx = -g it is
         # -g.dx - 0.5 dx^T H dx = 0.5 (-g.dx + dx^T D dx).
         predicted = 0.5 * (-float(g @ dx_np) + float((damp * dx_np) @ dx_np))
-        x_new = retract(x, free, dx)
-        r_new, _, _ = edge_residuals(x_new, ei, ej, z, u)
+        x_new = retract_fn(x, free, dx)
+        r_new, _, _ = residual_fn(x_new, ei, ej, z, u)
         new_cost = _cost_of(r_new, loops, options.robust, options.robust_scale)[0]
         rho = (cost - new_cost) / predicted if predicted > 0 else -1.0
         if options.verbose:
