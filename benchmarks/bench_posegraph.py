@@ -1,12 +1,20 @@
-"""Pose-graph optimisation speed and agreement: ceres vs the torch fallback vs PyPose, in one process.
+"""Pose-graph optimisation speed and agreement: ceres vs the torch fallback vs PyPose, and vs GTSAM, in one process.
 
-Every backend on smallGrid3D, parking-garage and sphere2500 from ``../shared/data/posegraph`` (PyPose only
-where its dense Jacobian fits, see ``slc2.ops.posegraph.pypose_memory_mb``), from the files' initial values,
-first pose fixed, the same tolerances for all. Also Ceres with auto-diff Jacobians (``ceres_autodiff``), to
-compare against the analytic default. Times are the median wall time of ``optimize`` (set-up included) over
-the repeats; ``solver_seconds`` is the backend's own time, ``cpu_seconds`` the process CPU time.
+Every backend on smallGrid3D, parking-garage and sphere2500 and the 2-D MIT, CSAIL and city10000 from
+``../shared/data/posegraph`` (PyPose only on smallGrid3D, where its dense Jacobian is affordable, see
+``slc2.ops.posegraph.pypose_memory_mb``), from the files' initial values, first pose fixed, the same tolerances
+for all. Also Ceres with auto-diff Jacobians (``ceres_autodiff``), to compare against the analytic default.
+Times are the median wall time of ``optimize`` (set-up included) over the repeats; ``solver_seconds`` is the
+backend's own time, ``cpu_seconds`` the process CPU time.
 
-    python benchmarks/bench_posegraph.py [--quick] [--json PATH] [--data DIR]
+``vs_gtsam`` (where the benchmark-only extra is installed: ``pip install .[bench]``): GTSAM 4.3's
+Levenberg-Marquardt (default parameters, at most 100 iterations, the factors of ``gtsam.readG2o``, first pose
+fixed by a prior of sigma 1e-6) against the default backend on the same graphs, the two run alternately
+(back to back, so both see the same machine load), median of the repeats. GTSAM's time is that of building
+its optimiser and ``optimize()``; slc2's that of ``optimize`` (validation included). Both solutions are scored
+under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's own.
+
+    python benchmarks/bench_posegraph.py [--quick] [--json PATH] [--data DIR] [--no-gtsam]
 
 ``--quick``: one repeat per case (PyPose still runs once on smallGrid3D, ~1 minute). JSON::
 
@@ -16,12 +24,16 @@ the repeats; ``solver_seconds`` is the backend's own time, ``cpu_seconds`` the p
      "summary": {"ceres_vs_torch_speedup": torch / ceres seconds on parking-garage,
                  "ceres_vs_pypose_speedup": pypose / ceres seconds on smallGrid3D,
                  "parking_garage_seconds", "sphere2500_seconds": ceres,
-                 "cost_agreement": max relative final-cost difference between backends on any graph}}
+                 "cost_agreement": max relative final-cost difference between backends on any graph,
+                 "vs_gtsam": {graph: {"slc2_s", "gtsam_s", "slc2_cost", "gtsam_cost", "speedup",
+                                      "slc2_iterations", "gtsam_iterations", "slc2_termination",
+                                      "gtsam_error", "slc2_s_all", "gtsam_s_all"}}}}
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -34,7 +46,8 @@ from pathlib import Path
 from slc2 import _backend
 from slc2.ops.posegraph import PoseGraph, SolverOptions, optimize, pypose_memory_mb
 
-GRAPHS = ("smallGrid3D", "parking-garage", "sphere2500")
+GRAPHS = ("smallGrid3D", "parking-garage", "sphere2500", "MIT", "CSAIL", "city10000")
+GTSAM_GRAPHS = ("parking-garage", "sphere2500", "MIT", "CSAIL", "city10000")
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -66,9 +79,86 @@ def run_case(graph: PoseGraph, backend: str, reps: int, opts: SolverOptions) -> 
     }
 
 
+def gtsam_problem(gtsam, path: Path, graph: PoseGraph):
+    """GTSAM's factor graph of ``path`` with the first pose fixed by a tight prior, and initial values (slc2's
+    where the file has none: the chained odometry of an edges-only 2-D file)."""
+    factors, initial = gtsam.readG2o(str(path), not graph.planar)
+    first = int(graph.node_ids[0])
+    values = gtsam.Values()
+    for k, nid in enumerate(graph.node_ids.tolist()):
+        if graph.planar:
+            x, y, t = graph.poses[k]
+            values.insert(nid, gtsam.Pose2(x, y, t))
+        else:
+            t, q = graph.poses[k, :3], graph.poses[k, 3:]
+            values.insert(nid, gtsam.Pose3(gtsam.Rot3.Quaternion(q[3], q[0], q[1], q[2]), gtsam.Point3(*t)))
+    if graph.planar:
+        factors.add(gtsam.PriorFactorPose2(first, values.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    else:
+        factors.add(gtsam.PriorFactorPose3(first, values.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    return factors, values
+
+
+def gtsam_poses(graph: PoseGraph, values):
+    """slc2 pose array ``[N, 7]`` / ``[N, 3]`` of GTSAM values."""
+    import numpy as np
+
+    out = np.zeros_like(graph.poses)
+    for k, nid in enumerate(graph.node_ids.tolist()):
+        if graph.planar:
+            p = values.atPose2(nid)
+            out[k] = [p.x(), p.y(), p.theta()]
+        else:
+            p = values.atPose3(nid)
+            q = p.rotation().toQuaternion()
+            out[k, :3] = p.translation()
+            out[k, 3:] = [q.x(), q.y(), q.z(), q.w()]
+    return out
+
+
+def run_gtsam(gtsam, factors, values):
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    t0 = time.perf_counter()
+    opt = gtsam.LevenbergMarquardtOptimizer(factors, values, params)
+    result = opt.optimize()
+    return time.perf_counter() - t0, result, opt.iterations()
+
+
+def vs_gtsam(data: Path, reps: int, opts: SolverOptions) -> dict:
+    """GTSAM and the default backend alternately on ``GTSAM_GRAPHS`` (see the module docstring)."""
+    import gtsam
+
+    out = {}
+    for gname in GTSAM_GRAPHS:
+        graph = PoseGraph.from_g2o(data / f"{gname}.g2o")
+        factors, values = gtsam_problem(gtsam, data / f"{gname}.g2o", graph)
+        gt_s, sl_s = [], []
+        for _ in range(reps):
+            t, result, gt_iters = run_gtsam(gtsam, factors, values)
+            gt_s.append(t)
+            res = optimize(graph, options=opts)
+            sl_s.append(res.seconds)
+        gt_cost = graph.cost(gtsam_poses(graph, result))
+        entry = {
+            "slc2_s": statistics.median(sl_s), "gtsam_s": statistics.median(gt_s),
+            "slc2_cost": res.final_cost, "gtsam_cost": gt_cost,
+            "speedup": statistics.median(gt_s) / statistics.median(sl_s),
+            "slc2_backend": res.backend, "slc2_iterations": res.iterations, "gtsam_iterations": gt_iters,
+            "slc2_termination": f"{res.termination}: {res.message}", "gtsam_error": factors.error(result),
+            "slc2_s_all": sl_s, "gtsam_s_all": gt_s,
+        }
+        log(f"vs gtsam {gname:15s} slc2 {entry['slc2_s']:7.3f} s {res.iterations:3d} it cost {res.final_cost:.10g}"
+            f" | gtsam {entry['gtsam_s']:7.3f} s {gt_iters:3d} it cost {gt_cost:.10g}")
+        out[gname] = entry
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="one repeat per case")
+    ap.add_argument("--no-gtsam", action="store_true", help="skip the GTSAM comparison")
+    ap.add_argument("--only-gtsam", action="store_true", help="only the GTSAM comparison")
     ap.add_argument("--json", metavar="PATH", help="write the results here (atomically)")
     ap.add_argument("--data", metavar="DIR", default=os.environ.get("SLC2_SHARED_DATA") and
                     str(Path(os.environ["SLC2_SHARED_DATA"]) / "posegraph") or str(ROOT.parent / "shared/data/posegraph"))
@@ -78,17 +168,20 @@ def main(argv=None) -> int:
     if not data.is_dir():
         print(f"bench_posegraph: data folder not found: {data}", file=sys.stderr)
         return 2
+    load_start = os.getloadavg()
     avail = _backend.available("posegraph")
     backends = [b for b in ("ceres", "ceres_autodiff", "torch", "pypose") if b.split("_")[0] in avail]
     reps = 1 if args.quick else 3
     opts = SolverOptions()
     cases = []
-    for gname in GRAPHS:
+    for gname in GRAPHS if not args.only_gtsam else ():
         graph = PoseGraph.from_g2o(data / f"{gname}.g2o")
         for b in backends:
             entry = {"graph": gname, "nodes": graph.num_nodes, "edges": graph.num_edges}
-            if b == "pypose" and pypose_memory_mb(graph.num_nodes, graph.num_edges) > opts.pypose_max_memory_mb:
-                entry.update(backend=b, skipped=f"dense Jacobian needs ~{pypose_memory_mb(graph.num_nodes, graph.num_edges):.0f} MB")
+            need = pypose_memory_mb(graph.num_nodes, graph.num_edges, 1, graph.planar)
+            if b == "pypose" and (need > opts.pypose_max_memory_mb or gname != "smallGrid3D"):
+                entry.update(backend=b, skipped=f"dense Jacobian needs ~{need:.0f} MB" if gname == "smallGrid3D"
+                             or need > opts.pypose_max_memory_mb else "dense Jacobian: minutes per solve")
                 log(f"{gname:15s} {b:15s} skipped ({entry['skipped']})")
                 cases.append(entry)
                 continue
@@ -119,6 +212,11 @@ def main(argv=None) -> int:
         "sphere2500_seconds": get("sphere2500", "ceres"),
         "cost_agreement": agreement,
     }
+    gtsam_available = importlib.util.find_spec("gtsam") is not None
+    if not args.no_gtsam and gtsam_available:
+        summary["vs_gtsam"] = vs_gtsam(data, reps, opts)
+    elif not args.no_gtsam:
+        log("vs gtsam skipped: gtsam is not installed (pip install .[bench])")
     try:
         load = os.getloadavg()
     except OSError:
@@ -133,7 +231,8 @@ def main(argv=None) -> int:
             "threads": os.cpu_count(),
             "machine": platform.machine(),
             "cpu_count": os.cpu_count(),
-            "load_average": load,
+            "load_average_start": load_start,
+            "load_average_end": load,
             "available": avail,
         },
         "cases": cases,

@@ -428,3 +428,203 @@ def test_cli_pgo_json(tmp_path, capsys):
     assert main(["pgo", str(src), "--backend", "torch", "--out", str(tmp_path / "missing" / "o.g2o")]) == 2
     assert "missing" in capsys.readouterr().err
     assert not (tmp_path / "missing").exists()
+
+
+# ---- SE(2) graphs --------------------------------------------------------------------------------------------
+def _se2_compose(a, b):
+    """``a (+) b`` of ``[K, 3]`` planar poses."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    return np.stack([a[:, 0] + c * b[:, 0] - s * b[:, 1], a[:, 1] + s * b[:, 0] + c * b[:, 1], a[:, 2] + b[:, 2]], 1)
+
+
+def _se2_between(a, b):
+    """``a^-1 (+) b`` of ``[K, 3]`` planar poses."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    d = b[:, :2] - a[:, :2]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], b[:, 2] - a[:, 2]], 1)
+
+
+def planar_loop(seed=0, n=14, noise=(0.02, 0.01)):
+    """A planar loop with cross links: noisy measurements from ground truth ``gt [N, 3]``; the initial guess
+    drifts (0.3 m, 0.2 rad per node, node 0 exact); angles past +-pi exercise the wrap."""
+    rng = np.random.default_rng(seed)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    gt = np.stack([4 * np.cos(ang), 3 * np.sin(ang), ang + np.pi / 2 + rng.normal(size=n) * 0.1], 1)
+    pairs = np.array([(k, k + 1) for k in range(n - 1)] + [(n - 1, 0), (n // 2, 0), (1, n - 2)])
+    meas = _se2_between(gt[pairs[:, 0]], gt[pairs[:, 1]])
+    meas += np.concatenate([rng.normal(size=(len(pairs), 2)) * noise[0], rng.normal(size=(len(pairs), 1)) * noise[1]], 1)
+    a = rng.normal(size=(len(pairs), 3, 3)) * 0.5
+    info = np.einsum("mij,mkj->mik", a, a) + np.diag([50.0, 80.0, 400.0])
+    init = gt + np.concatenate([rng.normal(size=(n, 2)) * 0.3, rng.normal(size=(n, 1)) * 0.2], 1)
+    init[0] = gt[0]
+    kinds = np.where(np.abs(pairs[:, 0] - pairs[:, 1]) == 1, 0, 1)
+    return PoseGraph(init, pairs[:, 0], pairs[:, 1], meas, info, kinds), gt
+
+
+def test_se2_residual_known_answer():
+    # Node i at (1, 2) facing +y; node j one metre ahead of it, turned by 0.3 rad.
+    poses = np.array([[1.0, 2.0, np.pi / 2], [1.0, 3.0, np.pi / 2 + 0.3]])
+    info = np.diag([1.0, 2.0, 3.0])
+    exact = PoseGraph(poses, [0], [1], [[1.0, 0.0, 0.3]], info[None])
+    assert exact.planar and exact.dof == 3
+    np.testing.assert_allclose(exact.residuals(), 0.0, atol=1e-12)
+    zero = PoseGraph(poses, [0], [1], [[0.0, 0.0, 0.0]], info[None])
+    np.testing.assert_allclose(zero.residuals()[0], np.linalg.cholesky(info).T @ [1.0, 0.0, 0.3], atol=1e-12)
+    assert abs(zero.cost() - 0.5 * (1.0 + 3 * 0.09)) < 1e-12
+    # The angle error wraps: 2 pi + 0.1 is 0.1.
+    wrapped = PoseGraph(poses, [0], [1], [[1.0, 0.0, 0.3 - 2 * np.pi - 0.1]], info[None])
+    assert abs(wrapped.cost() - 0.5 * 3 * 0.01) < 1e-12
+
+
+@needs_ceres
+def test_se2_ceres_residuals_and_jacobians_match_torch():
+    nat = _backend.native_module()
+    rng = np.random.default_rng(3)
+    for seed in range(3):
+        g, _ = planar_loop(seed=seed)
+        poses = g.poses + rng.normal(size=g.poses.shape) * [2.0, 2.0, 4.0]  # angles far past +-pi
+        cost, res = nat.posegraph_evaluate(poses, g.edge_i, g.edge_j, g.measurements, g.information, g.kinds)
+        np.testing.assert_allclose(res, g.residuals(poses), rtol=1e-10, atol=1e-10)
+        assert abs(cost - g.cost(poses)) <= 1e-10 * cost
+        worst, scale = nat.posegraph_jacobian_check(poses, g.edge_i, g.edge_j, g.measurements, g.information, g.kinds)
+        assert scale > 1.0 and worst <= 1e-10 * scale
+
+
+def test_se2_torch_jacobians_match_finite_differences():
+    from slc2.ops.posegraph2d_torch import edge_residuals2d
+
+    g, _ = planar_loop(seed=4, n=6)
+    x = torch.as_tensor(g.poses)
+    args = (torch.as_tensor(g.edge_i), torch.as_tensor(g.edge_j), torch.as_tensor(g.measurements),
+            torch.as_tensor(g.sqrt_information()))
+    r, ji, jj = edge_residuals2d(x, *args, jacobians=True)
+    eps = 1e-6
+    for side, jac in (("i", ji), ("j", jj)):
+        idx = g.edge_i if side == "i" else g.edge_j
+        for k in range(3):
+            num = torch.zeros_like(r)
+            for m in range(g.num_edges):
+                for sgn in (1, -1):
+                    xp = x.clone()
+                    xp[idx[m], k] += sgn * eps
+                    num[m] += sgn * edge_residuals2d(xp, *args)[0][m] / (2 * eps)
+            np.testing.assert_allclose(jac[:, :, k].numpy(), num.numpy(), atol=1e-6, rtol=1e-6)
+
+
+def test_se2_backends_agree_and_recover_ground_truth():
+    g, gt = planar_loop(seed=5)
+    res = {b: optimize(g, backend=b, options=TIGHT) for b in _backends()}
+    ref = res["torch"]
+    assert ref.converged and ref.final_cost < 0.01 * ref.initial_cost
+    for b, r in res.items():
+        assert abs(r.final_cost - ref.final_cost) <= 1e-6 * ref.final_cost, (b, r.final_cost, ref.final_cost)
+        assert abs(g.cost(r.poses) - r.final_cost) <= 1e-9 * r.final_cost
+        d = r.poses - ref.poses
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        assert np.abs(d).max() < 1e-5, b
+    err = np.abs(ref.poses[:, :2] - gt[:, :2]).max()
+    assert err < 0.2 and err < 0.5 * np.abs(g.poses[:, :2] - gt[:, :2]).max()
+
+
+@pytest.mark.parametrize("backend", _backends())
+def test_se2_noise_free_graph_is_solved_exactly(backend):
+    g, gt = planar_loop(seed=6, n=8, noise=(0.0, 0.0))
+    r = optimize(g, backend=backend, options=TIGHT)
+    assert r.final_cost < 1e-12
+    d = r.poses - gt
+    d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(d).max() < 1e-6
+    np.testing.assert_array_equal(r.poses[0], g.poses[0])  # the gauge
+
+
+@needs_ceres
+def test_se2_ceres_and_torch_agree_on_csail(posegraph_dir):
+    g = PoseGraph.from_g2o(posegraph_dir / "CSAIL.g2o")  # edges only: chained odometry start
+    assert g.planar and (g.num_nodes, g.num_edges) == (1045, 1172)
+    c = optimize(g, backend="ceres", options=TIGHT)
+    t = optimize(g, backend="torch", options=TIGHT)
+    assert c.converged and t.converged and c.final_cost < 1e-3 * c.initial_cost
+    assert abs(c.initial_cost - t.initial_cost) <= 1e-10 * c.initial_cost
+    assert abs(c.final_cost - t.final_cost) <= 1e-6 * c.final_cost
+
+
+# ---- rough edges: magnitudes, overflow, indefinite information, small graphs without scipy ----------------------
+def test_magnitudes_that_cannot_be_squared_are_rejected():
+    g, _ = noisy_loop(seed=15, n=5)
+    poses = g.poses.copy()
+    poses[2, 0] = 1e200
+    with pytest.raises(ValueError, match="node 2 has a pose entry of magnitude 1.000e\\+200, above 1e\\+150"):
+        optimize(g.with_poses(poses), backend="torch")
+    meas = g.measurements.copy()
+    meas[1, 2] = 1e308
+    bad = PoseGraph(g.poses, g.edge_i, g.edge_j, meas, g.information, g.kinds)
+    with pytest.raises(ValueError, match="edge 1 has a measurement entry of magnitude"):
+        optimize(bad, backend="torch")
+    info = g.information.copy()
+    info[0] *= 1e160
+    with pytest.raises(ValueError, match="edge 0 has an information entry of magnitude"):
+        optimize(PoseGraph(g.poses, g.edge_i, g.edge_j, g.measurements, info, g.kinds), backend="torch")
+
+
+def _overflowing_graph():
+    """Accepted by validation, but its cost overflows: errors of 1e100 m weighted by 1e140."""
+    g, _ = noisy_loop(seed=16, n=5)
+    poses = g.poses.copy()
+    poses[3, :3] = 1e100
+    return PoseGraph(poses, g.edge_i, g.edge_j, g.measurements, g.information * 1e138, g.kinds)
+
+
+@pytest.mark.parametrize("backend", _backends())
+def test_non_finite_cost_is_a_failure(backend):
+    g = _overflowing_graph()
+    g.validate()
+    with pytest.raises(RuntimeError, match="solve failed"):
+        optimize(g, backend=backend)
+
+
+def test_repaired_information_is_the_nearest_positive_definite():
+    g, _ = noisy_loop(seed=17, n=6)
+    info = g.information.copy()
+    lam, vec = np.linalg.eigh(info[2])
+    lam[0] = -abs(lam[0])  # indefinite, as in some public files
+    info[2] = vec @ np.diag(lam) @ vec.T
+    bad = PoseGraph(g.poses, g.edge_i, g.edge_j, g.measurements, info, g.kinds)
+    with pytest.raises(ValueError, match="edge 2 .*not positive definite.*1 such edges.*--repair-information"):
+        bad.validate()
+    fixed, count = bad.repaired()
+    assert count == 1
+    fixed.validate()
+    np.testing.assert_array_equal(np.delete(fixed.information, 2, 0), np.delete(info, 2, 0))
+    new_lam = np.linalg.eigvalsh(fixed.information[2])
+    np.testing.assert_allclose(new_lam[1:], np.sort(lam)[1:], rtol=1e-10)  # only the negative one moves
+    assert 0 < new_lam[0] < 1e-6 * new_lam[-1]
+    assert bad.repaired()[0].repaired()[1] == 0 and g.repaired()[1] == 0
+
+
+def test_small_graphs_are_solved_without_importing_scipy(posegraph_dir):
+    # scipy's first import costs more than a whole small solve; the SLAM solves small graphs at every loop.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torch\n"
+        "from slc2.ops.posegraph import PoseGraph, optimize\n"
+        f"g = PoseGraph.from_g2o({str(posegraph_dir / 'tinyGrid3D.g2o')!r})\n"
+        "r = optimize(g, backend='torch')\n"
+        "assert r.converged and r.final_cost < 0.1 * r.initial_cost, r\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_dense_and_sparse_normal_equations_agree(monkeypatch):
+    from slc2.ops import posegraph_torch
+
+    g, _ = grid_with_loops(seed=2)
+    dense = optimize(g, backend="torch", options=TIGHT)
+    monkeypatch.setattr(posegraph_torch, "DENSE_MAX_UNKNOWNS", 0)
+    sparse = optimize(g, backend="torch", options=TIGHT)
+    assert dense.iterations == sparse.iterations
+    assert abs(dense.final_cost - sparse.final_cost) <= 1e-9 * dense.final_cost
+    np.testing.assert_allclose(dense.poses, sparse.poses, atol=1e-8)

@@ -36,6 +36,7 @@ struct SolveOptions {
   double parameter_tolerance = 1e-8;
   std::string strategy = "levenberg_marquardt";  // | "dogleg" (Ceres' trust-region strategies)
   double initial_trust_region_radius = 1e4;      // Ceres' default; larger starts nearer Gauss-Newton
+  bool use_postordering = true;                  // Ceres' use_postordering (sparse Cholesky)
   bool verbose = false;  // Ceres' per-iteration log and glog messages on stderr (silent otherwise)
 };
 

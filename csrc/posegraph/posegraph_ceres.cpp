@@ -321,6 +321,8 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   if (!ceres::IsSparseLinearAlgebraLibraryTypeAvailable(lib))
     throw std::invalid_argument(bad("sparse library '" + opt.sparse_library + "' is not available in this Ceres build"));
   so.sparse_linear_algebra_library_type = lib;
+  // Supernodal CHOLMOD with post-ordering: ~20% less CPU per solve on sphere2500 (benchmarks/RESULTS.md).
+  so.use_postordering = opt.use_postordering;
   so.max_num_iterations = opt.max_iterations;
   so.num_threads = opt.num_threads > 0 ? opt.num_threads : 1;
   so.function_tolerance = opt.function_tolerance;

@@ -77,7 +77,7 @@ class PoseGraph:
         edge_i, edge_j: ``[M]`` int64 node indices of each edge ``i -> j``.
         measurements: ``[M, 7]`` (``[M, 3]``) measured relative poses ``Z_ij = T_i^-1 T_j``.
         information: ``[M, D, D]`` symmetric positive-definite information (translation block first).
-        kinds: ``[M]`` int8, 0 ``odometry`` / 1 ``loop`` (the robust loss applies to loops).
+        kinds: ``[M]`` int8, 0 ``odometry`` / 1 ``loop`` (the robust loss applies to loops); default all 0.
         fixed: node indices held constant by default (e.g. a g2o file's ``FIX``); empty means "the first".
         node_ids: ``[N]`` external ids (g2o vertex ids), ``arange(N)`` by default.
     """
@@ -103,6 +103,8 @@ class PoseGraph:
         if self.information.size == 0:
             self.information = np.zeros((0, self.dof, self.dof))
         self.kinds = np.asarray(self.kinds, dtype=np.int8).reshape(-1)
+        if self.kinds.size == 0:  # not given: every edge odometry
+            self.kinds = np.zeros(self.edge_i.shape[0], np.int8)
         self.fixed = tuple(int(f) for f in self.fixed)
         if self.node_ids is None:
             self.node_ids = np.arange(self.poses.shape[0], dtype=np.int64)
@@ -148,7 +150,11 @@ class PoseGraph:
         adjacent in id order is ``odometry``, any other ``loop``."""
         from ..data.g2o import read_g2o
 
-        g = read_g2o(path, unknown=unknown)
+        return cls.from_g2o_graph(read_g2o(path, unknown=unknown))
+
+    @classmethod
+    def from_g2o_graph(cls, g) -> "PoseGraph":
+        """The graph of parsed g2o arrays (:class:`slc2.data.g2o.G2OGraph`), kinds as in :meth:`from_g2o`."""
         kinds = np.where(np.abs(g.edge_i - g.edge_j) == 1, 0, 1).astype(np.int8)
         return cls(g.poses, g.edge_i, g.edge_j, g.measurements, g.information, kinds, g.fixed, g.node_ids)
 
@@ -329,7 +335,8 @@ class PoseGraph:
         from .posegraph_torch import robust_rho
 
         _check_robust(robust, robust_scale)
-        s = torch.as_tensor((self.residuals(poses) ** 2).sum(-1))
+        with np.errstate(over="ignore"):  # an overflow gives inf, which optimize() reports as a failure
+            s = torch.as_tensor((self.residuals(poses) ** 2).sum(-1))
         rho, _ = robust_rho(s, robust, robust_scale)
         rho = torch.where(torch.as_tensor(self.kinds == 1), rho, s)
         return 0.5 * float(rho.sum())
@@ -413,28 +420,30 @@ class SolverOptions:
     """Settings shared by the backends (each uses what applies to it).
 
     Attributes:
-        function_tolerance, gradient_tolerance, parameter_tolerance: stopping rules, Ceres' meanings and defaults.
+        function_tolerance, gradient_tolerance, parameter_tolerance: stopping rules, Ceres' meanings and
+            defaults except ``function_tolerance`` (Ceres: 1e-6), lowered so that flat directions are solved:
+            at 1e-6 parking-garage stopped 0.2 m RMS short of the minimum that GTSAM and torch reach.
         threads: Ceres threads (None: ``os.cpu_count()``).
         jacobian: Ceres residual Jacobians, ``"analytic"`` (faster, see benchmarks/RESULTS.md) or ``"autodiff"``.
         sparse_library: Ceres sparse Cholesky, ``"auto"`` (SuiteSparse, else Eigen), ``"suitesparse"``, ``"eigen"``.
         strategy: Ceres' trust-region strategy, ``"levenberg_marquardt"`` or ``"dogleg"``.
         initial_trust_region_radius: Ceres' first radius (the torch backend starts at damping 1 / radius).
-            Ceres' default 1e4 damps the first steps heavily; 1e12 starts near Gauss-Newton, as GTSAM's LM
-            does (its initial lambda 1e-5), and takes 2-5x fewer iterations on the standard graphs, where the
-            odometry start is good. A far-off start may then settle in a worse minimum (torus3D: 26375 vs 22556
-            at 1e4, benchmarks/RESULTS.md): pass 1e4 for such graphs.
+            Ceres' default 1e4 damps the first steps heavily; 1e11 starts near Gauss-Newton, as GTSAM's LM
+            does (its initial lambda 1e-5), and takes 2-15x fewer iterations on the standard graphs (1e12 was
+            as fast on the 3-D ones but 5x slower on MIT). A far-off start may then settle in a worse minimum
+            (torus3D: 26375 vs 22556 at 1e4, benchmarks/RESULTS.md): pass 1e4 for such graphs.
         pypose_max_memory_mb: refuse the pypose backend when its dense Jacobian would need more.
         verbose: per-iteration progress and solver messages on stderr.
     """
 
-    function_tolerance: float = 1e-6
+    function_tolerance: float = 1e-8
     gradient_tolerance: float = 1e-10
     parameter_tolerance: float = 1e-8
     threads: int | None = None
     jacobian: str = "analytic"
     sparse_library: str = "auto"
     strategy: str = "levenberg_marquardt"
-    initial_trust_region_radius: float = 1e12
+    initial_trust_region_radius: float = 1e11
     pypose_max_memory_mb: float = 2048.0
     verbose: bool = False
 
@@ -679,6 +688,9 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
 
     best = current()
     initial_cost = graph.cost(best, robust, robust_scale)
+    if not np.isfinite(initial_cost):
+        return PoseGraphResult(best, initial_cost, initial_cost, 0, time.perf_counter() - t0, "FAILURE", "pypose",
+                               "non-finite initial cost")
     cost, it = initial_cost, 0
     termination, message = "NO_CONVERGENCE", "maximum number of iterations reached"
     dummy = torch.zeros(1, dtype=f64)

@@ -326,8 +326,11 @@ def _solve_lm(poses, edge_i, edge_j, measurements, sqrt_info, loop_mask, fixed, 
                                                   options.robust_scale)[0]
         return LMResult(x.numpy(), c, c, 0, time.perf_counter() - t0, "CONVERGENCE", "nothing to optimise")
 
-    cost, g, h = linearise(x)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is detected just below
+        cost, g, h = linearise(x)
     initial_cost = cost
+    if not math.isfinite(cost):
+        return LMResult(x.numpy(), cost, cost, 0, time.perf_counter() - t0, "FAILURE", "non-finite initial cost")
     lam, nu = options.initial_lambda, 2.0
     termination, message, it = "NO_CONVERGENCE", "maximum number of iterations reached", 0
     while it < options.max_iters:
