@@ -628,3 +628,95 @@ def test_dense_and_sparse_normal_equations_agree(monkeypatch):
     assert dense.iterations == sparse.iterations
     assert abs(dense.final_cost - sparse.final_cost) <= 1e-9 * dense.final_cost
     np.testing.assert_allclose(dense.poses, sparse.poses, atol=1e-8)
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def test_cli_pgo_se2_and_edges_only(tmp_path, capsys):
+    from slc2.cli import main
+
+    g, _ = planar_loop(seed=7)
+    src = tmp_path / "planar.g2o"
+    g.to_g2o(src)
+    out = tmp_path / "planar_opt.g2o"
+    assert main(["pgo", str(src), "--json", "--out", str(out)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["dimension"] == 2 and rep["final_cost"] < 0.01 * rep["initial_cost"]
+    assert rep["initial_from_odometry"] is False and rep["repaired_information"] == 0
+    back = PoseGraph.from_g2o(out)
+    assert back.planar and abs(back.cost() - rep["final_cost"]) <= 1e-9 * rep["final_cost"]
+    # An edges-only file: the chained start is announced on stderr, stdout stays one JSON object.
+    edges = tmp_path / "edges.g2o"
+    edges.write_text("\n".join(ln for ln in src.read_text().splitlines() if ln.startswith("EDGE_SE2")) + "\n")
+    assert main(["pgo", str(edges), "--json", "--backend", "torch"]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["initial_from_odometry"] is True
+    assert "no vertex lines: initial poses chained" in _one_line(cap.err)
+
+
+@pytest.mark.parametrize("backend", _backends())
+def test_cli_pgo_overflow_and_huge_values_fail_cleanly(tmp_path, capfd, backend):
+    from slc2.cli import main
+
+    out = tmp_path / "never.g2o"
+    over = tmp_path / "overflow.g2o"
+    _overflowing_graph().to_g2o(over)
+    # capfd: Ceres' glog would write to the file descriptor itself, past sys.stderr.
+    assert main(["pgo", str(over), "--backend", backend, "--out", str(out), "--json"]) == 2
+    cap = capfd.readouterr()
+    assert "solve failed" in _one_line(cap.err) and cap.out == ""
+    huge = tmp_path / "huge.g2o"
+    g, _ = noisy_loop(seed=18, n=5)
+    poses = g.poses.copy()
+    poses[1, 0] = 1e200
+    g.with_poses(poses).to_g2o(huge)
+    assert main(["pgo", str(huge), "--backend", backend, "--out", str(out)]) == 2
+    assert "above 1e+150" in _one_line(capfd.readouterr().err)
+    assert not out.exists()
+
+
+def test_cli_pgo_repair_information(tmp_path, capsys):
+    from slc2.cli import main
+
+    g, _ = noisy_loop(seed=19, n=6)
+    info = g.information.copy()
+    info[1] = np.diag([5.0, 5, 5, 5, 5, -1])
+    info[3] = np.diag([5.0, 5, 5, 5, 0, 5])
+    src = tmp_path / "indefinite.g2o"
+    PoseGraph(g.poses, g.edge_i, g.edge_j, g.measurements, info, g.kinds).to_g2o(src)
+    out = tmp_path / "fixed.g2o"
+    assert main(["pgo", str(src), "--backend", "torch", "--out", str(out)]) == 2
+    assert "--repair-information" in _one_line(capsys.readouterr().err) and not out.exists()
+    assert main(["pgo", str(src), "--backend", "torch", "--json", "--repair-information", "--out", str(out)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["repaired_information"] == 2 and rep["termination"] == "CONVERGENCE"
+    PoseGraph.from_g2o(out).validate()  # the repaired information is what is written
+
+
+@needs_ceres
+def test_cli_pgo_verbose_keeps_stdout_json(tmp_path, capfd):
+    from slc2.cli import main
+
+    g, _ = grid_with_loops()
+    src = tmp_path / "grid.g2o"
+    g.to_g2o(src)
+    assert main(["pgo", str(src), "--json", "--verbose", "--initial-radius", "1e4"]) == 0
+    cap = capfd.readouterr()
+    assert json.loads(cap.out)["iterations"] > 0 and "iter" in cap.err
+    assert main(["pgo", str(src), "--initial-radius", "-1"]) == 2
+    assert "--initial-radius must be finite and > 0" in _one_line(capfd.readouterr().err)
+
+
+@needs_pypose
+def test_cli_pgo_pypose_refusal_names_the_flag(tmp_path, capsys):
+    from slc2.cli import main
+
+    g, _ = grid_with_loops()
+    src = tmp_path / "grid.g2o"
+    g.to_g2o(src)
+    assert main(["pgo", str(src), "--backend", "pypose", "--pypose-max-memory-mb", "0.5"]) == 2
+    assert "--pypose-max-memory-mb" in _one_line(capsys.readouterr().err)
