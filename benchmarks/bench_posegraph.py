@@ -25,6 +25,8 @@ under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's ow
                  "ceres_vs_pypose_speedup": pypose / ceres seconds on smallGrid3D,
                  "parking_garage_seconds", "sphere2500_seconds": ceres,
                  "cost_agreement": max relative final-cost difference between backends on any graph,
+                 "torch_fixed_overhead": {"first_call_s", "zero_iterations_s", "second_call_s", ...}: the
+                     torch backend's first call on tinyGrid3D in a fresh process with torch preloaded,
                  "vs_gtsam": {graph: {"slc2_s", "gtsam_s", "slc2_cost", "gtsam_cost", "speedup",
                                       "slc2_iterations", "gtsam_iterations", "slc2_termination",
                                       "gtsam_error", "slc2_s_all", "gtsam_s_all"}}}}
@@ -154,6 +156,43 @@ def vs_gtsam(data: Path, reps: int, opts: SolverOptions) -> dict:
     return out
 
 
+_FIRST_CALL = """
+import json, sys, time
+import torch  # the SLAM has torch loaded: its import is not the pose graph's overhead
+t0 = time.perf_counter()
+from slc2.ops.posegraph import PoseGraph, optimize
+g = PoseGraph.from_g2o(sys.argv[1])
+t1 = time.perf_counter()
+first = optimize(g, backend="torch")
+t2 = time.perf_counter()
+zero = optimize(g, backend="torch", max_iters=0)
+t3 = time.perf_counter()
+again = optimize(g, backend="torch")
+t4 = time.perf_counter()
+print(json.dumps({"import_and_read_s": t1 - t0, "first_call_s": t2 - t1, "zero_iterations_s": t3 - t2,
+                  "second_call_s": t4 - t3, "iterations": first.iterations,
+                  "scipy_imported": any(m.split(".")[0] == "scipy" for m in sys.modules)}))
+"""
+
+
+def torch_fixed_overhead(data: Path, reps: int) -> dict:
+    """The torch backend's first call in a fresh process with torch already imported (what the SLAM pays at
+    its first loop closure), on tinyGrid3D (9 nodes); medians over ``reps`` processes."""
+    import subprocess
+
+    runs = []
+    for _ in range(reps):
+        out = subprocess.run([sys.executable, "-c", _FIRST_CALL, str(data / "tinyGrid3D.g2o")], check=True,
+                             capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "python")})
+        runs.append(json.loads(out.stdout))
+    keys = ("import_and_read_s", "first_call_s", "zero_iterations_s", "second_call_s")
+    res = {k: statistics.median(r[k] for r in runs) for k in keys}
+    res.update(iterations=runs[0]["iterations"], scipy_imported=runs[0]["scipy_imported"])
+    log(f"torch fixed overhead (tinyGrid3D, torch preloaded): first call {res['first_call_s']:.3f} s, "
+        f"0 iterations {res['zero_iterations_s']:.4f} s, second call {res['second_call_s']:.4f} s")
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="one repeat per case")
@@ -212,6 +251,7 @@ def main(argv=None) -> int:
         "sphere2500_seconds": get("sphere2500", "ceres"),
         "cost_agreement": agreement,
     }
+    summary["torch_fixed_overhead"] = torch_fixed_overhead(data, reps)
     gtsam_available = importlib.util.find_spec("gtsam") is not None
     if not args.no_gtsam and gtsam_available:
         summary["vs_gtsam"] = vs_gtsam(data, reps, opts)
