@@ -436,7 +436,7 @@ class SolverOptions:
         verbose: per-iteration progress and solver messages on stderr.
     """
 
-    function_tolerance: float = 1e-8
+    function_tolerance: float = 1e-9
     gradient_tolerance: float = 1e-10
     parameter_tolerance: float = 1e-8
     threads: int | None = None

@@ -235,10 +235,12 @@ class _Normal:
     def solve(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         """``H^-1 rhs`` for H given by ``values``; None where the factorisation fails (damp harder)."""
         if self.dense:
-            try:
-                return np.linalg.solve(values.reshape(self.size, self.size), rhs)
-            except np.linalg.LinAlgError:
+            # torch, not numpy: numpy's OpenBLAS threads spin on a loaded machine (0.7 s for smallGrid3D);
+            # torch's follow LMOptions.threads.
+            lower, info = torch.linalg.cholesky_ex(torch.from_numpy(values.reshape(self.size, self.size)))
+            if int(info) != 0:
                 return None
+            return torch.cholesky_solve(torch.from_numpy(rhs)[:, None], lower)[:, 0].numpy()
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
 
