@@ -720,3 +720,16 @@ def test_cli_pgo_pypose_refusal_names_the_flag(tmp_path, capsys):
     g.to_g2o(src)
     assert main(["pgo", str(src), "--backend", "pypose", "--pypose-max-memory-mb", "0.5"]) == 2
     assert "--pypose-max-memory-mb" in _one_line(capsys.readouterr().err)
+
+
+@needs_ceres
+def test_ceres_extrapolated_stop_keeps_the_minimum(posegraph_dir):
+    # The extrapolated stop only skips Ceres' confirming solve: the same minimum, to the function tolerance.
+    for name in ("smallGrid3D", "CSAIL"):
+        g = PoseGraph.from_g2o(posegraph_dir / f"{name}.g2o")
+        on = optimize(g, backend="ceres")
+        off = optimize(g, backend="ceres", options=SolverOptions(extrapolated_stop=False))
+        assert on.converged and off.converged
+        assert "extrapolation" in on.message and "extrapolation" not in off.message
+        assert on.iterations <= off.iterations
+        assert abs(on.final_cost - off.final_cost) <= 2 * SolverOptions().function_tolerance * off.final_cost

@@ -47,7 +47,7 @@ posegraph::SolveOptions make_options(int max_iterations, int num_threads, const 
                                      const std::string& sparse_library, double function_tolerance,
                                      double gradient_tolerance, double parameter_tolerance,
                                      const std::string& strategy, double initial_trust_region_radius,
-                                     bool use_postordering, bool verbose) {
+                                     bool use_postordering, bool extrapolated_stop, bool verbose) {
   posegraph::SolveOptions o;
   o.max_iterations = max_iterations;
   o.num_threads = num_threads;
@@ -61,6 +61,7 @@ posegraph::SolveOptions make_options(int max_iterations, int num_threads, const 
   o.strategy = strategy;
   o.initial_trust_region_radius = initial_trust_region_radius;
   o.use_postordering = use_postordering;
+  o.extrapolated_stop = extrapolated_stop;
   o.verbose = verbose;
   return o;
 }
@@ -77,13 +78,15 @@ void bind_posegraph(py::module_& m) {
          const carray<int64_t>& fixed, int max_iterations, int num_threads, const std::string& robust,
          double robust_scale, const std::string& jacobian, const std::string& sparse_library,
          double function_tolerance, double gradient_tolerance, double parameter_tolerance,
-         const std::string& strategy, double initial_trust_region_radius, bool use_postordering, bool verbose) {
+         const std::string& strategy, double initial_trust_region_radius, bool use_postordering,
+         bool extrapolated_stop, bool verbose) {
         check_shape(fixed, "fixed", {-1});
         GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
         const posegraph::GraphView g = ga.view(poses);
         const auto opt = make_options(max_iterations, num_threads, robust, robust_scale, jacobian, sparse_library,
                                       function_tolerance, gradient_tolerance, parameter_tolerance, strategy,
-                                      initial_trust_region_radius, use_postordering, verbose);
+                                      initial_trust_region_radius, use_postordering, extrapolated_stop,
+                                      verbose);
         carray<double> out({poses.shape(0), poses.shape(1)});
         std::copy(poses.data(), poses.data() + poses.size(), out.mutable_data());
         posegraph::SolveSummary s;
@@ -112,7 +115,7 @@ void bind_posegraph(py::module_& m) {
       py::arg("sparse_library") = "auto", py::arg("function_tolerance") = 1e-6,
       py::arg("gradient_tolerance") = 1e-10, py::arg("parameter_tolerance") = 1e-8,
       py::arg("strategy") = "levenberg_marquardt", py::arg("initial_trust_region_radius") = 1e4,
-      py::arg("use_postordering") = true, py::arg("verbose") = false,
+      py::arg("use_postordering") = true, py::arg("extrapolated_stop") = true, py::arg("verbose") = false,
       "Trust-region solve of an SE(3) or SE(2) pose graph with Ceres (sparse normal Cholesky).\n\n"
       "poses [N,7] (t, quat xyzw) or [N,3] (x, y, theta), edge_i/edge_j [M] int64, measurements [M,7] / [M,3],\n"
       "information [M,6,6] / [M,3,3],\n"

@@ -37,13 +37,19 @@ struct SolveOptions {
   std::string strategy = "levenberg_marquardt";  // | "dogleg" (Ceres' trust-region strategies)
   double initial_trust_region_radius = 1e4;      // Ceres' default; larger starts nearer Gauss-Newton
   bool use_postordering = true;                  // Ceres' use_postordering (sparse Cholesky)
+  // Ceres' function_tolerance tests a candidate step, so the last linear solve of every run is thrown away.
+  // With this set, the run also stops after an accepted step d_k when the next decrease extrapolated from
+  // the last two, d_k^2 / d_{k-1}, is below function_tolerance * cost: it is a bound where convergence is
+  // superlinear (Gauss-Newton near the minimum) and d_k itself where it is linear (ratio ~ 1), so it never
+  // stops earlier than the tolerance asks; it saves that confirming solve.
+  bool extrapolated_stop = true;
   bool verbose = false;  // Ceres' per-iteration log and glog messages on stderr (silent otherwise)
 };
 
 struct SolveSummary {
   double initial_cost = 0.0;
   double final_cost = 0.0;
-  int iterations = 0;          // LM iterations (successful + unsuccessful steps)
+  int iterations = 0;          // trust-region iterations (accepted + rejected steps; one linear solve each)
   int successful_steps = 0;
   double seconds = 0.0;        // Ceres' total time (problem set-up excluded)
   double linear_solver_seconds = 0.0;  // of which: sparse Cholesky (incl. forming J^T J)

@@ -231,6 +231,30 @@ void configure_logging(bool verbose) {
   FLAGS_v = verbose ? 1 : 0;
 }
 
+// See SolveOptions::extrapolated_stop.
+class ExtrapolatedStop final : public ceres::IterationCallback {
+ public:
+  explicit ExtrapolatedStop(double tol) : tol_(tol) {}
+
+  ceres::CallbackReturnType operator()(const ceres::IterationSummary& s) override {
+    if (s.iteration == 0 || !s.step_is_successful || !(s.cost_change > 0.0)) return ceres::SOLVER_CONTINUE;
+    const double d = s.cost_change, prev = previous_;
+    previous_ = d;
+    // d <= prev: decreases shrinking; otherwise d^2 / prev > d and nothing is extrapolated.
+    if (prev > 0.0 && d <= prev && d * (d / prev) <= tol_ * s.cost) {
+      stopped = true;
+      return ceres::SOLVER_TERMINATE_SUCCESSFULLY;
+    }
+    return ceres::SOLVER_CONTINUE;
+  }
+
+  bool stopped = false;
+
+ private:
+  double tol_;
+  double previous_ = 0.0;
+};
+
 // Builds the problem over `poses` (normalising its quaternions in place).
 Built build(const GraphView& g, double* poses, const SolveOptions& opt) {
   check_graph(g);
@@ -331,6 +355,9 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   so.minimizer_progress_to_stdout = false;  // stdout carries the CLI's JSON; progress goes to glog (stderr)
   so.logging_type = opt.verbose ? ceres::PER_MINIMIZER_ITERATION : ceres::SILENT;
 
+  ExtrapolatedStop stop(opt.function_tolerance);
+  if (opt.extrapolated_stop) so.callbacks.push_back(&stop);
+
   ceres::Solver::Summary sum;
   ceres::Solve(so, b.problem.get(), &sum);
 
@@ -339,13 +366,17 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   out.final_cost = sum.final_cost;
   // Ceres reports -1 steps when it has nothing to optimise (no edges, or every node fixed).
   out.successful_steps = std::max(0, sum.num_successful_steps);
-  out.iterations = out.successful_steps + std::max(0, sum.num_unsuccessful_steps);
+  // Minimizer iterations after Ceres' iteration 0 (the initial evaluation, which Ceres counts as a
+  // successful step): one linear solve each.
+  out.iterations = std::max(0, static_cast<int>(sum.iterations.size()) - 1);
   out.seconds = sum.total_time_in_seconds;
   out.linear_solver_seconds = sum.linear_solver_time_in_seconds;
   out.jacobian_seconds = sum.jacobian_evaluation_time_in_seconds + sum.residual_evaluation_time_in_seconds;
   out.preprocessor_seconds = sum.preprocessor_time_in_seconds;
-  out.termination = ceres::TerminationTypeToString(sum.termination_type);
-  out.message = sum.message;
+  // The extrapolated stop ends the run through the callback (USER_SUCCESS): a convergence test like Ceres' own.
+  out.termination = stop.stopped ? "CONVERGENCE" : ceres::TerminationTypeToString(sum.termination_type);
+  out.message = stop.stopped ? "Function tolerance reached by extrapolation: the next decrease predicted from "
+                                "the last two accepted steps is below function_tolerance * cost" : sum.message;
   out.usable = sum.IsSolutionUsable();
   out.sparse_library = ceres::SparseLinearAlgebraLibraryTypeToString(lib);
   if (g.num_edges == 0) {  // Ceres reports nothing for an empty problem.

@@ -432,6 +432,10 @@ class SolverOptions:
             does (its initial lambda 1e-5), and takes 2-15x fewer iterations on the standard graphs (1e12 was
             as fast on the 3-D ones but 5x slower on MIT). A far-off start may then settle in a worse minimum
             (torus3D: 26375 vs 22556 at 1e4, benchmarks/RESULTS.md): pass 1e4 for such graphs.
+        extrapolated_stop: Ceres also stops after an accepted step once the next decrease, extrapolated from
+            the last two (``d_k^2 / d_(k-1)``), is below ``function_tolerance * cost``. Ceres' own test needs a
+            candidate step it then discards, one linear solve per run (sphere2500: 7 solves instead of 6, at
+            the same final cost; see ``csrc/posegraph/posegraph.h``). The torch backend tests accepted steps.
         pypose_max_memory_mb: refuse the pypose backend when its dense Jacobian would need more.
         verbose: per-iteration progress and solver messages on stderr.
     """
@@ -444,13 +448,16 @@ class SolverOptions:
     sparse_library: str = "auto"
     strategy: str = "levenberg_marquardt"
     initial_trust_region_radius: float = 1e11
+    extrapolated_stop: bool = True
     pypose_max_memory_mb: float = 2048.0
     verbose: bool = False
 
 
 @dataclass
 class PoseGraphResult:
-    """What :func:`optimize` returns. ``poses [N, 7]``; costs as in the module docstring; ``seconds`` is
+    """What :func:`optimize` returns. ``poses [N, 7]`` (``[N, 3]``); costs as in the module docstring;
+    ``iterations`` the trust-region steps taken (accepted or rejected), ``termination`` Ceres' kind of stop
+    (``CONVERGENCE``, ``NO_CONVERGENCE`` at ``max_iters``, ``FAILURE``) and ``message`` its reason; ``seconds`` is
     the wall-clock time of :func:`optimize` (validation and set-up included), ``solver_seconds`` the
     backend's own time (Ceres' ``total_time_in_seconds``; the LM loop for torch / pypose)."""
 
@@ -480,6 +487,7 @@ class PoseGraphResult:
             "iterations": self.iterations,
             "seconds": self.seconds,
             "termination": self.termination,
+            "message": self.message,
         }
 
 
@@ -546,7 +554,8 @@ def _solve_ceres(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGra
         jacobian=opts.jacobian, sparse_library=opts.sparse_library,
         function_tolerance=opts.function_tolerance, gradient_tolerance=opts.gradient_tolerance,
         parameter_tolerance=opts.parameter_tolerance, strategy=opts.strategy,
-        initial_trust_region_radius=float(opts.initial_trust_region_radius), verbose=opts.verbose,
+        initial_trust_region_radius=float(opts.initial_trust_region_radius),
+        extrapolated_stop=bool(opts.extrapolated_stop), verbose=opts.verbose,
     )
     if not s["usable"]:
         # Ceres hands back its last iterate even on FAILURE; those poses must not reach a map or a file.
