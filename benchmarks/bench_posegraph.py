@@ -29,7 +29,8 @@ under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's ow
                      torch backend's first call on tinyGrid3D in a fresh process with torch preloaded,
                  "vs_gtsam": {graph: {"slc2_s", "gtsam_s", "slc2_cost", "gtsam_cost", "speedup",
                                       "slc2_iterations", "gtsam_iterations", "slc2_termination",
-                                      "gtsam_error", "slc2_s_all", "gtsam_s_all"}}}}
+                                      "gtsam_error", "slc2_s_all", "gtsam_s_all", "slc2_cpu_s",
+                                      "gtsam_cpu_s"}}}}
 """
 
 from __future__ import annotations
@@ -135,11 +136,15 @@ def vs_gtsam(data: Path, reps: int, opts: SolverOptions) -> dict:
     for gname in GTSAM_GRAPHS:
         graph = PoseGraph.from_g2o(data / f"{gname}.g2o")
         factors, values = gtsam_problem(gtsam, data / f"{gname}.g2o", graph)
-        gt_s, sl_s = [], []
+        gt_s, sl_s, gt_cpu, sl_cpu = [], [], [], []
         for _ in range(reps):
+            c0 = time.process_time()
             t, result, gt_iters = run_gtsam(gtsam, factors, values)
+            gt_cpu.append(time.process_time() - c0)
             gt_s.append(t)
+            c0 = time.process_time()
             res = optimize(graph, options=opts)
+            sl_cpu.append(time.process_time() - c0)
             sl_s.append(res.seconds)
         gt_cost = graph.cost(gtsam_poses(graph, result))
         entry = {
@@ -149,9 +154,12 @@ def vs_gtsam(data: Path, reps: int, opts: SolverOptions) -> dict:
             "slc2_backend": res.backend, "slc2_iterations": res.iterations, "gtsam_iterations": gt_iters,
             "slc2_termination": f"{res.termination}: {res.message}", "gtsam_error": factors.error(result),
             "slc2_s_all": sl_s, "gtsam_s_all": gt_s,
+            # CPU time of the process: less disturbed than wall time when other jobs share the cores.
+            "slc2_cpu_s": statistics.median(sl_cpu), "gtsam_cpu_s": statistics.median(gt_cpu),
         }
-        log(f"vs gtsam {gname:15s} slc2 {entry['slc2_s']:7.3f} s {res.iterations:3d} it cost {res.final_cost:.10g}"
-            f" | gtsam {entry['gtsam_s']:7.3f} s {gt_iters:3d} it cost {gt_cost:.10g}")
+        log(f"vs gtsam {gname:15s} slc2 {entry['slc2_s']:7.3f} s (cpu {entry['slc2_cpu_s']:.3f}) {res.iterations:3d} it "
+            f"cost {res.final_cost:.10g} | gtsam {entry['gtsam_s']:7.3f} s (cpu {entry['gtsam_cpu_s']:.3f}) "
+            f"{gt_iters:3d} it cost {gt_cost:.10g}")
         out[gname] = entry
     return out
 

@@ -697,13 +697,18 @@ def test_cli_pgo_repair_information(tmp_path, capsys):
     PoseGraph.from_g2o(out).validate()  # the repaired information is what is written
 
 
+def _grid_file(tmp_path):
+    g, _ = grid_with_loops()
+    src = tmp_path / "grid.g2o"
+    g.to_g2o(src)
+    return src
+
+
 @needs_ceres
 def test_cli_pgo_verbose_keeps_stdout_json(tmp_path, capfd):
     from slc2.cli import main
 
-    g, _ = grid_with_loops()
-    src = tmp_path / "grid.g2o"
-    g.to_g2o(src)
+    src = _grid_file(tmp_path)
     assert main(["pgo", str(src), "--json", "--verbose", "--initial-radius", "1e4"]) == 0
     cap = capfd.readouterr()
     assert json.loads(cap.out)["iterations"] > 0 and "iter" in cap.err
@@ -715,9 +720,7 @@ def test_cli_pgo_verbose_keeps_stdout_json(tmp_path, capfd):
 def test_cli_pgo_pypose_refusal_names_the_flag(tmp_path, capsys):
     from slc2.cli import main
 
-    g, _ = grid_with_loops()
-    src = tmp_path / "grid.g2o"
-    g.to_g2o(src)
+    src = _grid_file(tmp_path)
     assert main(["pgo", str(src), "--backend", "pypose", "--pypose-max-memory-mb", "0.5"]) == 2
     assert "--pypose-max-memory-mb" in _one_line(capsys.readouterr().err)
 
