@@ -1,9 +1,10 @@
-"""SE(3) pose-graph optimisation: the graph, its validation and one ``optimize`` over three backends.
+"""SE(3) and SE(2) pose-graph optimisation: the graph, its validation and one ``optimize`` over three backends.
 
 Backends (chosen with :func:`slc2._backend.resolve`):
 
 * ``ceres``: the native Ceres core (``csrc/posegraph``), sparse normal Cholesky; the default where built.
-* ``torch``: a sparse Levenberg-Marquardt in torch + scipy (:mod:`slc2.ops.posegraph_torch`).
+* ``torch``: a sparse Levenberg-Marquardt in torch + scipy, dense torch Cholesky for small graphs
+  (:mod:`slc2.ops.posegraph_torch`).
 * ``pypose``: PyPose's ``LevenbergMarquardt`` (Wang et al., "PyPose: A Library for Robot Learning with
   Physics-based Optimization", CVPR 2023), the optimiser of SLC2-SLAM (Ming et al., RA-L 2025). It builds a
   dense Jacobian, so it is refused beyond a memory estimate (``SolverOptions.pypose_max_memory_mb``).
@@ -165,7 +166,7 @@ class PoseGraph:
         write_g2o(self, path)
 
     def with_poses(self, poses) -> "PoseGraph":
-        """A copy with other node poses ``[N, 7]`` or ``[N, 4, 4]``."""
+        """A copy with other node poses ``[N, 7]`` or ``[N, 4, 4]`` (``[N, 3]`` for an SE(2) graph)."""
         p = _poses7(poses, "poses")
         if p.shape != self.poses.shape:
             raise ValueError(f"poses: expected {self.num_nodes} poses, got {p.shape[0]}")
