@@ -14,7 +14,8 @@ fixed by a prior of sigma 1e-6) against the default backend on the same graphs, 
 its optimiser and ``optimize()``; slc2's that of ``optimize`` (validation included). Both solutions are scored
 under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's own.
 
-    python benchmarks/bench_posegraph.py [--quick] [--json PATH] [--data DIR] [--no-gtsam]
+    python benchmarks/bench_posegraph.py [--quick] [--json PATH] [--data DIR] [--no-gtsam | --only-gtsam]
+                                         [--gtsam-graphs A,B] [--initial-radius R]
 
 ``--quick``: one repeat per case (PyPose still runs once on smallGrid3D, ~1 minute). JSON::
 
@@ -128,12 +129,12 @@ def run_gtsam(gtsam, factors, values):
     return time.perf_counter() - t0, result, opt.iterations()
 
 
-def vs_gtsam(data: Path, reps: int, opts: SolverOptions) -> dict:
-    """GTSAM and the default backend alternately on ``GTSAM_GRAPHS`` (see the module docstring)."""
+def vs_gtsam(data: Path, reps: int, opts: SolverOptions, graphs=GTSAM_GRAPHS) -> dict:
+    """GTSAM and the default backend alternately on ``graphs`` (see the module docstring)."""
     import gtsam
 
     out = {}
-    for gname in GTSAM_GRAPHS:
+    for gname in graphs:
         graph = PoseGraph.from_g2o(data / f"{gname}.g2o")
         factors, values = gtsam_problem(gtsam, data / f"{gname}.g2o", graph)
         gt_s, sl_s, gt_cpu, sl_cpu = [], [], [], []
@@ -206,6 +207,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one repeat per case")
     ap.add_argument("--no-gtsam", action="store_true", help="skip the GTSAM comparison")
     ap.add_argument("--only-gtsam", action="store_true", help="only the GTSAM comparison")
+    ap.add_argument("--gtsam-graphs", default=",".join(GTSAM_GRAPHS),
+                    help="comma-separated graphs of the GTSAM comparison (e.g. torus3D, ~1 minute per run)")
+    ap.add_argument("--initial-radius", type=float, default=None, help="slc2's initial trust-region radius")
     ap.add_argument("--json", metavar="PATH", help="write the results here (atomically)")
     ap.add_argument("--data", metavar="DIR", default=os.environ.get("SLC2_SHARED_DATA") and
                     str(Path(os.environ["SLC2_SHARED_DATA"]) / "posegraph") or str(ROOT.parent / "shared/data/posegraph"))
@@ -220,6 +224,8 @@ def main(argv=None) -> int:
     backends = [b for b in ("ceres", "ceres_autodiff", "torch", "pypose") if b.split("_")[0] in avail]
     reps = 1 if args.quick else 3
     opts = SolverOptions()
+    if args.initial_radius is not None:
+        opts.initial_trust_region_radius = args.initial_radius
     cases = []
     for gname in GRAPHS if not args.only_gtsam else ():
         graph = PoseGraph.from_g2o(data / f"{gname}.g2o")
@@ -262,7 +268,7 @@ def main(argv=None) -> int:
     summary["torch_fixed_overhead"] = torch_fixed_overhead(data, reps)
     gtsam_available = importlib.util.find_spec("gtsam") is not None
     if not args.no_gtsam and gtsam_available:
-        summary["vs_gtsam"] = vs_gtsam(data, reps, opts)
+        summary["vs_gtsam"] = vs_gtsam(data, reps, opts, [g for g in args.gtsam_graphs.split(",") if g])
     elif not args.no_gtsam:
         log("vs gtsam skipped: gtsam is not installed (pip install .[bench])")
     try:
@@ -276,6 +282,7 @@ def main(argv=None) -> int:
             "quick": args.quick,
             "repeats": reps,
             "tolerances": {k: getattr(opts, k) for k in ("function_tolerance", "gradient_tolerance", "parameter_tolerance")},
+            "initial_trust_region_radius": opts.initial_trust_region_radius,
             "threads": os.cpu_count(),
             "machine": platform.machine(),
             "cpu_count": os.cpu_count(),

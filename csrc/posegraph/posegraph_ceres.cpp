@@ -168,6 +168,18 @@ void check_graph(const GraphView& g) {
   }
 }
 
+// Upper Cholesky factor U (Omega = U^T U) of edge k's D x D row-major information matrix.
+template <int D>
+Eigen::Matrix<double, D, D, Eigen::RowMajor> upper_factor(const double* info, int64_t k) {
+  const Eigen::Map<const Eigen::Matrix<double, D, D, Eigen::RowMajor>> omega(info);
+  if (!omega.allFinite() || (omega - omega.transpose()).cwiseAbs().maxCoeff() > 1e-9 * (1.0 + omega.cwiseAbs().maxCoeff()))
+    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not finite and symmetric"));
+  const Eigen::LLT<Eigen::Matrix<double, D, D>> llt(omega.transpose());
+  if (llt.info() != Eigen::Success)
+    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not positive definite"));
+  return llt.matrixU();
+}
+
 EdgeData edge_data(const GraphView& g, int64_t k) {
   EdgeData d;
   const double* z = g.measurements + 7 * k;
@@ -178,13 +190,7 @@ EdgeData edge_data(const GraphView& g, int64_t k) {
   qz.coeffs() /= n;
   d.qz_conj = qz.conjugate();
   d.rz_t = qz.toRotationMatrix().transpose();
-  const Eigen::Map<const Mat6> omega(g.information + 36 * k);
-  if (!omega.allFinite() || (omega - omega.transpose()).cwiseAbs().maxCoeff() > 1e-9 * (1.0 + omega.cwiseAbs().maxCoeff()))
-    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not finite and symmetric"));
-  const Eigen::LLT<Eigen::Matrix<double, 6, 6>> llt(omega.transpose());
-  if (llt.info() != Eigen::Success)
-    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not positive definite"));
-  d.u = llt.matrixU();
+  d.u = upper_factor<6>(g.information + 36 * k, k);
   return d;
 }
 
@@ -193,13 +199,7 @@ EdgeData2 edge_data2(const GraphView& g, int64_t k) {
   const double* z = g.measurements + 3 * k;
   d.pz = Eigen::Vector2d(z[0], z[1]);
   d.theta_z = z[2];
-  const Eigen::Map<const Eigen::Matrix<double, 3, 3, Eigen::RowMajor>> omega(g.information + 9 * k);
-  if (!omega.allFinite() || (omega - omega.transpose()).cwiseAbs().maxCoeff() > 1e-9 * (1.0 + omega.cwiseAbs().maxCoeff()))
-    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not finite and symmetric"));
-  const Eigen::LLT<Eigen::Matrix3d> llt(omega.transpose());
-  if (llt.info() != Eigen::Success)
-    throw std::invalid_argument(bad("edge " + std::to_string(k) + ": information matrix is not positive definite"));
-  d.u = llt.matrixU();
+  d.u = upper_factor<3>(g.information + 9 * k, k);
   return d;
 }
 

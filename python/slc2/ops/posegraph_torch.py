@@ -3,8 +3,9 @@
 Residuals and their analytic 6x6 Jacobians are computed batched over edges in torch; the block-sparse
 normal equations ``(H + lambda D) dx = -g`` (6x6 blocks, one per node and one per edge) are assembled with
 ``index_add_`` and solved by a sparse LU of the symmetric matrix (SuperLU with a symmetric minimum-degree
-ordering and no pivoting, i.e. a Cholesky-like factorisation; CHOLMOD is not available here), or densely in
-numpy up to ``DENSE_MAX_UNKNOWNS`` unknowns, so small graphs never pay scipy's import.
+ordering and no pivoting, i.e. a Cholesky-like factorisation; CHOLMOD is not available here), or by a dense
+torch Cholesky up to ``DENSE_MAX_UNKNOWNS`` unknowns, so small graphs never pay scipy's import. Planar graphs
+use the same loop with 3x3 blocks (:mod:`slc2.ops.posegraph2d_torch`).
 
 Residual (the same as the Ceres core, ``csrc/posegraph/posegraph.h``): for an edge ``i -> j`` with
 measurement ``Z`` and information ``Omega = U^T U``::
@@ -164,7 +165,7 @@ def _cost_of(r, loop_mask, robust, scale):
     return 0.5 * float(rho.sum()), w
 
 
-# Up to this many unknowns the normal equations are solved densely in numpy: small graphs (the SLAM's, at
+# Up to this many unknowns the normal equations are solved densely (torch): small graphs (the SLAM's, at
 # every loop closure) then never import scipy, whose first import costs more than the whole solve.
 DENSE_MAX_UNKNOWNS = 1200
 
