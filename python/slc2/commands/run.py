@@ -35,7 +35,7 @@ def register(sub) -> None:
     p.add_argument("--skip-bad-frames", action="store_true",
                    help="skip frames that cannot be used (listed in run.json 'skipped') instead of stopping")
     p.add_argument("--threads", type=int, default=0,
-                   help="torch CPU threads (0: torch's default; 1 is fastest on a busy 2-core machine)")
+                   help="torch CPU threads (0: the preset's: 1 for cpu, torch's default for paper)")
     p.add_argument("--no-mesh", action="store_true", help="skip mesh extraction at the end")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)

@@ -44,9 +44,10 @@ class TrackingConfig:
 
     Attributes:
         iters: Adam iterations per frame.
-        extra_iters: further iterations granted when the loss of the last ``iters`` has not dropped by
-            ``converge_ratio`` (fast motion); 0 disables.
-        converge_ratio: see ``extra_iters``.
+        extra_iters: up to this many further iterations while the frame's best loss stays above
+            ``high_loss_factor`` times the median best loss of the last 10 frames (fast motion: the constant-
+            velocity guess was off); 0 disables.
+        high_loss_factor: see ``extra_iters``.
         rays: pixels sampled per iteration.
         border: pixels ignored at each image edge.
         lr_rot, lr_trans: Adam learning rates of the pose twist (radians, metres).
@@ -54,7 +55,7 @@ class TrackingConfig:
 
     iters: int = 10
     extra_iters: int = 0
-    converge_ratio: float = 0.5
+    high_loss_factor: float = 1.5
     rays: int = 1024
     border: int = 20
     lr_rot: float = 1e-3
@@ -131,6 +132,9 @@ class SLAMConfig:
         truncation: SDF truncation band, metres.
         sharpness: rendering sigmoid scale (truncation units).
         checkpoint_every: frames between checkpoints (0: only at the end).
+        threads: torch CPU threads (0: torch's default). The ``cpu`` preset uses 1: on 2 cores the tiny
+            per-iteration ops gain nothing from a second thread, and lose up to 10x when another process
+            competes for the cores (measured in benchmarks/RESULTS.md).
     """
 
     scale: float = 1.0
@@ -138,6 +142,7 @@ class SLAMConfig:
     truncation: float = 0.1
     sharpness: float = 0.1
     checkpoint_every: int = 100
+    threads: int = 0
     field: FieldConfig = _field(default_factory=FieldConfig)
     sampling: SamplingConfig = _field(default_factory=SamplingConfig)
     loss: LossWeights = _field(default_factory=LossWeights)
@@ -154,6 +159,8 @@ _RANGES = {
     "truncation": (lambda v: v > 0, "> 0"),
     "sharpness": (lambda v: v > 0, "> 0"),
     "checkpoint_every": (lambda v: v >= 0, ">= 0"),
+    "threads": (lambda v: v >= 0, ">= 0"),
+    "tracking.high_loss_factor": (lambda v: v >= 1, ">= 1"),
     "tracking.iters": (lambda v: v >= 0, ">= 0"),
     "tracking.extra_iters": (lambda v: v >= 0, ">= 0"),
     "tracking.rays": (lambda v: v >= 1, ">= 1"),

@@ -49,7 +49,7 @@ class RunOptions:
         align_first_gt: start from frame 0's ground-truth pose (the only GT the SLAM may read).
         resume: continue the run in ``out`` from its checkpoint.
         skip_bad_frames: skip (and name in run.json) frames that cannot be used, instead of stopping.
-        threads: torch CPU threads (0: torch's default).
+        threads: torch CPU threads (0: the config's ``threads``).
         quiet: no progress output.
         mesh: extract the mesh at the end.
         overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
@@ -216,8 +216,6 @@ def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_pat
 def run_slam(opts: RunOptions) -> dict:
     """Run the SLAM as ``slc2 run`` does; returns ``run.json``'s content."""
     out = Path(opts.out)
-    if opts.threads:
-        torch.set_num_threads(int(opts.threads))
     if opts.resume:
         ck = load_checkpoint(out)
         meta = ck["meta"]
@@ -229,6 +227,9 @@ def run_slam(opts: RunOptions) -> dict:
         opts.skip_bad_frames, opts.preset = bool(meta["skip_bad_frames"]), meta["preset"]
     else:
         cfg = load_config(opts.preset, opts.config)
+    threads = opts.threads or cfg.threads
+    if threads:
+        torch.set_num_threads(int(threads))
     ds = _open(opts, cfg)
     view = SLAMView(ds, align_first_gt=opts.align_first_gt)
     slam = SLAM(view, cfg, seed=opts.seed, device=opts.device)

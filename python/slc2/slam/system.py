@@ -161,8 +161,10 @@ class SLAM:
                 init = prev @ (torch.linalg.inv(self.pose(i - 2)) @ prev)
             else:
                 init = prev
+            recent = [r["loss"] for r in self.track_log[-10:] if "first_loss" in r]
+            ref = float(np.median(recent)) if recent else None
             res = track_frame(self.field, ft, init, cfg.tracking, cfg.sampling, cfg.loss, cfg.sharpness,
-                              cfg.truncation, self.gen)
+                              cfg.truncation, self.gen, loss_ref=ref)
             pose = res.c2w
             self.timer.add("track", time.perf_counter() - t1)
             rec = {"frame": d, "loss": res.loss, "first_loss": res.first_loss, "iters": res.iters}

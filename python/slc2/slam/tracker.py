@@ -61,11 +61,13 @@ def track_frame(
     sharpness: float,
     truncation: float,
     gen: torch.Generator,
+    loss_ref: float | None = None,
 ) -> TrackResult:
     """Adam on a camera-frame twist ``xi``: ``c2w = init_c2w @ Exp(xi)``; keeps the lowest-loss pose.
 
     Runs ``cfg.iters`` iterations, then up to ``cfg.extra_iters`` more while the best loss is still above
-    ``cfg.converge_ratio`` times the first one (the frame moved further than the initial guess predicted).
+    ``cfg.high_loss_factor * loss_ref`` (``loss_ref``: the recent frames' typical best loss; the frame moved
+    further than the constant-velocity guess predicted). Without ``loss_ref`` no extra iterations are run.
     """
     rho = torch.zeros(3, device=init_c2w.device, requires_grad=True)
     phi = torch.zeros(3, device=init_c2w.device, requires_grad=True)
@@ -74,7 +76,8 @@ def track_frame(
     it = 0
     with _Frozen(field):
         while True:
-            if it >= cfg.iters and (it >= cfg.iters + cfg.extra_iters or best_loss <= cfg.converge_ratio * first):
+            if it >= cfg.iters and (it >= cfg.iters + cfg.extra_iters or loss_ref is None
+                                    or best_loss <= cfg.high_loss_factor * loss_ref):
                 break
             c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
             batch = sample_pixels(frame, cfg.rays, cfg.border, gen)

@@ -5,6 +5,7 @@ image_width: 0
 truncation: 0.1
 sharpness: 0.1
 checkpoint_every: 200
+threads: 0
 field: {n_levels: 16, features_per_level: 2, log2_hashmap_size: 16, voxel_size: 0.02, oneblob_bins: 16,
         hidden: 32, geo_feature: 15}
 sampling: {n_uniform: 32, n_surface: 11, near: 0.0, far: 5.0, surface_range: 0.1}
