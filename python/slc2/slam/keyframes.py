@@ -36,15 +36,15 @@ class KeyframeStore:
 
     def add(self, frame: FrameTensors, kf_id: int, gen: torch.Generator) -> None:
         """Store a random ``fraction`` of the frame's valid-depth pixels as keyframe ``kf_id``."""
-        valid = torch.nonzero(frame.depth.reshape(-1) > 0)[:, 0]
+        valid = torch.nonzero(frame.depth.reshape(-1).cpu() > 0)[:, 0]
         n = max(1, int(round(self.fraction * valid.numel())))
         pick = valid[torch.randperm(valid.numel(), generator=gen)[:n]]
         w = frame.depth.shape[1]
         v, u = pick // w, pick % w
         self.pixels = torch.cat([self.pixels, torch.stack([u, v], 1).to(torch.float32)])
-        self.rgb = torch.cat([self.rgb, frame.rgb[v, u]])
-        self.depth = torch.cat([self.depth, frame.depth[v, u]])
-        lab = frame.labels[v, u] if frame.labels is not None else torch.full((n,), -1, dtype=torch.int64)
+        self.rgb = torch.cat([self.rgb, frame.rgb.cpu()[v, u]])
+        self.depth = torch.cat([self.depth, frame.depth.cpu()[v, u]])
+        lab = frame.labels.cpu()[v, u] if frame.labels is not None else torch.full((n,), -1, dtype=torch.int64)
         self.has_labels = self.has_labels or frame.labels is not None
         self.labels = torch.cat([self.labels, lab])
         self.kf = torch.cat([self.kf, torch.full((n,), kf_id, dtype=torch.int64)])
@@ -53,11 +53,13 @@ class KeyframeStore:
             for name in ("pixels", "rgb", "depth", "labels", "kf"):
                 setattr(self, name, getattr(self, name)[keep])
 
-    def sample(self, n: int, gen: torch.Generator) -> tuple[RayBatch, torch.Tensor]:
-        """``n`` stored rays drawn uniformly (with replacement): the batch and its keyframe ids ``[n]``."""
+    def sample(self, n: int, gen: torch.Generator, device="cpu") -> tuple[RayBatch, torch.Tensor]:
+        """``n`` stored rays drawn uniformly (with replacement): the batch (on ``device``) and its keyframe
+        ids ``[n]``. The store itself stays in CPU memory."""
         idx = torch.randint(0, len(self), (n,), generator=gen)
-        batch = RayBatch(self.pixels[idx], self.rgb[idx], self.depth[idx], self.labels[idx] if self.has_labels else None)
-        return batch, self.kf[idx]
+        labels = self.labels[idx].to(device) if self.has_labels else None
+        batch = RayBatch(self.pixels[idx].to(device), self.rgb[idx].to(device), self.depth[idx].to(device), labels)
+        return batch, self.kf[idx].to(device)
 
     def state_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("pixels", "rgb", "depth", "labels", "kf")} | {

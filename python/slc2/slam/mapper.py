@@ -25,12 +25,12 @@ def make_map_optimizer(field: SceneField, cfg: MappingConfig) -> torch.optim.Ada
 def smoothness_loss(field: SceneField, n: int, gen: torch.Generator) -> torch.Tensor:
     """Co-SLAM's feature smoothness: squared differences of the hash codes at random points and their
     neighbours one finest voxel away along each axis."""
-    u = torch.rand(n, 3, generator=gen) * 0.98 + 0.01
+    u = (torch.rand(n, 3, generator=gen) * 0.98 + 0.01).to(field.lo.device)
     step = (field.cfg.voxel_size / field.extent).to(u)
     f0 = field.grid(u)
     loss = u.new_zeros(())
     for axis in range(3):
-        du = torch.zeros(3, dtype=u.dtype)
+        du = torch.zeros(3, dtype=u.dtype, device=u.device)
         du[axis] = step[axis]
         loss = loss + ((field.grid((u + du).clamp(0, 1)) - f0) ** 2).mean()
     return loss
@@ -63,17 +63,22 @@ def bundle_adjust(
         seed_base: jitter seeds are ``seed_base + iteration`` (the run owns the counter).
 
     Returns:
-        ``(kf_poses [K, 4, 4] updated, last loss)``.
+        ``(kf_poses [K, 4, 4] updated, on the CPU, last loss)``.
     """
+    device = field.lo.device
+    kf_poses = kf_poses.to(device)
+    K = K.to(device)
+    if current_c2w is not None:
+        current_c2w = current_c2w.to(device)
     n_kf = kf_poses.shape[0]
-    xi = torch.zeros(n_kf, 6, requires_grad=optimize_poses and n_kf > 1)
+    xi = torch.zeros(n_kf, 6, device=device, requires_grad=optimize_poses and n_kf > 1)
     pose_opt = torch.optim.Adam([xi], lr=cfg.lr_pose) if xi.requires_grad else None
-    fixed = torch.ones(n_kf, 1)
+    fixed = torch.ones(n_kf, 1, device=device)
     fixed[0] = 0.0
     n_cur = min(cfg.current_rays, cfg.rays) if current is not None else 0
     last = float("nan")
     for it in range(iters):
-        batch, kf_ids = store.sample(cfg.rays - n_cur, gen) if len(store) else (None, None)
+        batch, kf_ids = store.sample(cfg.rays - n_cur, gen, device) if len(store) else (None, None)
         poses = kf_poses @ se3_exp_matrix(xi * fixed) if pose_opt is not None else kf_poses
         parts, c2ws = [], []
         if batch is not None:
@@ -104,4 +109,4 @@ def bundle_adjust(
     if pose_opt is not None:
         with torch.no_grad():
             kf_poses = kf_poses @ se3_exp_matrix(xi * fixed)
-    return kf_poses.detach(), last
+    return kf_poses.detach().cpu(), last

@@ -149,10 +149,11 @@ def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
     h, w = slam.view.size
     views = [(slam.view.K, p, (h, w)) for p in slam.kf_poses.double().numpy()]
     with torch.no_grad():
+        device = field.lo.device
         mesh = extract_mesh(lambda x: field.sdf(x.float()), field.bounds, cfg.mesh.voxel_size, views=views,
-                            max_view_depth=cfg.sampling.far)
+                            max_view_depth=cfg.sampling.far, device=device)
         mesh = cull_to_depth(mesh, views, [d.numpy() for d in slam.kf_depths], margin=cfg.truncation)
-        heads = [field(torch.from_numpy(c).float()) for c in np.array_split(mesh.vertices, max(1, len(mesh.vertices) // 65536 + 1))]
+        heads = [{k: v.cpu() for k, v in field(torch.from_numpy(c).float().to(device)).items()} for c in np.array_split(mesh.vertices, max(1, len(mesh.vertices) // 65536 + 1))]
     if len(mesh.vertices):
         rgb = torch.cat([o["rgb"] for o in heads]).numpy()
         mesh.colors = np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8)

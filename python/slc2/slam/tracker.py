@@ -18,8 +18,9 @@ def sample_pixels(frame: FrameTensors, n: int, border: int, gen: torch.Generator
     """``n`` uniformly random pixels at least ``border`` pixels from the image edge (with replacement)."""
     h, w = frame.depth.shape
     b = min(border, (h - 1) // 2, (w - 1) // 2)
-    v = torch.randint(b, h - b, (n,), generator=gen, device=frame.depth.device)
-    u = torch.randint(b, w - b, (n,), generator=gen, device=frame.depth.device)
+    # Drawn on the CPU generator the run owns (one stream on every device), then moved.
+    v = torch.randint(b, h - b, (n,), generator=gen).to(frame.depth.device)
+    u = torch.randint(b, w - b, (n,), generator=gen).to(frame.depth.device)
     return RayBatch(
         pixels=torch.stack([u, v], dim=1).to(torch.float32),
         rgb=frame.rgb[v, u],
@@ -69,6 +70,7 @@ def track_frame(
     ``cfg.high_loss_factor * loss_ref`` (``loss_ref``: the recent frames' typical best loss; the frame moved
     further than the constant-velocity guess predicted). Without ``loss_ref`` no extra iterations are run.
     """
+    init_c2w = init_c2w.to(frame.depth.device)
     rho = torch.zeros(3, device=init_c2w.device, requires_grad=True)
     phi = torch.zeros(3, device=init_c2w.device, requires_grad=True)
     opt = torch.optim.Adam([{"params": [rho], "lr": cfg.lr_trans}, {"params": [phi], "lr": cfg.lr_rot}])
@@ -93,4 +95,4 @@ def track_frame(
             it += 1
             if cfg.iters == 0:
                 break
-    return TrackResult(best_pose, best_loss, first if first is not None else float("nan"), it)
+    return TrackResult(best_pose.cpu(), best_loss, first if first is not None else float("nan"), it)
