@@ -17,6 +17,10 @@ macro(slc2_switch name doc)
 endmacro()
 slc2_switch(SLC2_CUDA "Build the CUDA kernels: AUTO (where nvcc exists), ON (required), OFF")
 slc2_switch(SLC2_CERES "Build the Ceres pose-graph core: AUTO (where Ceres exists), ON (required), OFF")
+# CI sets SLC2_REQUIRE_CERES=1 (.ci/run): a missing Ceres must fail the build, not quietly drop the backend.
+if("$ENV{SLC2_REQUIRE_CERES}" STREQUAL "1" AND SLC2_CERES STREQUAL "AUTO")
+  set(SLC2_CERES "ON")
+endif()
 # Kernel families compiled into the module; developers build a subset to iterate on one part.
 set(SLC2_PARTS "hashgrid;raysample;posegraph" CACHE STRING "Kernel families to build")
 
@@ -25,6 +29,8 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 set(CMAKE_CXX_STANDARD 17)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CUDA_STANDARD 17)  # common/devmath.h uses if constexpr
+set(CMAKE_CUDA_STANDARD_REQUIRED ON)
 set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 
 # ---- dependencies --------------------------------------------------------------------------------
@@ -70,7 +76,9 @@ target_include_directories(_native PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/csrc)
 if(OpenMP_CXX_FOUND)
   target_link_libraries(_native PRIVATE OpenMP::OpenMP_CXX)
 endif()
-target_compile_options(_native PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -Wall>)
+# -ffp-contract=off: GCC contracts a*b+c into an FMA on aarch64 or with -march=native, which would break the
+# bit-exact parity of the CPU kernels with the torch twins and the CUDA kernels (common/devmath.h).
+target_compile_options(_native PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -Wall -ffp-contract=off>)
 
 # The CUDA kernels live in their own object library so that a compile-only check can build just them.
 if(SLC2_WITH_CUDA)

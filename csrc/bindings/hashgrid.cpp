@@ -34,13 +34,19 @@ void check_params(const carray<float>& params, const char* name) {
   check_shape(params, name, {-1, -1});
 }
 
+void check_threads(int n_threads) {
+  if (n_threads < 1) throw std::invalid_argument("n_threads: expected >= 1, got " + std::to_string(n_threads));
+}
+
 // An output array, or None: borrowed without conversion, since a converted copy would silently drop the
 // result.
-float* borrow_output(const py::object& obj, const char* name, std::vector<py::ssize_t> shape, carray<float>* keep) {
+template <typename T>
+T* borrow_mutable(const py::object& obj, const char* name, std::vector<py::ssize_t> shape, carray<T>* keep) {
   if (obj.is_none()) return nullptr;
-  if (!carray<float>::check_(obj))
-    throw std::invalid_argument(std::string(name) + ": expected a C-contiguous float32 array or None");
-  *keep = obj.cast<carray<float>>();
+  if (!carray<T>::check_(obj))
+    throw std::invalid_argument(std::string(name) + ": expected a C-contiguous " +
+                                (sizeof(T) == 1 ? "uint8" : "float32") + " array or None");
+  *keep = obj.cast<carray<T>>();
   check_shape(*keep, name, shape);
   return keep->mutable_data();
 }
@@ -57,39 +63,74 @@ void bind_hashgrid(py::module_& m) {
       "hashgrid_forward",
       [](const carray<float>& x, const carray<float>& params, const carray<float>& scale,
          const carray<uint32_t>& res, const carray<uint32_t>& offset, const carray<uint32_t>& size,
-         carray<float> out) {
+         carray<float> out, int n_threads) {
+        check_threads(n_threads);
         const py::ssize_t n = check_points(x);
         check_params(params, "params");
         const Layout lay = layout_from(scale, res, offset, size, params.shape(0), static_cast<int>(params.shape(1)));
         check_shape(out, "out", {n, py::ssize_t(lay.n_levels) * lay.n_features});
         float* o = out.mutable_data();
         py::gil_scoped_release nogil;
-        hashgrid::forward_cpu(lay, x.data(), n, params.data(), o);
+        hashgrid::forward_cpu(lay, x.data(), n, params.data(), o, n_threads);
       },
       py::arg("x"), py::arg("params"), py::arg("scale"), py::arg("resolution"), py::arg("offset"),
-      py::arg("size"), py::arg("out").noconvert(),
+      py::arg("size"), py::arg("out").noconvert(), py::arg("n_threads"),
       "Hash-grid forward on the CPU. x [N, 3] f32, params [E, F] f32, level layout arrays [L]; writes out "
-      "[N, L*F] (float32, C-contiguous, not converted).");
+      "[N, L*F] (float32, C-contiguous, not converted) with at most n_threads OpenMP threads.");
 
   m.def(
       "hashgrid_backward",
       [](const carray<float>& x, const carray<float>& params, const carray<float>& grad_out,
          const carray<float>& scale, const carray<uint32_t>& res, const carray<uint32_t>& offset,
-         const carray<uint32_t>& size, py::object grad_params, py::object grad_x) {
+         const carray<uint32_t>& size, py::object grad_params, py::object grad_x, py::object touched,
+         int n_threads) {
+        check_threads(n_threads);
         const py::ssize_t n = check_points(x);
         check_params(params, "params");
         const Layout lay = layout_from(scale, res, offset, size, params.shape(0), static_cast<int>(params.shape(1)));
         check_shape(grad_out, "grad_out", {n, py::ssize_t(lay.n_levels) * lay.n_features});
         carray<float> gp_arr, gx_arr;
-        float* gp = borrow_output(grad_params, "grad_params", {params.shape(0), params.shape(1)}, &gp_arr);
-        float* gx = borrow_output(grad_x, "grad_x", {n, 3}, &gx_arr);
+        carray<uint8_t> mask_arr;
+        float* gp = borrow_mutable(grad_params, "grad_params", {params.shape(0), params.shape(1)}, &gp_arr);
+        float* gx = borrow_mutable(grad_x, "grad_x", {n, 3}, &gx_arr);
+        uint8_t* mask = borrow_mutable(touched, "touched", {params.shape(0)}, &mask_arr);
         py::gil_scoped_release nogil;
-        hashgrid::backward_cpu(lay, x.data(), n, params.data(), grad_out.data(), gp, gx);
+        hashgrid::backward_cpu(lay, x.data(), n, params.data(), grad_out.data(), gp, gx, mask, n_threads);
       },
       py::arg("x"), py::arg("params"), py::arg("grad_out"), py::arg("scale"), py::arg("resolution"),
-      py::arg("offset"), py::arg("size"), py::arg("grad_params"), py::arg("grad_x") = py::none(),
-      "Hash-grid backward on the CPU: unless None, adds dL/dparams into grad_params [E, F] (caller zeroes it) "
-      "and overwrites grad_x [N, 3] with dL/dx (zero where x was clamped).");
+      py::arg("offset"), py::arg("size"), py::arg("grad_params"), py::arg("grad_x"), py::arg("touched"),
+      py::arg("n_threads"),
+      "Hash-grid backward on the CPU: unless None, adds dL/dparams into grad_params [E, F] (caller zeroes it), "
+      "overwrites grad_x [N, 3] with dL/dx (zero where x was clamped) and sets touched[r] = 1 (uint8 [E]) on "
+      "every row it added to.");
+
+  m.def(
+      "hashgrid_adam_rows",
+      [](py::object params, py::object grad, py::object exp_avg, py::object exp_avg_sq, py::object touched,
+         int64_t step, double lr, double beta1, double beta2, double eps, int n_threads) {
+        check_threads(n_threads);
+        if (step < 1) throw std::invalid_argument("step: expected >= 1, got " + std::to_string(step));
+        carray<float> p_arr, g_arr, m_arr, v_arr;
+        carray<uint8_t> t_arr;
+        float* p = borrow_mutable(params, "params", {-1, -1}, &p_arr);
+        if (p == nullptr) throw std::invalid_argument("params: expected an array, got None");
+        const py::ssize_t E = p_arr.shape(0), F = p_arr.shape(1);
+        if (F != 1 && F != 2 && F != 4 && F != 8)
+          throw std::invalid_argument("params: expected 1, 2, 4 or 8 columns, got " + std::to_string(F));
+        float* g = borrow_mutable(grad, "grad", {E, F}, &g_arr);
+        float* m = borrow_mutable(exp_avg, "exp_avg", {E, F}, &m_arr);
+        float* v = borrow_mutable(exp_avg_sq, "exp_avg_sq", {E, F}, &v_arr);
+        uint8_t* t = borrow_mutable(touched, "touched", {E}, &t_arr);
+        if (g == nullptr || m == nullptr || v == nullptr || t == nullptr)
+          throw std::invalid_argument("grad, exp_avg, exp_avg_sq, touched: expected arrays, got None");
+        py::gil_scoped_release nogil;
+        return hashgrid::adam_rows_cpu(p, g, m, v, t, E, static_cast<int>(F), step, float(lr), float(beta1),
+                                       float(beta2), float(eps), n_threads);
+      },
+      py::arg("params"), py::arg("grad"), py::arg("exp_avg"), py::arg("exp_avg_sq"), py::arg("touched"),
+      py::arg("step"), py::arg("lr"), py::arg("beta1"), py::arg("beta2"), py::arg("eps"), py::arg("n_threads"),
+      "Adam step on the rows with touched[r] != 0 of params [E, F] (float32, in place, with grad, exp_avg, "
+      "exp_avg_sq [E, F]); zeroes those rows of grad and touched. Returns the number of rows updated.");
 
 #ifdef SLC2_WITH_CUDA
   m.def(
@@ -117,7 +158,7 @@ void bind_hashgrid(py::module_& m) {
       [](std::uintptr_t x, int64_t n, std::uintptr_t params, int64_t n_entries, int n_features,
          std::uintptr_t grad_out, const carray<float>& scale, const carray<uint32_t>& res,
          const carray<uint32_t>& offset, const carray<uint32_t>& size, std::uintptr_t grad_params,
-         std::uintptr_t grad_x, std::uintptr_t stream) {
+         std::uintptr_t grad_x, std::uintptr_t touched, std::uintptr_t stream) {
         if (n < 0) throw std::invalid_argument("n must be >= 0");
         const Layout lay = layout_from(scale, res, offset, size, n_entries, n_features);
         std::string err;
@@ -125,15 +166,18 @@ void bind_hashgrid(py::module_& m) {
           py::gil_scoped_release nogil;
           err = hashgrid::backward_cuda(lay, cptr(x), n, cptr(params), cptr(grad_out),
                                         grad_params == 0 ? nullptr : mptr(grad_params),
-                                        grad_x == 0 ? nullptr : mptr(grad_x), reinterpret_cast<void*>(stream));
+                                        grad_x == 0 ? nullptr : mptr(grad_x),
+                                        touched == 0 ? nullptr : reinterpret_cast<uint8_t*>(touched),
+                                        reinterpret_cast<void*>(stream));
         }
         if (!err.empty()) throw std::runtime_error(err);
       },
       py::arg("x"), py::arg("n"), py::arg("params"), py::arg("n_entries"), py::arg("n_features"),
       py::arg("grad_out"), py::arg("scale"), py::arg("resolution"), py::arg("offset"), py::arg("size"),
-      py::arg("grad_params"), py::arg("grad_x"), py::arg("stream"),
+      py::arg("grad_params"), py::arg("grad_x"), py::arg("touched"), py::arg("stream"),
       "Hash-grid backward on the GPU: atomically adds dL/dparams into grad_params [E, F] and dL/dx into "
-      "grad_x [N, 3] (a pointer of 0 skips either); the caller zeroes both. Asynchronous on `stream`.");
+      "grad_x [N, 3] (a pointer of 0 skips either; the caller zeroes both) and sets touched[r] = 1 (uint8 [E], "
+      "0 skips) on the rows written. Asynchronous on `stream`.");
 #endif
 }
 

@@ -3,6 +3,8 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <string>
+
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -13,6 +15,7 @@ namespace py = pybind11;
 
 #ifdef SLC2_WITH_CUDA
 int slc2_cuda_device_count();  // csrc/bindings/cuda_probe.cu
+std::string slc2_cuda_probe();
 #endif
 
 PYBIND11_MODULE(_native, m) {
@@ -63,4 +66,16 @@ PYBIND11_MODULE(_native, m) {
 #endif
       },
       "Number of CUDA devices visible to the native module (0 when it was built without CUDA).");
+
+  m.def(
+      "cuda_probe",
+      []() -> std::string {
+#ifdef SLC2_WITH_CUDA
+        py::gil_scoped_release nogil;
+        return slc2_cuda_probe();
+#else
+        return "the native module was built without CUDA";
+#endif
+      },
+      "Run a one-element kernel on the current device: '' when it worked, else why not.");
 }

@@ -60,7 +60,7 @@ template <typename T>
 void bind_cpu(py::module_& m) {
   m.def(
       "raysample_pixel_rays_cpu",
-      [](const carray<T>& pixels, double fx, double fy, double cx, double cy, const carray<T>& c2w) {
+      [](const carray<T>& pixels, double fx, double fy, double cx, double cy, const carray<T>& c2w, int n_threads) {
         const int64_t n = check_rays(pixels, c2w);
         carray<T> origins({n, int64_t(3)}), dirs({n, int64_t(3)});
         const Intrinsics<T> k{T(fx), T(fy), T(cx), T(cy)};
@@ -69,17 +69,17 @@ void bind_cpu(py::module_& m) {
         const int64_t np = c2w.shape(0);
         {
           py::gil_scoped_release nogil;
-          raysample::pixel_rays_cpu<T>(n, pp, k, pc, np, po, pd);
+          raysample::pixel_rays_cpu<T>(n, pp, k, pc, np, po, pd, n_threads);
         }
         return py::make_tuple(origins, dirs);
       },
-      py::arg("pixels"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"), py::arg("c2w"),
+      py::arg("pixels"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"), py::arg("c2w"), py::arg("n_threads"),
       "World rays of pixels [N, 2] under c2w [1 or N, 3, 4]: (origins [N, 3], dirs [N, 3]).");
 
   m.def(
       "raysample_depth_samples_cpu",
       [](const carray<T>& depth, const std::optional<int64_t>& seed, int n_uniform, int n_surface, double near,
-         double far, double surface_range) {
+         double far, double surface_range, int n_threads) {
         check_shape(depth, "depth", {-1});
         const auto p = params_of<T>(n_uniform, n_surface, near, far, surface_range, seed);
         const int64_t n = depth.shape(0), S = n_uniform + n_surface;
@@ -88,19 +88,19 @@ void bind_cpu(py::module_& m) {
         T* pt = t.mutable_data();
         {
           py::gil_scoped_release nogil;
-          raysample::depth_samples_cpu<T>(n, pdep, p, pt);
+          raysample::depth_samples_cpu<T>(n, pdep, p, pt, n_threads);
         }
         return t;
       },
       py::arg("depth"), py::arg("seed"), py::arg("n_uniform"), py::arg("n_surface"), py::arg("near"),
-      py::arg("far"), py::arg("surface_range"),
+      py::arg("far"), py::arg("surface_range"), py::arg("n_threads"),
       "Sorted depth-guided samples t [N, n_uniform + n_surface] of depth [N]; jitter seed, or None for none.");
 
   m.def(
       "raysample_rays_and_samples_cpu",
       [](const carray<T>& pixels, double fx, double fy, double cx, double cy, const carray<T>& c2w,
          const carray<T>& depth, const std::optional<int64_t>& seed, int n_uniform, int n_surface, double near,
-         double far, double surface_range) {
+         double far, double surface_range, int n_threads) {
         const int64_t n = check_rays(pixels, c2w);
         check_shape(depth, "depth", {n});
         const auto p = params_of<T>(n_uniform, n_surface, near, far, surface_range, seed);
@@ -112,20 +112,20 @@ void bind_cpu(py::module_& m) {
         const int64_t np = c2w.shape(0);
         {
           py::gil_scoped_release nogil;
-          raysample::rays_and_samples_cpu<T>(n, pp, k, pc, np, pdep, p, po, pd, pt, ppt);
+          raysample::rays_and_samples_cpu<T>(n, pp, k, pc, np, pdep, p, po, pd, pt, ppt, n_threads);
         }
         return py::make_tuple(origins, dirs, t, points);
       },
       py::arg("pixels"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"), py::arg("c2w"), py::arg("depth"),
       py::arg("seed"), py::arg("n_uniform"), py::arg("n_surface"), py::arg("near"), py::arg("far"),
-      py::arg("surface_range"),
+      py::arg("surface_range"), py::arg("n_threads"),
       "Fused rays + samples: (origins [N, 3], dirs [N, 3], t [N, S], points [N, S, 3]).");
 
   m.def(
       "raysample_pose_grad_cpu",
       [](const carray<T>& pixels, double fx, double fy, double cx, double cy, int64_t n_poses,
          const std::optional<carray<T>>& t, const std::optional<carray<T>>& grad_origins,
-         const std::optional<carray<T>>& grad_dirs, const std::optional<carray<T>>& grad_points) {
+         const std::optional<carray<T>>& grad_dirs, const std::optional<carray<T>>& grad_points, int n_threads) {
         check_shape(pixels, "pixels", {-1, 2});
         const int64_t n = pixels.shape(0);
         if (n_poses != 1 && n_poses != n) {
@@ -158,12 +158,12 @@ void bind_cpu(py::module_& m) {
         T* pg = grad.mutable_data();
         {
           py::gil_scoped_release nogil;
-          raysample::pose_grad_cpu<T>(n, pp, k, n_poses, S, pt, pgo, pgd, pgp, pg);
+          raysample::pose_grad_cpu<T>(n, pp, k, n_poses, S, pt, pgo, pgd, pgp, pg, n_threads);
         }
         return grad;
       },
       py::arg("pixels"), py::arg("fx"), py::arg("fy"), py::arg("cx"), py::arg("cy"), py::arg("n_poses"), py::arg("t"),
-      py::arg("grad_origins"), py::arg("grad_dirs"), py::arg("grad_points"),
+      py::arg("grad_origins"), py::arg("grad_dirs"), py::arg("grad_points"), py::arg("n_threads"),
       "Gradient w.r.t. c2w [n_poses, 3, 4] from those of origins/dirs [N, 3] and points [N, S, 3] (each or None).");
 }
 

@@ -1,5 +1,8 @@
 // Multi-resolution hash-grid encoding (Mueller et al., "Instant Neural Graphics Primitives with a
-// Multiresolution Hash Encoding", SIGGRAPH 2022), following tiny-cuda-nn's index math exactly.
+// Multiresolution Hash Encoding", SIGGRAPH 2022), with tiny-cuda-nn's level layout, hash and corner order.
+// One deliberate difference: tcnn's pos_fract computes scale * x + 0.5 with fmaf; here it is a multiply then
+// an add (two roundings), identical in the CPU kernel, the CUDA kernel and the torch twin, so the three agree
+// bit for bit (python/slc2/ops/hashgrid.py states the convention).
 //
 // The level layout (scale, vertices per axis, table offset and size) is computed once on the Python side
 // (slc2.ops.hashgrid.level_layout) and handed to the kernels, so the twin and every kernel agree by
@@ -11,13 +14,7 @@
 #include <cstdint>
 #include <string>
 
-#if defined(__CUDACC__)
-#define SLC2_HD __host__ __device__ __forceinline__
-#define SLC2_UNROLL _Pragma("unroll")
-#else
-#define SLC2_HD inline
-#define SLC2_UNROLL _Pragma("GCC unroll 8")
-#endif
+#include "common/devmath.h"
 
 namespace slc2 {
 namespace hashgrid {
@@ -86,21 +83,39 @@ SLC2_HD void trilinear_dt(const float s[8], const float t[3], float dt[3]) {
 }
 
 // ---- CPU (OpenMP) -------------------------------------------------------------------------------------
+// n_threads: the most OpenMP threads to use (the Python wrapper passes slc2._backend.num_threads(); >= 1).
 // out: [N, L*F], fully written.
-void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out);
-// grad_params: [E, F] or nullptr, accumulated into (the caller zeroes it). grad_x: [N, 3] or nullptr,
-// overwritten. Tracking with a frozen map needs only grad_x, mapping only grad_params.
+void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out, int n_threads);
+// grad_params: [E, F] or nullptr, accumulated into (the caller zeroes it once; repeated calls add up, like
+// torch's .grad). grad_x: [N, 3] or nullptr, overwritten. touched: [E] bytes or nullptr; every row the
+// backward adds to is set to 1 (one writer per level, so no synchronisation), for the touched-row Adam.
+// Tracking with a frozen map needs only grad_x, mapping only grad_params.
 void backward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, const float* grad_out,
-                  float* grad_params, float* grad_x);
+                  float* grad_params, float* grad_x, uint8_t* touched, int n_threads);
+
+// Adam on the rows r with touched[r] != 0 (all others are left as they are), then zeroes those rows of
+// grad and of touched, ready for the next accumulation. Per element, in torch's fused-Adam order:
+//   m = m + (1 - beta1) * (g - m);  v = beta2 * v + (1 - beta2) * g * g
+//   p = p - (lr / (1 - beta1^step)) * m / (sqrt(v) / sqrt(1 - beta2^step) + eps)
+// params, grad, exp_avg, exp_avg_sq: [E, F] float32; step >= 1 counts calls (shared by all rows, as in
+// gsplat's selective Adam). Returns the number of rows updated.
+int64_t adam_rows_cpu(float* params, float* grad, float* exp_avg, float* exp_avg_sq, uint8_t* touched, int64_t n_rows,
+                      int n_features, int64_t step, float lr, float beta1, float beta2, float eps, int n_threads);
 
 // ---- CUDA ----------------------------------------------------------------------------------------------
+// Output layout: point-major [N, L*F] like the CPU kernel and the twin, kept on purpose: the MLP reads the
+// encoding as a row-major [N, L*F] matrix, so a feature-major (tcnn) output would need a transpose copy per
+// call. The cost is that a warp's F-float stores land L*F*4 bytes apart; the remedy that keeps the layout is
+// to map a warp's lanes onto (point, level) pairs of a few points (not measured yet: no GPU in CI).
 // Raw device pointers; `stream` is a cudaStream_t. Return an empty string or the CUDA error text.
 std::string forward_cuda(const Layout& lay, const float* x, int64_t n, const float* params, float* out,
                          void* stream);
 // grad_params and grad_x (either may be nullptr) are accumulated into with fp32 atomics: the caller zeroes
-// them.
+// them. touched [E] bytes (or nullptr) gets 1 on every row written (plain byte stores: all write the same
+// value, so the races are benign).
 std::string backward_cuda(const Layout& lay, const float* x, int64_t n, const float* params,
-                          const float* grad_out, float* grad_params, float* grad_x, void* stream);
+                          const float* grad_out, float* grad_params, float* grad_x, uint8_t* touched,
+                          void* stream);
 
 }  // namespace hashgrid
 }  // namespace slc2

@@ -52,6 +52,17 @@ std::string make_layout(int n_levels, int n_features, int64_t n_entries, const f
     lay->size[l] = size[l];
     lay->hashed[l] = hashed ? 1 : 0;
   }
+  // The backward gives each level one writer without atomics: two levels sharing rows would race.
+  std::vector<int> order(n_levels);
+  for (int l = 0; l < n_levels; ++l) order[l] = l;
+  std::sort(order.begin(), order.end(), [offset](int a, int b) { return offset[a] < offset[b]; });
+  for (int i = 1; i < n_levels; ++i) {
+    const int a = order[i - 1], b = order[i];
+    if (int64_t(offset[a]) + int64_t(size[a]) > int64_t(offset[b]))
+      return "levels " + std::to_string(a) + " and " + std::to_string(b) + " overlap (rows " +
+             std::to_string(offset[a]) + "+" + std::to_string(size[a]) + " and " + std::to_string(offset[b]) +
+             "+" + std::to_string(size[b]) + "); levels must own disjoint rows";
+  }
   return "";
 }
 
@@ -129,9 +140,11 @@ void forward_level(const Layout& lay, int l, const float* __restrict__ x, int64_
 template <int F>
 void backward_level(const Layout& lay, int l, const float* __restrict__ x, int64_t n0, int64_t n1,
                     const float* __restrict__ params, const float* __restrict__ grad_out, int64_t stride,
-                    int64_t col, float* __restrict__ grad_params, float* __restrict__ dx) {
+                    int64_t col, float* __restrict__ grad_params, float* __restrict__ dx,
+                    uint8_t* __restrict__ touched) {
   const float* table = params + int64_t(lay.offset[l]) * F;
   float* gtable = grad_params == nullptr ? nullptr : grad_params + int64_t(lay.offset[l]) * F;
+  uint8_t* mark = touched == nullptr || gtable == nullptr ? nullptr : touched + lay.offset[l];
   const float scale = lay.scale[l];
   const uint32_t res = lay.res[l], size = lay.size[l];
   const bool hashed = lay.hashed[l] != 0;
@@ -144,6 +157,8 @@ void backward_level(const Layout& lay, int l, const float* __restrict__ x, int64
       corner_rows(cells[j].g[0], cells[j].g[1], cells[j].g[2], res, size, hashed, rows[j]);
       if (gtable != nullptr) prefetch_rows<F>(gtable, rows[j], true);
       if (dx != nullptr) prefetch_rows<F>(table, rows[j], false);
+      if (mark != nullptr)
+        for (int c = 0; c < 8; ++c) mark[rows[j][c]] = 1;
     }
     for (int j = 0; j < m; ++j) {
       const int64_t i = b0 + j;
@@ -185,20 +200,23 @@ void backward_level(const Layout& lay, int l, const float* __restrict__ x, int64
 // Points per work item inside a level sweep: big enough to amortise scheduling, small enough to balance.
 constexpr int64_t kChunk = 4096;
 
-int n_threads_for(int64_t work) {
+// The caller's thread budget (slc2._backend.num_threads()), capped so that every thread gets at least two
+// chunks: a handful of points is not worth waking the team.
+int n_threads_for(int64_t work, int budget) {
 #ifdef _OPENMP
-  // A handful of points is not worth waking the team.
-  return work < 2 * kChunk ? 1 : omp_get_max_threads();
+  const int64_t useful = std::max<int64_t>(1, work / (2 * kChunk));
+  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(budget, useful)));
 #else
   (void)work;
+  (void)budget;
   return 1;
 #endif
 }
 
 template <int F>
-void forward_impl(const Layout& lay, const float* x, int64_t n, const float* params, float* out) {
+void forward_impl(const Layout& lay, const float* x, int64_t n, const float* params, float* out, int budget) {
   const int64_t n_chunks = (n + kChunk - 1) / kChunk;
-#pragma omp parallel num_threads(n_threads_for(n * lay.n_levels))
+#pragma omp parallel num_threads(n_threads_for(n * lay.n_levels, budget))
   for (int l = 0; l < lay.n_levels; ++l) {
     // nowait: chunks of the next level only read the table, so threads need not meet between levels.
     // dynamic: on a shared machine a descheduled thread must not hold the others up.
@@ -211,10 +229,10 @@ void forward_impl(const Layout& lay, const float* x, int64_t n, const float* par
 
 template <int F>
 void backward_impl(const Layout& lay, const float* x, int64_t n, const float* params, const float* grad_out,
-                   float* grad_params, float* grad_x) {
+                   float* grad_params, float* grad_x, uint8_t* touched, int budget) {
   const int L = lay.n_levels;
   // No more threads than levels: a level has one writer.
-  const int n_threads = std::min(n_threads_for(n * L), L);
+  const int n_threads = std::min(n_threads_for(n * L, budget), L);
   if (grad_x != nullptr) std::memset(grad_x, 0, sizeof(float) * 3 * size_t(n));
   // Thread 0 adds into grad_x directly; the others into private buffers summed below.
   std::vector<float> dx_private(grad_x != nullptr && n_threads > 1 ? size_t(n_threads - 1) * 3 * n : 0);
@@ -229,7 +247,8 @@ void backward_impl(const Layout& lay, const float* x, int64_t n, const float* pa
     // the dL/dx partial sums are per thread, so any thread may take any level.
 #pragma omp for schedule(dynamic, 1)
     for (int l = 0; l < L; ++l)
-      backward_level<F>(lay, l, x, 0, n, params, grad_out, int64_t(L) * F, int64_t(l) * F, grad_params, dx);
+      backward_level<F>(lay, l, x, 0, n, params, grad_out, int64_t(L) * F, int64_t(l) * F, grad_params, dx,
+                        touched);
     if (grad_x != nullptr && n_threads > 1) {
 #pragma omp for schedule(static)
       for (int64_t i = 0; i < 3 * n; ++i) {
@@ -243,24 +262,24 @@ void backward_impl(const Layout& lay, const float* x, int64_t n, const float* pa
 
 }  // namespace
 
-void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out) {
+void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out, int n_threads) {
   if (n == 0) return;
   switch (lay.n_features) {
-    case 1: return forward_impl<1>(lay, x, n, params, out);
-    case 2: return forward_impl<2>(lay, x, n, params, out);
-    case 4: return forward_impl<4>(lay, x, n, params, out);
-    case 8: return forward_impl<8>(lay, x, n, params, out);
+    case 1: return forward_impl<1>(lay, x, n, params, out, n_threads);
+    case 2: return forward_impl<2>(lay, x, n, params, out, n_threads);
+    case 4: return forward_impl<4>(lay, x, n, params, out, n_threads);
+    case 8: return forward_impl<8>(lay, x, n, params, out, n_threads);
   }
 }
 
 void backward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, const float* grad_out,
-                  float* grad_params, float* grad_x) {
+                  float* grad_params, float* grad_x, uint8_t* touched, int n_threads) {
   if (n == 0 || (grad_params == nullptr && grad_x == nullptr)) return;
   switch (lay.n_features) {
-    case 1: return backward_impl<1>(lay, x, n, params, grad_out, grad_params, grad_x);
-    case 2: return backward_impl<2>(lay, x, n, params, grad_out, grad_params, grad_x);
-    case 4: return backward_impl<4>(lay, x, n, params, grad_out, grad_params, grad_x);
-    case 8: return backward_impl<8>(lay, x, n, params, grad_out, grad_params, grad_x);
+    case 1: return backward_impl<1>(lay, x, n, params, grad_out, grad_params, grad_x, touched, n_threads);
+    case 2: return backward_impl<2>(lay, x, n, params, grad_out, grad_params, grad_x, touched, n_threads);
+    case 4: return backward_impl<4>(lay, x, n, params, grad_out, grad_params, grad_x, touched, n_threads);
+    case 8: return backward_impl<8>(lay, x, n, params, grad_out, grad_params, grad_x, touched, n_threads);
   }
 }
 

@@ -67,7 +67,8 @@ __global__ void forward_kernel(const Layout lay, const float* __restrict__ x, in
 template <int F>
 __global__ void backward_kernel(const Layout lay, const float* __restrict__ x, int64_t n,
                                 const float* __restrict__ params, const float* __restrict__ grad_out,
-                                float* __restrict__ grad_params, float* __restrict__ grad_x) {
+                                float* __restrict__ grad_params, float* __restrict__ grad_x,
+                                uint8_t* __restrict__ touched) {
   const int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   const int l = blockIdx.y;
   if (i >= n) return;
@@ -87,6 +88,7 @@ __global__ void backward_kernel(const Layout lay, const float* __restrict__ x, i
       float* gv = grad_params + off + int64_t(rows[c]) * F;
 #pragma unroll
       for (int f = 0; f < F; ++f) atomicAdd(gv + f, w * g[f]);
+      if (touched != nullptr) touched[lay.offset[l] + rows[c]] = 1;
     }
     if (grad_x != nullptr) {
       const float* v = params + off + int64_t(rows[c]) * F;
@@ -135,16 +137,17 @@ std::string forward_cuda(const Layout& lay, const float* x, int64_t n, const flo
 }
 
 std::string backward_cuda(const Layout& lay, const float* x, int64_t n, const float* params,
-                          const float* grad_out, float* grad_params, float* grad_x, void* stream) {
+                          const float* grad_out, float* grad_params, float* grad_x, uint8_t* touched,
+                          void* stream) {
   if (n == 0 || (grad_params == nullptr && grad_x == nullptr)) return "";
   if ((n + kThreads - 1) / kThreads > 0x7fffffff) return "hashgrid backward: too many points for one launch";
   cudaStream_t s = static_cast<cudaStream_t>(stream);
   const dim3 grid = grid_for(n, lay.n_levels);
   switch (lay.n_features) {
-    case 1: backward_kernel<1><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x); break;
-    case 2: backward_kernel<2><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x); break;
-    case 4: backward_kernel<4><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x); break;
-    case 8: backward_kernel<8><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x); break;
+    case 1: backward_kernel<1><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x, touched); break;
+    case 2: backward_kernel<2><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x, touched); break;
+    case 4: backward_kernel<4><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x, touched); break;
+    case 8: backward_kernel<8><<<grid, kThreads, 0, s>>>(lay, x, n, params, grad_out, grad_params, grad_x, touched); break;
     default: return "hashgrid backward: unsupported features_per_level";
   }
   return last_error("hashgrid backward kernel launch");

@@ -9,74 +9,13 @@
 #pragma once
 #include <cstdint>
 
-#if defined(__CUDACC__)
-#define SLC2_HD __host__ __device__ __forceinline__
-#else
-#define SLC2_HD inline
-#endif
+#include "common/devmath.h"
 
 namespace slc2 {
 namespace raysample {
 
-// Device code is built with --use_fast_math, which would contract a*b+c into an FMA and approximate
-// divisions; the round-to-nearest intrinsics keep every operation a separately rounded IEEE op like the
-// CPU kernel and torch. The host build has no FMA target (no -march), so plain operators are separate ops.
-SLC2_HD float mul(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-SLC2_HD double mul(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-SLC2_HD float add(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fadd_rn(a, b);
-#else
-  return a + b;
-#endif
-}
-SLC2_HD double add(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dadd_rn(a, b);
-#else
-  return a + b;
-#endif
-}
-SLC2_HD float sub(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fsub_rn(a, b);
-#else
-  return a - b;
-#endif
-}
-SLC2_HD double sub(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dsub_rn(a, b);
-#else
-  return a - b;
-#endif
-}
-SLC2_HD float div(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fdiv_rn(a, b);
-#else
-  return a / b;
-#endif
-}
-SLC2_HD double div(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __ddiv_rn(a, b);
-#else
-  return a / b;
-#endif
-}
+// add / sub / mul / div: correctly rounded on both sides (common/devmath.h), so the CPU and CUDA kernels
+// and the twin evaluate the same IEEE operations.
 
 // Pinhole intrinsics; skew is rejected by the Python wrapper.
 template <typename T>
@@ -234,20 +173,21 @@ SLC2_HD void ray_samples(T depth, const SampleParams<T>& p, Jitter jitter, Emit 
 }
 
 // ---- CPU (OpenMP) entry points: raw host pointers, C-contiguous ----------------------------------------
+// n_threads: the most OpenMP threads to use (slc2._backend.num_threads()); small batches run on one.
 // pixels [n, 2] (u, v); c2w [n_poses, 3, 4] with n_poses 1 (shared) or n (per ray); origins, dirs [n, 3].
 template <typename T>
 void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses, T* origins,
-                    T* dirs);
+                    T* dirs, int n_threads);
 
 // depth [n]; t [n, S] with S = n_uniform + n_surface.
 template <typename T>
-void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t);
+void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t, int n_threads);
 
 // The fused step: rays, sorted samples and points [n, S, 3] = origin + dir * t in one pass.
 template <typename T>
 void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
                           const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
-                          T* points);
+                          T* points, int n_threads);
 
 // Gradient of a loss w.r.t. the c2w blocks [n_poses, 3, 4] given its gradients w.r.t. origins, dirs [n, 3]
 // and points [n, S, 3] (each may be nullptr: no gradient): points = o + d * t fold into o and d, then
@@ -255,7 +195,7 @@ void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* 
 // the result does not depend on scheduling.
 template <typename T>
 void pose_grad_cpu(int64_t n, const T* pixels, Intrinsics<T> k, int64_t n_poses, int64_t S, const T* t,
-                   const T* grad_o, const T* grad_d, const T* grad_points, T* grad_c2w);
+                   const T* grad_o, const T* grad_d, const T* grad_points, T* grad_c2w, int n_threads);
 
 // ---- CUDA entry points: device pointers, enqueued on `stream` (a cudaStream_t), asynchronous ------------
 // Throw std::runtime_error when the launch fails. Defined in raysample_cuda.cu.

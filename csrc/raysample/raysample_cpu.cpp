@@ -19,6 +19,14 @@ namespace {
 // Small batches (tracking uses ~1k rays) are not worth waking the thread team for.
 constexpr int64_t kParallelMin = 2048;
 
+// The team size for n rays under the caller's budget: one thread below kParallelMin, and at least
+// kParallelMin / 2 rays per thread above it.
+int team(int64_t n, int budget) {
+  if (n < kParallelMin || budget <= 1) return 1;
+  const int64_t useful = n / (kParallelMin / 2);
+  return static_cast<int>(useful < budget ? useful : budget);
+}
+
 // Runs ray_samples() for ray r. With perturb, the ray's jitter is hashed into buf [S] first: a loop without
 // dependencies that the compiler vectorises, where hashing inside the merge sat on its dependency chain.
 template <typename T, typename Emit>
@@ -36,9 +44,10 @@ inline void ray_samples_at(int64_t r, T depth, const SampleParams<T>& p, T* buf,
 
 template <typename T>
 void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses, T* origins,
-                    T* dirs) {
+                    T* dirs, int n_threads) {
   const bool per_ray = n_poses > 1;
-#pragma omp parallel for schedule(static) if (n >= kParallelMin)
+  const int nt = team(n, n_threads);
+#pragma omp parallel for schedule(static) num_threads(nt) if (nt > 1)
   for (int64_t r = 0; r < n; ++r) {
     const T* P = c2w + (per_ray ? 12 * r : 0);
     pixel_ray(pixels[2 * r], pixels[2 * r + 1], k, P, origins + 3 * r, dirs + 3 * r);
@@ -46,9 +55,10 @@ void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, i
 }
 
 template <typename T>
-void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t) {
+void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t, int n_threads) {
   const int64_t S = p.n_uniform + p.n_surface;
-#pragma omp parallel if (n >= kParallelMin)
+  const int nt = team(n, n_threads);
+#pragma omp parallel num_threads(nt) if (nt > 1)
   {
     std::vector<T> buf(S);
 #pragma omp for schedule(static)
@@ -62,10 +72,11 @@ void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t) {
 template <typename T>
 void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
                           const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
-                          T* points) {
+                          T* points, int n_threads) {
   const bool per_ray = n_poses > 1;
   const int64_t S = p.n_uniform + p.n_surface;
-#pragma omp parallel if (n >= kParallelMin)
+  const int nt = team(n, n_threads);
+#pragma omp parallel num_threads(nt) if (nt > 1)
   {
     std::vector<T> buf(S);
 #pragma omp for schedule(static)
@@ -110,9 +121,10 @@ inline void ray_grads(int64_t r, int64_t S, const T* t, const T* grad_o, const T
 
 template <typename T>
 void pose_grad_cpu(int64_t n, const T* pixels, Intrinsics<T> k, int64_t n_poses, int64_t S, const T* t,
-                   const T* grad_o, const T* grad_d, const T* grad_points, T* grad_c2w) {
+                   const T* grad_o, const T* grad_d, const T* grad_points, T* grad_c2w, int budget) {
+  const int n_threads = team(n, budget);
   if (n_poses > 1) {
-#pragma omp parallel for schedule(static) if (n >= kParallelMin)
+#pragma omp parallel for schedule(static) num_threads(n_threads) if (n_threads > 1)
     for (int64_t r = 0; r < n; ++r) {
       T go[3], gd[3];
       ray_grads(r, S, t, grad_o, grad_d, grad_points, go, gd);
@@ -125,10 +137,6 @@ void pose_grad_cpu(int64_t n, const T* pixels, Intrinsics<T> k, int64_t n_poses,
     }
     return;
   }
-  int n_threads = 1;
-#ifdef _OPENMP
-  if (n >= kParallelMin) n_threads = omp_get_max_threads();
-#endif
   std::vector<double> partial(12 * static_cast<std::size_t>(n_threads), 0.0);
 #pragma omp parallel num_threads(n_threads) if (n_threads > 1)
   {
@@ -157,12 +165,12 @@ void pose_grad_cpu(int64_t n, const T* pixels, Intrinsics<T> k, int64_t n_poses,
 }
 
 #define SLC2_RAYSAMPLE_INSTANTIATE(T)                                                                     \
-  template void pixel_rays_cpu<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, T*, T*);           \
-  template void depth_samples_cpu<T>(int64_t, const T*, SampleParams<T>, T*);                            \
+  template void pixel_rays_cpu<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, T*, T*, int);      \
+  template void depth_samples_cpu<T>(int64_t, const T*, SampleParams<T>, T*, int);                       \
   template void rays_and_samples_cpu<T>(int64_t, const T*, Intrinsics<T>, const T*, int64_t, const T*,   \
-                                        SampleParams<T>, T*, T*, T*, T*);                               \
+                                        SampleParams<T>, T*, T*, T*, T*, int);                          \
   template void pose_grad_cpu<T>(int64_t, const T*, Intrinsics<T>, int64_t, int64_t, const T*, const T*, \
-                                 const T*, const T*, T*);
+                                 const T*, const T*, T*, int);
 SLC2_RAYSAMPLE_INSTANTIATE(float)
 SLC2_RAYSAMPLE_INSTANTIATE(double)
 #undef SLC2_RAYSAMPLE_INSTANTIATE

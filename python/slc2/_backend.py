@@ -7,7 +7,11 @@ Families and their implementations:
 * ``posegraph``: ``torch`` (sparse Gauss-Newton/LM in torch), ``ceres`` (native Ceres core),
   ``pypose`` (PyPose's LM, the paper's optimiser; a reference for small graphs).
 
-``SLC2_BACKEND=torch`` hides the native module everywhere (every family falls back to ``torch``).
+``SLC2_BACKEND=torch`` hides the native module everywhere (every family falls back to ``torch``); unset,
+empty or ``auto`` is the default choice, any other value is an error naming the variable.
+Tensors on devices other than cpu and cuda (mps, xpu, ...) always use the ``torch`` twin.
+``SLC2_NUM_THREADS=N`` (N >= 1) caps the OpenMP threads of every CPU kernel; unset, the kernels follow
+``torch.get_num_threads()`` (:func:`num_threads`, the one place they take it from).
 ``SLC2_NATIVE_DIR=DIR`` loads ``_native*.so`` from a CMake build folder instead of the installed package
 (for developing the kernels without reinstalling).
 """
@@ -41,8 +45,33 @@ class NativeStatus:
         return self.module is not None
 
 
+_BACKEND_VALUES = ("", "auto", "torch")
+
+
 def _forced_torch() -> bool:
-    return os.environ.get("SLC2_BACKEND", "").strip().lower() == "torch"
+    value = os.environ.get("SLC2_BACKEND", "").strip().lower()
+    if value not in _BACKEND_VALUES:
+        raise ValueError(f"SLC2_BACKEND: unknown value {value!r} (allowed: torch, auto, or unset)")
+    return value == "torch"
+
+
+def num_threads() -> int:
+    """Threads for the CPU kernels: ``SLC2_NUM_THREADS`` if set (an int >= 1), else ``torch.get_num_threads()``.
+
+    Read at every call (cheap), so a test or the SLAM can change either between calls.
+    """
+    raw = os.environ.get("SLC2_NUM_THREADS", "").strip()
+    if raw:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"SLC2_NUM_THREADS: expected an integer >= 1, got {raw!r}")
+        return n
+    import torch
+
+    return torch.get_num_threads()
 
 
 def _load_from_dir(path: str) -> ModuleType:
@@ -93,10 +122,25 @@ def _torch_cuda() -> bool:
     return torch.cuda.is_available()
 
 
+@functools.lru_cache(maxsize=None)
 def cuda_usable() -> bool:
-    """A CUDA build of the native module and a CUDA device torch can use."""
+    """A CUDA build of the native module, a CUDA device torch can use, and a kernel of the module that ran.
+
+    Probed once per process (device count and a one-element launch, ``_native.cuda_probe``): a driver older
+    than the module's CUDA runtime then falls back to the torch twin with one warning.
+    """
     st = native()
-    return st.loaded and bool(st.features.get("cuda")) and _torch_cuda()
+    if not (st.loaded and bool(st.features.get("cuda")) and _torch_cuda()):
+        return False
+    why = st.module.cuda_probe()
+    if why:
+        warnings.warn(
+            f"slc2: the native CUDA kernels cannot run here ({why}); using the torch twins on CUDA tensors",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    return True
 
 
 def _pypose_available() -> bool:
@@ -122,10 +166,12 @@ def available(family: str) -> list[str]:
 
 
 def default(family: str, device: str = "cpu") -> str:
-    """The implementation used for ``family`` on tensors of ``device`` ("cpu" or "cuda")."""
+    """The implementation used for ``family`` on tensors of ``device`` ("cpu", "cuda"; any other: torch)."""
     impls = available(family)
     if family == "posegraph":
         return "ceres" if "ceres" in impls else "torch"
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        return "torch"
     if device.startswith("cuda"):
         return "cuda" if "cuda" in impls else "torch"
     return "cpu" if "cpu" in impls else "torch"
@@ -172,5 +218,7 @@ def report() -> dict:
             "error": st.error,
             "features": st.features,
         },
+        "threads": num_threads(),
+        "threads_source": "SLC2_NUM_THREADS" if os.environ.get("SLC2_NUM_THREADS", "").strip() else "torch",
         "backends": {f: {"available": available(f), "default": default(f, dev)} for f in FAMILIES},
     }

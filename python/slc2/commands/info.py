@@ -22,6 +22,7 @@ def run(args) -> int:
     print(f"slc2 {rep['version']} (Python {rep['python']})")
     t = rep["torch"]
     print(f"torch {t['version']} on {t['device']} ({t['num_threads']} threads)")
+    print(f"CPU kernels: {rep['threads']} threads (from {rep['threads_source']})")
     if nat["loaded"]:
         f = nat["features"]
         print(f"native module: {nat['path']}")

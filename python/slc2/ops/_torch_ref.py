@@ -147,26 +147,24 @@ def raysample_pixel_rays(
 
 
 def raysample_depth_samples(
-    depth: torch.Tensor,
-    seed: int | None,
-    n_uniform: int,
-    n_surface: int,
-    near: float,
-    far: float,
-    surface_range: float,
+    depth: torch.Tensor, seed: int | None, sampling, jitter: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Sorted depth-guided samples ``t [N, n_uniform + n_surface]`` of per-ray depth ``[N]``.
 
+    ``sampling``: a ``slc2.ops.raysample.DepthSampling`` (its ``perturb`` is not read: ``seed`` decides).
     ``seed``: the jitter seed (:func:`raysample_jitter`), or None for bin centres; see
-    ``slc2.ops.raysample.depth_guided_samples`` for the sampling rule.
+    ``slc2.ops.raysample.depth_guided_samples`` for the sampling rule. ``jitter`` ``[N, S]`` in ``[0, 1)``
+    overrides both (the benchmarks pass ``torch.rand`` draws, as a user of plain torch would).
     """
+    n_uniform, n_surface = sampling.n_uniform, sampling.n_surface
+    near, far, surface_range = sampling.near, sampling.far, sampling.surface_range
     n = depth.shape[0]
     near_t, far_t, range_t, one, nu_t, ns_t = _raysample_scalars(
         depth, near, far, surface_range, 1.0, max(n_uniform, 1), max(n_surface, 1)
     )
-    if seed is None:
+    if jitter is None and seed is None:
         jitter = torch.full((n, n_uniform + n_surface), 0.5, dtype=depth.dtype, device=depth.device)
-    else:
+    elif jitter is None:
         jitter = raysample_jitter(n, n_uniform + n_surface, seed, depth.dtype, depth.device)
     valid = torch.isfinite(depth) & (depth > 0) & (depth <= far_t)
     span_u = far_t - near_t
@@ -192,13 +190,11 @@ def raysample_rays_and_samples(
     c2w: torch.Tensor,
     depth: torch.Tensor,
     seed: int | None,
-    n_uniform: int,
-    n_surface: int,
-    near: float,
-    far: float,
-    surface_range: float,
+    sampling,
+    jitter: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The fused step: ``origins [N, 3]``, ``dirs [N, 3]``, ``t [N, S]``, ``points [N, S, 3]``."""
+    """The fused step: ``origins [N, 3]``, ``dirs [N, 3]``, ``t [N, S]``, ``points [N, S, 3]`` (arguments as
+    :func:`raysample_depth_samples`)."""
     origins, dirs = raysample_pixel_rays(pixels, intrinsics, c2w)
-    t = raysample_depth_samples(depth, seed, n_uniform, n_surface, near, far, surface_range)
+    t = raysample_depth_samples(depth, seed, sampling, jitter)
     return origins, dirs, t, raysample_sample_points(origins, dirs, t)

@@ -27,12 +27,16 @@ Convention (level ``l = 0 .. L-1``, all in float32 exactly as below)::
   ``scale_l`` is an integer (``floor(scale_l + 0.5) + 1 = res_l``). We keep tcnn's numbers rather than
   "fixing" them: the extra vertex of a dense level wraps into the next row through ``% size_l``, as in
   tcnn, which stays in bounds and only shares a few boundary codes.
-* Out-of-range policy: ``x`` is clamped to ``[0, 1]`` per coordinate before encoding, so a point outside
-  the scene bounds reads the codes of the nearest boundary point, and its ``dL/dx`` is zero along every
-  clamped axis (the gradient of the clamp; it passes at exactly 0 and 1). Every row index is reduced
-  ``% size_l``, so no input can read or write outside the table. Non-finite ``x`` is rejected with a
-  ``ValueError`` (``check_finite=False`` skips the check; the kernels then read NaN as 0, never out of
-  bounds).
+* Out-of-range policy (decided per op): **encoding clamps, reading masks, validation is the caller's**.
+  ``x`` is clamped to ``[0, 1]`` per coordinate before encoding, so a point outside the scene bounds reads
+  the codes of the nearest boundary point, and its ``dL/dx`` is zero along every clamped axis (the gradient
+  of the clamp; it passes at exactly 0 and 1): sample points of a ray that leaves the bounds are legitimate
+  and must not abort mapping. NaN reads as 0 (never out of bounds: every row index is reduced ``% size_l``,
+  so no input can read or write outside the table). :meth:`HashGrid.read` (loop closure) returns an
+  ``in_bounds`` mask beside the codes so the caller can drop clamped or non-finite points.
+  ``check_finite=True`` rejects NaN/inf in ``x`` with a ``ValueError``; it is off by default because the
+  check costs a reduction and, on CUDA, a host sync per call: the SLAM validates its inputs once per frame
+  (finite poses and depth; :func:`slc2.ops.raysample.depth_guided_samples` masks bad depth itself).
 
 Backends (``slc2._backend``): ``cpu`` (OpenMP, levels outermost, backward partitioned by level without
 atomics), ``cuda`` (one launch over points x levels, fp32 atomic backward) and ``torch`` (the pure-torch twin
@@ -51,6 +55,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from .. import _backend
+from . import _dispatch
 from . import _torch_ref
 
 __all__ = [
@@ -58,6 +63,7 @@ __all__ = [
     "HashGridConfig",
     "LevelLayout",
     "hash_encode",
+    "in_bounds",
     "level_layout",
     "level_params",
 ]
@@ -189,12 +195,21 @@ def level_params(params: torch.Tensor, cfg: HashGridConfig, level: int) -> torch
 # ---- dispatch -------------------------------------------------------------------------------------------
 
 
-def _check_inputs(x: torch.Tensor, params: torch.Tensor, cfg: HashGridConfig, impl: str, check_finite: bool):
+@torch.compiler.assume_constant_result
+def _cfg_levels(cfg: HashGridConfig) -> tuple:
+    """``(n_entries, scale, resolution, offset, size)`` of ``cfg`` as Python tuples: computed with numpy, so
+    traced code takes it as a constant (:func:`level_layout` is cached)."""
     lay = level_layout(cfg)
+    lv = _Levels.of(lay)
+    return (lay.n_entries, lv.scale, lv.resolution, lv.offset, lv.size)
+
+
+def _check_inputs(x: torch.Tensor, params: torch.Tensor, cfg: HashGridConfig, impl: str, check_finite: bool):
+    n_entries = _cfg_levels(cfg)[0]
     if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.shape[1] != 3:
         got = list(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
         raise ValueError(f"x: expected a tensor of shape [N, 3], got {got}")
-    want_p = [lay.n_entries, cfg.features_per_level]
+    want_p = [n_entries, cfg.features_per_level]
     if not isinstance(params, torch.Tensor) or list(params.shape) != want_p:
         got = list(params.shape) if isinstance(params, torch.Tensor) else type(params).__name__
         raise ValueError(f"params: expected a tensor of shape {want_p} for this HashGridConfig, got {got}")
@@ -221,64 +236,169 @@ def _check_inputs(x: torch.Tensor, params: torch.Tensor, cfg: HashGridConfig, im
         raise ValueError("x: contains NaN or inf; points must be finite (normalised to [0, 1])")
 
 
-def _layout_args(lay: LevelLayout) -> tuple:
-    return (lay.scale, lay.resolution, lay.offset, lay.size)
+@dataclass(frozen=True)
+class _Levels:
+    """The per-level arrays the kernels take, for all levels of a layout or a subset (as Python lists, which
+    is what a ``torch.library`` op can carry)."""
 
-
-class _HashEncodeNative(torch.autograd.Function):
-    """Native forward/backward (``cpu`` or ``cuda``); gradients for ``x`` and ``params``."""
+    scale: tuple
+    resolution: tuple
+    offset: tuple
+    size: tuple
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, params: torch.Tensor, cfg: HashGridConfig, impl: str) -> torch.Tensor:
-        lay = level_layout(cfg)
-        nat = _backend.native_module()
-        out = x.new_empty((x.shape[0], cfg.n_output_dims))
-        if impl == "cpu":
-            nat.hashgrid_forward(x.detach().numpy(), params.detach().numpy(), *_layout_args(lay), out.numpy())
-        else:
-            with torch.cuda.device(x.device):
-                nat.hashgrid_forward_cuda(
-                    x.data_ptr(), x.shape[0], params.data_ptr(), lay.n_entries, cfg.features_per_level,
-                    *_layout_args(lay), out.data_ptr(), torch.cuda.current_stream(x.device).cuda_stream,
-                )
-        ctx.save_for_backward(x, params)
-        ctx.cfg, ctx.impl = cfg, impl
-        return out
+    def of(lay: LevelLayout, levels=None) -> "_Levels":
+        idx = range(len(lay.scale)) if levels is None else levels
+        return _Levels(
+            tuple(float(lay.scale[i]) for i in idx),
+            tuple(int(lay.resolution[i]) for i in idx),
+            tuple(int(lay.offset[i]) for i in idx),
+            tuple(int(lay.size[i]) for i in idx),
+        )
+
+    def arrays(self) -> tuple:
+        return (
+            np.asarray(self.scale, np.float32),
+            np.asarray(self.resolution, np.uint32),
+            np.asarray(self.offset, np.uint32),
+            np.asarray(self.size, np.uint32),
+        )
+
+    def hashed(self) -> list[bool]:
+        # tcnn's rule, as level_layout computes it (res^3 clamped against int64 overflow, see there)
+        return [min(r, 2**11) ** 3 > s for r, s in zip(self.resolution, self.size)]
+
+
+def _native_forward(x: torch.Tensor, params: torch.Tensor, lv: _Levels) -> torch.Tensor:
+    """``[N, L'*F]`` codes of the levels in ``lv`` (native kernel on ``x``'s device)."""
+    nat = _backend.native_module()
+    x, params = x.detach(), params.detach()
+    out = x.new_empty((x.shape[0], len(lv.scale) * params.shape[1]))
+    if x.device.type == "cpu":
+        nat.hashgrid_forward(x.numpy(), params.numpy(), *lv.arrays(), out.numpy(), _backend.num_threads())
+    else:
+        with torch.cuda.device(x.device):
+            nat.hashgrid_forward_cuda(
+                x.data_ptr(), x.shape[0], params.data_ptr(), params.shape[0], params.shape[1], *lv.arrays(),
+                out.data_ptr(), torch.cuda.current_stream(x.device).cuda_stream,
+            )
+    return out
+
+
+def _native_backward(x, params, grad_out, lv: _Levels, want_x: bool, grad_params, touched):
+    """dL/dx ``[N, 3]`` (or None unless ``want_x``); adds dL/dparams into ``grad_params`` ``[E, F]`` and marks
+    ``touched`` ``[E]`` uint8 (either may be None)."""
+    nat = _backend.native_module()
+    x, params = x.detach(), params.detach()
+    grad_out = grad_out.detach().to(torch.float32).contiguous()
+    if x.device.type == "cpu":
+        grad_x = x.new_empty(x.shape) if want_x else None
+        as_np = lambda t: None if t is None else t.numpy()  # noqa: E731
+        nat.hashgrid_backward(
+            x.numpy(), params.numpy(), grad_out.numpy(), *lv.arrays(), as_np(grad_params), as_np(grad_x),
+            as_np(touched), _backend.num_threads(),
+        )
+        return grad_x
+    grad_x = torch.zeros_like(x) if want_x else None
+    ptr = lambda t: 0 if t is None else t.data_ptr()  # noqa: E731
+    with torch.cuda.device(x.device):
+        nat.hashgrid_backward_cuda(
+            x.data_ptr(), x.shape[0], params.data_ptr(), params.shape[0], params.shape[1], grad_out.data_ptr(),
+            *lv.arrays(), ptr(grad_params), ptr(grad_x), ptr(touched), torch.cuda.current_stream(x.device).cuda_stream,
+        )
+    return grad_x
+
+
+# ---- torch.library ops: functional, traceable by torch.compile (the .so stays free of torch) --------------
+
+
+@torch.library.custom_op("slc2::hash_encode", mutates_args=())
+def _hash_encode_op(
+    x: torch.Tensor, params: torch.Tensor, scale: list[float], resolution: list[int], offset: list[int],
+    size: list[int],
+) -> torch.Tensor:
+    """Native forward ``[N, 3] x [E, F] -> [N, L*F]`` (cpu or cuda by the tensors' device)."""
+    return _native_forward(x, params, _Levels(tuple(scale), tuple(resolution), tuple(offset), tuple(size)))
+
+
+@_hash_encode_op.register_fake
+def _(x, params, scale, resolution, offset, size):
+    return x.new_empty((x.shape[0], len(scale) * params.shape[1]))
+
+
+@torch.library.custom_op("slc2::hash_encode_backward", mutates_args=())
+def _hash_encode_backward_op(
+    x: torch.Tensor, params: torch.Tensor, grad_out: torch.Tensor, scale: list[float], resolution: list[int],
+    offset: list[int], size: list[int], want_x: bool, want_params: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(dL/dx [N, 3], dL/dparams [E, F])``; an unwanted one comes back empty (``[0, 3]`` / ``[0, F]``)."""
+    lv = _Levels(tuple(scale), tuple(resolution), tuple(offset), tuple(size))
+    grad_params = torch.zeros_like(params) if want_params else params.new_empty((0, params.shape[1]))
+    grad_x = _native_backward(x, params, grad_out, lv, want_x, grad_params if want_params else None, None)
+    return (grad_x if want_x else x.new_empty((0, 3))), grad_params
+
+
+@_hash_encode_backward_op.register_fake
+def _(x, params, grad_out, scale, resolution, offset, size, want_x, want_params):
+    gx = x.new_empty(x.shape) if want_x else x.new_empty((0, 3))
+    gp = params.new_empty(params.shape) if want_params else params.new_empty((0, params.shape[1]))
+    return gx, gp
+
+
+def _hash_encode_setup(ctx, inputs, output):
+    x, params, *layout = inputs
+    ctx.save_for_backward(x, params)
+    ctx.layout = layout
+
+
+def _hash_encode_grad(ctx, grad_out):
+    x, params = ctx.saved_tensors
+    want_x, want_p = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    gx, gp = torch.ops.slc2.hash_encode_backward(x, params, grad_out, *ctx.layout, want_x, want_p)
+    return (gx if want_x else None), (gp if want_p else None), None, None, None, None
+
+
+_hash_encode_op.register_autograd(_hash_encode_grad, setup_context=_hash_encode_setup)
+
+
+class _HashEncodeAccum(torch.autograd.Function):
+    """Native encode whose backward adds dL/dparams straight into ``param.grad`` (allocated once, zeroed by
+    the optimiser) and marks the touched rows, instead of returning a fresh dense ``[E, F]`` gradient for
+    autograd to add. Eager only (the write into ``.grad`` is a side effect torch.compile cannot trace);
+    :class:`HashGrid` falls back to the functional op while compiling."""
+
+    @staticmethod
+    def forward(ctx, x, param, lv: _Levels, touched):
+        ctx.save_for_backward(x)
+        ctx.param, ctx.lv, ctx.touched = param, lv, touched
+        return _native_forward(x, param.detach(), lv)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_out: torch.Tensor):
-        x, params = ctx.saved_tensors
-        cfg, impl = ctx.cfg, ctx.impl
-        lay = level_layout(cfg)
-        nat = _backend.native_module()
-        grad_out = grad_out.to(torch.float32).contiguous()
-        want_x, want_p = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        # Tracking with a frozen map asks for dL/dx only; the table scatter is then skipped entirely.
-        grad_params = torch.zeros_like(params) if want_p else None
-        if impl == "cpu":
-            grad_x = x.new_empty(x.shape) if want_x else None
-            nat.hashgrid_backward(
-                x.detach().numpy(), params.detach().numpy(), grad_out.numpy(), *_layout_args(lay),
-                None if grad_params is None else grad_params.numpy(), None if grad_x is None else grad_x.numpy(),
-            )
-        else:
-            grad_x = torch.zeros_like(x) if want_x else None
-            with torch.cuda.device(x.device):
-                nat.hashgrid_backward_cuda(
-                    x.data_ptr(), x.shape[0], params.data_ptr(), lay.n_entries, cfg.features_per_level,
-                    grad_out.data_ptr(), *_layout_args(lay), 0 if grad_params is None else grad_params.data_ptr(),
-                    0 if grad_x is None else grad_x.data_ptr(), torch.cuda.current_stream(x.device).cuda_stream,
-                )
-        return grad_x, grad_params, None, None
+    def backward(ctx, grad_out):
+        (x,) = ctx.saved_tensors
+        param = ctx.param
+        grad = param.grad
+        if grad is None:
+            grad = param.grad = torch.zeros_like(param)
+        grad_x = _native_backward(x, param.detach(), grad_out, ctx.lv, ctx.needs_input_grad[0], grad, ctx.touched)
+        return grad_x, None, None, None
 
 
-def _torch_encode(x: torch.Tensor, params: torch.Tensor, cfg: HashGridConfig) -> torch.Tensor:
-    lay = level_layout(cfg)
+def _torch_encode(x: torch.Tensor, params: torch.Tensor, lv: _Levels) -> torch.Tensor:
     return _torch_ref.hashgrid_forward(
-        x, params, torch.from_numpy(lay.scale.copy()), lay.resolution.tolist(), lay.offset.tolist(),
-        lay.size.tolist(), lay.hashed.tolist(),
+        x, params, torch.tensor(lv.scale, dtype=torch.float32), list(lv.resolution), list(lv.offset),
+        list(lv.size), lv.hashed(),
     )
+
+
+def _resolve(x, params, cfg: HashGridConfig, backend: str | None, check_finite: bool) -> str:
+    if not isinstance(cfg, HashGridConfig):
+        raise TypeError(f"cfg: expected a HashGridConfig, got {type(cfg).__name__}")
+    device = x.device.type if isinstance(x, torch.Tensor) else "cpu"
+    impl = _dispatch.resolve("hashgrid", backend, device)
+    _check_inputs(x, params, cfg, impl, check_finite)
+    return impl
 
 
 def hash_encode(
@@ -286,9 +406,15 @@ def hash_encode(
     params: torch.Tensor,
     cfg: HashGridConfig,
     backend: str | None = None,
-    check_finite: bool = True,
+    check_finite: bool = False,
 ) -> torch.Tensor:
     """Encode points with the multi-resolution hash grid; differentiable w.r.t. ``x`` and ``params``.
+
+    The native path is the ``torch.library`` op ``torch.ops.slc2.hash_encode`` (with a fake kernel and an
+    autograd formula), so ``torch.compile(fullgraph=True)`` traces through it. Gradients are functional:
+    a ``params`` that requires grad gets a dense ``[E, F]`` gradient per backward (use :class:`HashGrid`,
+    which accumulates in place, for mapping); a ``params`` that does not (tracking with a frozen map) costs
+    no table gradient at all.
 
     Args:
         x: ``[N, 3]`` points normalised to ``[0, 1]`` by the scene bounds (clamped, see the module docstring).
@@ -296,31 +422,59 @@ def hash_encode(
         cfg: the grid configuration.
         backend: ``"cpu"``, ``"cuda"``, ``"torch"`` or None / ``"auto"`` for the default on ``x``'s device.
             The native backends take float32; ``"torch"`` also float64.
-        check_finite: reject NaN/inf in ``x`` (costs one reduction, and a device sync on CUDA).
+        check_finite: reject NaN/inf in ``x`` here (one reduction, and a host sync on CUDA). Off by default:
+            the caller validates once per frame (see the module docstring's out-of-range policy).
 
     Returns:
         ``[N, L*F]`` features in ``x``'s dtype; column ``l*F + f`` is feature ``f`` of level ``l``.
     """
-    if not isinstance(cfg, HashGridConfig):
-        raise TypeError(f"cfg: expected a HashGridConfig, got {type(cfg).__name__}")
-    device = x.device.type if isinstance(x, torch.Tensor) else "cpu"
-    impl = _backend.resolve("hashgrid", backend, device)
-    _check_inputs(x, params, cfg, impl, check_finite)
+    impl = _resolve(x, params, cfg, backend, check_finite)
     x = x.contiguous()
     params = params.contiguous()
+    _, *arrays = _cfg_levels(cfg)
     if impl == "torch":
-        return _torch_encode(x, params, cfg)
-    return _HashEncodeNative.apply(x, params, cfg, impl)
+        return _torch_encode(x, params, _Levels(*arrays))
+    return torch.ops.slc2.hash_encode(x, params, *(list(a) for a in arrays))
+
+
+def in_bounds(x: torch.Tensor) -> torch.Tensor:
+    """``[N]`` bool: the point ``x`` ``[N, 3]`` is finite and inside ``[0, 1]^3`` (boundary included)."""
+    return ((x >= 0) & (x <= 1)).all(dim=1)  # NaN fails both comparisons
+
+
+def _check_levels(levels, n_levels: int) -> list[int] | None:
+    if levels is None:
+        return None
+    try:
+        out = [int(v) for v in levels]
+    except (TypeError, ValueError):
+        raise ValueError(f"levels: expected a sequence of level indices, got {levels!r}") from None
+    if not out or len(set(out)) != len(out) or not all(0 <= v < n_levels for v in out):
+        raise ValueError(f"levels: expected distinct indices in [0, {n_levels}), got {levels!r}")
+    return out
 
 
 class HashGrid(nn.Module):
     """A trainable multi-resolution hash grid: ``[N, 3]`` points in ``[0, 1]`` -> ``[N, L*F]`` features.
 
+    Calls the SLAM makes:
+
+    * mapping: ``grid(x)`` -- differentiable w.r.t. ``x`` and the table. With a native backend the table
+      gradient is added in place into ``grid.params.grad`` (allocated once) and the rows written are marked
+      in ``grid.touched`` ``[E]`` uint8, which :class:`slc2.ops.table_adam.TableAdam` consumes (it updates
+      and re-zeroes only those rows). Because the gradient bypasses autograd's accumulation,
+      ``torch.autograd.grad(..., grid.params)`` needs ``accumulate_grad=False``.
+    * tracking: ``grid(x, table_grad=False)`` -- dL/dx only; the table is read as a constant and no table
+      gradient is computed at all. (Running with ``grid.params.requires_grad_(False)`` does the same.)
+    * loop closure: ``grid.read(x, levels)`` -- no-grad codes plus an in-bounds mask.
+
     Args:
         cfg: the grid configuration (defaults: 16 levels x 2 features, 2^16 rows, base resolution 16).
         backend: fixed backend, or None to pick the default for the input's device at each call.
         init_scale: parameters start uniform in ``[-init_scale, init_scale]`` (tcnn's 1e-4).
-        check_finite: see :func:`hash_encode`.
+        check_finite: see :func:`hash_encode` (off: the SLAM validates once per frame).
+        accumulate_grad: native backward adds into ``params.grad`` in place (see above); False returns a
+            dense gradient through autograd like :func:`hash_encode`.
     """
 
     def __init__(
@@ -328,15 +482,19 @@ class HashGrid(nn.Module):
         cfg: HashGridConfig | None = None,
         backend: str | None = None,
         init_scale: float = 1e-4,
-        check_finite: bool = True,
+        check_finite: bool = False,
+        accumulate_grad: bool = True,
     ) -> None:
         super().__init__()
         self.cfg = cfg if cfg is not None else HashGridConfig()
         self.backend = backend
         self.check_finite = check_finite
+        self.accumulate_grad = accumulate_grad
         lay = level_layout(self.cfg)
         self.params = nn.Parameter(torch.empty(lay.n_entries, self.cfg.features_per_level))
         nn.init.uniform_(self.params, -init_scale, init_scale)
+        # Rows the native backward wrote to since the last TableAdam step (not saved with the model).
+        self.register_buffer("touched", torch.zeros(lay.n_entries, dtype=torch.uint8), persistent=False)
 
     @property
     def n_output_dims(self) -> int:
@@ -350,9 +508,39 @@ class HashGrid(nn.Module):
         """The ``[size_l, F]`` codes of one level (a view of the parameters)."""
         return level_params(self.params, self.cfg, level)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``x`` ``[N, 3]`` in ``[0, 1]`` -> ``[N, L*F]``."""
-        return hash_encode(x, self.params, self.cfg, backend=self.backend, check_finite=self.check_finite)
+    def forward(self, x: torch.Tensor, table_grad: bool = True) -> torch.Tensor:
+        """``x`` ``[N, 3]`` in ``[0, 1]`` -> ``[N, L*F]``; ``table_grad=False`` freezes the table (tracking)."""
+        params = self.params if table_grad else self.params.detach()
+        impl = _resolve(x, params, self.cfg, self.backend, self.check_finite)
+        if (
+            impl == "torch"
+            or not self.accumulate_grad
+            or not (params.requires_grad and torch.is_grad_enabled())
+            or torch.compiler.is_compiling()
+        ):
+            return hash_encode(x, params, self.cfg, backend=impl)
+        return _HashEncodeAccum.apply(x.contiguous(), params, _Levels.of(self.layout), self.touched)
+
+    @torch.no_grad()
+    def read(self, x: torch.Tensor, levels=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Codes of arbitrary points without gradient (loop closure), optionally for a subset of levels.
+
+        Args:
+            x: ``[N, 3]`` points, normalised like :meth:`forward`'s; any values (clamped for the lookup).
+            levels: level indices (distinct, in ``[0, L)``) in the column order wanted, or None for all.
+
+        Returns:
+            ``codes [N, len(levels) * F]`` (column ``k*F + f`` is feature ``f`` of ``levels[k]``) and
+            ``in_bounds [N]`` bool: False where ``x`` had a coordinate outside ``[0, 1]`` or non-finite; those
+            rows hold the clamped lookup (NaN read as 0) and should be dropped by the caller.
+        """
+        lv_idx = _check_levels(levels, self.cfg.n_levels)
+        params = self.params.detach()
+        impl = _resolve(x, params, self.cfg, self.backend, False)
+        x = x.detach().contiguous()
+        lv = _Levels.of(self.layout, lv_idx)
+        codes = _torch_encode(x, params, lv) if impl == "torch" else _native_forward(x, params, lv)
+        return codes, in_bounds(x)
 
     def extra_repr(self) -> str:
         c = self.cfg

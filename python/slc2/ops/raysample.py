@@ -16,15 +16,24 @@ the native kernels of ``csrc/raysample``, "torch" the pure-torch twin in :mod:`s
 gradients come from autograd). The native forward comes with an analytic backward to the pose (a native
 kernel on the CPU, a few torch ops on CUDA), so tracking can differentiate through it; intrinsics, pixels
 and depth get no gradient.
-Unperturbed results of every backend agree bit for bit. With ``perturb=True`` each call draws one seed from
-``generator`` (``torch.randint(0, 2**62, (1,))``) and every backend derives the same jitter from it with one
-counter-based hash (:func:`slc2.ops._torch_ref.raysample_jitter`, ``csrc/raysample/raysample.h``), computed
-inside the kernels; so backends agree bit for bit given the generator state too.
+Unperturbed results of every backend agree bit for bit. With ``DepthSampling(perturb=True)`` the jitter is
+a counter-based hash of one integer ``seed`` (:func:`slc2.ops._torch_ref.raysample_jitter`,
+``csrc/raysample/raysample.h``), computed inside the kernels, so backends agree bit for bit given the seed.
+Pass ``seed=`` explicitly (the SLAM owns a counter: no host sync); without it one seed is drawn from
+``generator`` (``torch.randint(0, 2**62, (1,))``, which on CUDA reads a device value back: a sync per call).
+
+Bad depth is masked, never rejected: 0, negative, NaN, +-inf or beyond ``far`` means "no surface" and the
+ray gets uniform samples only (see :func:`depth_guided_samples`), so a depth map with holes needs no
+cleaning and no per-call check (which would sync on CUDA).
+
+The native fused op is registered as ``torch.ops.slc2.rays_and_samples`` (fake kernel and autograd formula
+included) and the sampler as ``torch.ops.slc2.depth_samples``, so ``torch.compile(fullgraph=True)`` traces
+through both.
 
 Example::
 
-    rays = rays_and_samples(pix, K, c2w, depth_at_pix, n_uniform=32, n_surface=11, near=0.0, far=5.0,
-                            surface_range=0.1, perturb=True, generator=g)
+    sampling = DepthSampling(n_uniform=32, n_surface=11, near=0.0, far=5.0, surface_range=0.1, perturb=True)
+    rays = rays_and_samples(pix, K, c2w, depth_at_pix, sampling, seed=frame_id * 1000 + it)
     sdf, rgb = field(rays.points)            # [N, 43, 3]; gradients reach c2w through rays.points
 """
 
@@ -37,6 +46,7 @@ from typing import Any, NamedTuple
 import torch
 
 from .. import _backend
+from . import _dispatch
 from ..geometry.camera import intrinsics_params
 from . import _torch_ref
 
@@ -73,17 +83,13 @@ class DepthSampling:
 
     def __post_init__(self) -> None:
         _check_sampling(self.n_uniform, self.n_surface, self.near, self.far, self.surface_range)
+        if not isinstance(self.perturb, bool):
+            raise ValueError(f"DepthSampling.perturb: expected a bool, got {self.perturb!r}")
 
-    def kwargs(self) -> dict:
-        """The keyword arguments of :func:`depth_guided_samples` / :func:`rays_and_samples`."""
-        return dict(
-            n_uniform=self.n_uniform,
-            n_surface=self.n_surface,
-            near=self.near,
-            far=self.far,
-            surface_range=self.surface_range,
-            perturb=self.perturb,
-        )
+    @property
+    def n_samples(self) -> int:
+        """Samples per ray, ``n_uniform + n_surface``."""
+        return self.n_uniform + self.n_surface
 
 
 class RaySamples(NamedTuple):
@@ -168,10 +174,20 @@ def _check_pixels(pixels: Any, image_size: Any, dtype: torch.dtype, device: torc
     return pixels.detach().to(dtype).contiguous()
 
 
+def _intrinsics(K: Any) -> tuple[float, float, float, float]:
+    """``(fx, fy, cx, cy)``; a tuple of 4 numbers takes a short path that torch.compile can trace (the general
+    parser, :func:`slc2.geometry.camera.intrinsics_params`, goes through numpy)."""
+    if isinstance(K, tuple) and len(K) == 4 and all(type(v) in (float, int) for v in K):
+        fx, fy, cx, cy = (float(v) for v in K)
+        if all(math.isfinite(v) for v in K) and fx > 0.0 and fy > 0.0:
+            return fx, fy, cx, cy
+    return intrinsics_params(K)
+
+
 def _check_rays(pixels: Any, K: Any, c2w: Any, image_size: Any):
     """The checked ``(pose [P, 3, 4], (fx, fy, cx, cy), pixels [N, 2])`` of a ray batch, ``P`` 1 or ``N``."""
     pose = _check_pose(c2w)
-    intr = intrinsics_params(K)
+    intr = _intrinsics(K)
     pix = _check_pixels(pixels, image_size, pose.dtype, pose.device)
     if pose.shape[0] not in (1, pix.shape[0]):
         raise ValueError(f"c2w: expected 1 pose or one per ray ({pix.shape[0]}), got {pose.shape[0]}")
@@ -191,7 +207,7 @@ def _check_depth(depth: Any, n: int | None, dtype: torch.dtype | None, device: t
 
 
 def _impl(backend: str | None, device: torch.device) -> str:
-    impl = _backend.resolve("raysample", backend, device.type)
+    impl = _dispatch.resolve("raysample", backend, device.type)
     if impl == "cuda" and device.type != "cuda":
         raise ValueError(f"backend: 'cuda' needs CUDA tensors, got tensors on {device}")
     if impl == "cpu" and device.type != "cpu":
@@ -199,11 +215,24 @@ def _impl(backend: str | None, device: torch.device) -> str:
     return impl
 
 
-def _draw_seed(perturb: bool, generator: torch.Generator | None, device: torch.device) -> int | None:
-    # One draw per call instead of an [N, S] torch.rand: the kernels hash (seed, ray, slot) into the jitter,
-    # which is cheaper than the draw was, and every backend gets the same jitter from the same seed.
-    if not perturb:
+def _check_sampling_obj(sampling: Any) -> "DepthSampling":
+    if not isinstance(sampling, DepthSampling):
+        raise TypeError(f"sampling: expected a DepthSampling, got {type(sampling).__name__}")
+    return sampling
+
+
+def _seed_for(sampling: "DepthSampling", seed: Any, generator: torch.Generator | None, device: torch.device):
+    """The jitter seed of a call: None without perturbation, the caller's ``seed``, or one drawn from
+    ``generator`` (the only case that syncs on CUDA)."""
+    if seed is not None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+            raise ValueError(f"seed: expected an int in [0, 2**63), got {seed!r}")
+        if not sampling.perturb:
+            raise ValueError("seed: given, but sampling.perturb is False (the seed only drives the jitter)")
+        return seed
+    if not sampling.perturb:
         return None
+    # One draw per call instead of an [N, S] torch.rand: the kernels hash (seed, ray, slot) into the jitter.
     return int(torch.randint(0, 2**62, (1,), generator=generator, device=device).item())
 
 
@@ -227,7 +256,8 @@ def _pose_grad(impl, pixels, intr, n_poses, grad_o, grad_d, t=None, grad_p=None)
     if impl == "cpu":
         as_np = lambda g: None if g is None else g.detach().contiguous().numpy()  # noqa: E731
         grad = _native().raysample_pose_grad_cpu(
-            pixels.numpy(), *intr, n_poses, as_np(t), as_np(grad_o), as_np(grad_d), as_np(grad_p)
+            pixels.numpy(), *intr, n_poses, as_np(t), as_np(grad_o), as_np(grad_d), as_np(grad_p),
+            _backend.num_threads(),
         )
         return torch.from_numpy(grad)
     n = pixels.shape[0]
@@ -252,7 +282,7 @@ def _pose_grad(impl, pixels, intr, n_poses, grad_o, grad_d, t=None, grad_p=None)
 def _native_pixel_rays(impl: str, pixels: torch.Tensor, intr, c2w: torch.Tensor):
     n = pixels.shape[0]
     if impl == "cpu":
-        o, d = _native().raysample_pixel_rays_cpu(pixels.numpy(), *intr, c2w.numpy())
+        o, d = _native().raysample_pixel_rays_cpu(pixels.numpy(), *intr, c2w.numpy(), _backend.num_threads())
         return torch.from_numpy(o), torch.from_numpy(d)
     o = torch.empty((n, 3), dtype=c2w.dtype, device=c2w.device)
     d = torch.empty_like(o)
@@ -266,7 +296,7 @@ def _native_pixel_rays(impl: str, pixels: torch.Tensor, intr, c2w: torch.Tensor)
 
 def _native_depth_samples(impl: str, depth: torch.Tensor, seed, nu: int, ns: int, near, far, rng):
     if impl == "cpu":
-        t = _native().raysample_depth_samples_cpu(depth.numpy(), seed, nu, ns, near, far, rng)
+        t = _native().raysample_depth_samples_cpu(depth.numpy(), seed, nu, ns, near, far, rng, _backend.num_threads())
         return torch.from_numpy(t)
     t = torch.empty((depth.shape[0], nu + ns), dtype=depth.dtype, device=depth.device)
     with torch.cuda.device(depth.device):
@@ -280,7 +310,7 @@ def _native_fused(impl: str, pixels, intr, c2w, depth, seed, nu, ns, near, far, 
     n, s = pixels.shape[0], nu + ns
     if impl == "cpu":
         out = _native().raysample_rays_and_samples_cpu(
-            pixels.numpy(), *intr, c2w.numpy(), depth.numpy(), seed, nu, ns, near, far, rng,
+            pixels.numpy(), *intr, c2w.numpy(), depth.numpy(), seed, nu, ns, near, far, rng, _backend.num_threads(),
         )
         return tuple(torch.from_numpy(a) for a in out)
     kw = dict(dtype=c2w.dtype, device=c2w.device)
@@ -313,24 +343,76 @@ class _PixelRaysFn(torch.autograd.Function):
         return _pose_grad(ctx.impl, pixels, ctx.intr, ctx.n_poses, grad_o, grad_d), None, None, None
 
 
-class _RaysAndSamplesFn(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, c2w, pixels, depth, seed, intr, sampling, impl):
-        o, d, t, p = _native_fused(impl, pixels, intr, c2w.detach().contiguous(), depth, seed, *sampling)
-        ctx.mark_non_differentiable(t)
-        ctx.save_for_backward(pixels, t)
-        ctx.intr, ctx.n_poses, ctx.impl = intr, c2w.shape[0], impl
-        ctx.set_materialize_grads(False)
-        return o, d, t, p
+# ---- torch.library ops (functional; the .so stays free of torch) ------------------------------------------
+# seed < 0 stands for "no perturbation" (an op's int argument cannot be None under every tracing mode).
 
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_o, grad_d, grad_t, grad_p):
-        pixels, t = ctx.saved_tensors
-        if grad_o is None and grad_d is None and grad_p is None:
-            return (None,) * 7
-        grad = _pose_grad(ctx.impl, pixels, ctx.intr, ctx.n_poses, grad_o, grad_d, t, grad_p)
-        return grad, None, None, None, None, None, None
+
+def _impl_of(t: torch.Tensor) -> str:
+    return "cuda" if t.device.type == "cuda" else "cpu"
+
+
+@torch.library.custom_op("slc2::rays_and_samples", mutates_args=())
+def _rays_and_samples_op(
+    pixels: torch.Tensor, intr: list[float], c2w: torch.Tensor, depth: torch.Tensor, seed: int, n_uniform: int,
+    n_surface: int, near: float, far: float, surface_range: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Native fused rays + samples: ``(origins [N, 3], dirs [N, 3], t [N, S], points [N, S, 3])``."""
+    return _native_fused(
+        _impl_of(c2w), pixels, tuple(intr), c2w.detach().contiguous(), depth, None if seed < 0 else seed,
+        n_uniform, n_surface, near, far, surface_range,
+    )
+
+
+@_rays_and_samples_op.register_fake
+def _(pixels, intr, c2w, depth, seed, n_uniform, n_surface, near, far, surface_range):
+    n, s = pixels.shape[0], n_uniform + n_surface
+    return c2w.new_empty((n, 3)), c2w.new_empty((n, 3)), c2w.new_empty((n, s)), c2w.new_empty((n, s, 3))
+
+
+@torch.library.custom_op("slc2::rays_pose_grad", mutates_args=())
+def _rays_pose_grad_op(
+    pixels: torch.Tensor, intr: list[float], n_poses: int, t: torch.Tensor, grad_o: torch.Tensor,
+    grad_d: torch.Tensor, grad_p: torch.Tensor,
+) -> torch.Tensor:
+    """d loss / d c2w ``[n_poses, 3, 4]`` from the gradients of origins, dirs ``[N, 3]`` and points ``[N, S, 3]``."""
+    return _pose_grad(_impl_of(pixels), pixels, tuple(intr), n_poses, grad_o.contiguous(), grad_d.contiguous(),
+                      t, grad_p.contiguous())
+
+
+@_rays_pose_grad_op.register_fake
+def _(pixels, intr, n_poses, t, grad_o, grad_d, grad_p):
+    return pixels.new_empty((n_poses, 3, 4))
+
+
+def _rays_setup(ctx, inputs, output):
+    pixels, intr, c2w = inputs[0], inputs[1], inputs[2]
+    ctx.mark_non_differentiable(output[2])
+    ctx.save_for_backward(pixels, output[2])
+    ctx.intr, ctx.n_poses = intr, c2w.shape[0]
+
+
+def _rays_grad(ctx, grad_o, grad_d, grad_t, grad_p):
+    pixels, t = ctx.saved_tensors
+    grad = torch.ops.slc2.rays_pose_grad(pixels, ctx.intr, ctx.n_poses, t, grad_o, grad_d, grad_p)
+    return None, None, grad, None, None, None, None, None, None, None
+
+
+_rays_and_samples_op.register_autograd(_rays_grad, setup_context=_rays_setup)
+
+
+@torch.library.custom_op("slc2::depth_samples", mutates_args=())
+def _depth_samples_op(
+    depth: torch.Tensor, seed: int, n_uniform: int, n_surface: int, near: float, far: float, surface_range: float
+) -> torch.Tensor:
+    """Native sorted depth-guided samples ``t [N, n_uniform + n_surface]`` (no gradient)."""
+    return _native_depth_samples(
+        _impl_of(depth), depth, None if seed < 0 else seed, n_uniform, n_surface, near, far, surface_range
+    )
+
+
+@_depth_samples_op.register_fake
+def _(depth, seed, n_uniform, n_surface, near, far, surface_range):
+    return depth.new_empty((depth.shape[0], n_uniform + n_surface))
 
 
 # ---- public API ---------------------------------------------------------------------------------------------
@@ -370,14 +452,10 @@ def pixel_rays(
 
 def depth_guided_samples(
     depth: torch.Tensor,
-    n_uniform: int = 32,
-    n_surface: int = 11,
-    near: float = 0.0,
-    far: float = 5.0,
-    surface_range: float = 0.1,
-    perturb: bool = False,
-    generator: torch.Generator | None = None,
+    sampling: DepthSampling = DepthSampling(),
     *,
+    seed: int | None = None,
+    generator: torch.Generator | None = None,
     backend: str | None = None,
 ) -> torch.Tensor:
     """Co-SLAM's depth-guided samples along each ray, sorted.
@@ -386,9 +464,9 @@ def depth_guided_samples(
     (sample ``k`` at ``near + (far - near) * (k + u_k) / U``) plus ``M`` stratified samples on
     ``[d - surface_range, d + surface_range]`` (sample ``j`` at ``d - r + 2r * (j + u_j) / M``), merged and
     sorted, every value clamped to ``[near, far]``. ``u`` is 0.5 (stratum centres, so an odd ``M`` puts a
-    sample on ``d``) unless ``perturb``, then uniform in ``[0, 1)`` (24-bit steps), independent across
-    samples and rays: the call draws one seed ``torch.randint(0, 2**62, (1,), generator=generator)`` and
-    the jitter of slot ``j`` of ray ``n`` (slots ``0..U-1`` the uniform samples ``k = j``, then the surface
+    sample on ``d``) unless ``sampling.perturb``, then uniform in ``[0, 1)`` (24-bit steps), independent
+    across samples and rays: given the call's ``seed`` (or one drawn
+    ``torch.randint(0, 2**62, (1,), generator=generator)`` without it) the jitter of slot ``j`` of ray ``n`` (slots ``0..U-1`` the uniform samples ``k = j``, then the surface
     samples ``j = U + k``) is a counter-based hash of ``(seed, n, j)``, computed inside the kernels
     (definition: :func:`slc2.ops._torch_ref.raysample_jitter`). So the jitter of a ray depends on its
     position in the batch, not on the other rays, and every backend gives the same bits.
@@ -401,28 +479,33 @@ def depth_guided_samples(
     samples and none is dropped. A valid ``d`` closer than ``near + r`` or farther than ``far - r`` has the
     clamped part of its band piled on ``near`` / ``far``.
 
+    Who checks what: ``sampling`` is validated when the :class:`DepthSampling` is built; ``depth`` needs no
+    check (bad values are masked as above); nothing here syncs with the device unless a perturbed call
+    leaves ``seed`` out.
+
     Args:
         depth: ``[N]`` measured z-depth per ray, metres (float32/float64).
-        n_uniform, n_surface: sample counts (``>= 0``, sum ``>= 1``).
-        near, far: sampling interval, ``0 <= near < far``.
-        surface_range: half-width ``r`` of the surface band, ``>= 0``.
-        perturb: jitter the samples inside their strata.
-        generator: torch generator on ``depth``'s device for the seed (default: torch's global one); each
-            perturbed call advances it by one ``randint`` draw (on CUDA, reading the seed back syncs the
-            stream). The result is a deterministic function of its state; without ``perturb`` it is not used.
+        sampling: counts ``U``/``M``, ``[near, far]``, band half-width ``r`` and whether to perturb.
+        seed: jitter seed, an int in ``[0, 2**63)`` (only with ``sampling.perturb``); the same seed gives the
+            same samples on every backend. The SLAM passes a counter (no host sync).
+        generator: without ``seed``, a perturbed call draws it from this torch generator on ``depth``'s
+            device (default: torch's global one), one ``randint`` per call; on CUDA that read-back syncs.
         backend: None/"auto", "torch", "cpu" or "cuda".
 
     Returns:
         ``t [N, n_uniform + n_surface]``, sorted along dim 1, within ``[near, far]``, dtype of ``depth``; no
         gradient.
     """
-    _check_sampling(n_uniform, n_surface, near, far, surface_range)
+    sp = _check_sampling_obj(sampling)
     depth = _check_depth(depth, None, None, None)
     impl = _impl(backend, depth.device)
-    seed = _draw_seed(perturb, generator, depth.device)
+    seed = _seed_for(sp, seed, generator, depth.device)
     if impl == "torch":
-        return _torch_ref.raysample_depth_samples(depth, seed, n_uniform, n_surface, near, far, surface_range)
-    return _native_depth_samples(impl, depth, seed, n_uniform, n_surface, float(near), float(far), float(surface_range))
+        return _torch_ref.raysample_depth_samples(depth, seed, sp)
+    return torch.ops.slc2.depth_samples(
+        depth, -1 if seed is None else seed, sp.n_uniform, sp.n_surface, float(sp.near), float(sp.far),
+        float(sp.surface_range),
+    )
 
 
 def sample_points(origins: torch.Tensor, dirs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -454,39 +537,35 @@ def rays_and_samples(
     K: Any,
     c2w: torch.Tensor,
     depth: torch.Tensor,
-    n_uniform: int = 32,
-    n_surface: int = 11,
-    near: float = 0.0,
-    far: float = 5.0,
-    surface_range: float = 0.1,
-    perturb: bool = False,
-    generator: torch.Generator | None = None,
+    sampling: DepthSampling = DepthSampling(),
     *,
+    seed: int | None = None,
+    generator: torch.Generator | None = None,
     image_size: tuple[int, int] | None = None,
     backend: str | None = None,
 ) -> RaySamples:
     """Fused :func:`pixel_rays` + :func:`depth_guided_samples` + :func:`sample_points` in one kernel pass.
 
-    Equal (bit for bit, same generator state) to calling the three in turn; see them for the arguments.
-    With ``perturb`` it draws the one seed from ``generator`` as :func:`depth_guided_samples` does, and ray
-    ``n`` of the batch gets the same jitter as row ``n`` there.
+    Equal (bit for bit, same ``seed``) to calling the three in turn; see them for the arguments (``sampling``,
+    ``seed`` and ``generator`` as in :func:`depth_guided_samples`: ray ``n`` of the batch gets the same jitter
+    as row ``n`` there).
     ``depth`` is ``[N]``, the measured depth of each ray's pixel (e.g. ``depth_map.view(-1)[flat_index]``).
 
     Returns:
         :class:`RaySamples` ``(origins [N, 3], dirs [N, 3], t [N, S], points [N, S, 3])``; ``origins``,
         ``dirs`` and ``points`` are differentiable w.r.t. ``c2w``.
     """
-    _check_sampling(n_uniform, n_surface, near, far, surface_range)
+    sp = _check_sampling_obj(sampling)
     pose, intr, pix = _check_rays(pixels, K, c2w, image_size)
     n = pix.shape[0]
     depth = _check_depth(depth, n, pose.dtype, pose.device)
     impl = _impl(backend, pose.device)
-    seed = _draw_seed(perturb, generator, pose.device)
+    seed = _seed_for(sp, seed, generator, pose.device)
     if impl == "torch":
-        return RaySamples(
-            *_torch_ref.raysample_rays_and_samples(
-                pix, intr, pose, depth, seed, n_uniform, n_surface, near, far, surface_range
-            )
+        return RaySamples(*_torch_ref.raysample_rays_and_samples(pix, intr, pose, depth, seed, sp))
+    return RaySamples(
+        *torch.ops.slc2.rays_and_samples(
+            pix, [float(v) for v in intr], pose, depth, -1 if seed is None else seed, sp.n_uniform, sp.n_surface,
+            float(sp.near), float(sp.far), float(sp.surface_range),
         )
-    sampling = (n_uniform, n_surface, float(near), float(far), float(surface_range))
-    return RaySamples(*_RaysAndSamplesFn.apply(pose, pix, depth, seed, intr, sampling, impl))
+    )

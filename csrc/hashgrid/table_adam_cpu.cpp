@@ -1,0 +1,72 @@
+// Touched-row Adam for the hash table (in the spirit of gsplat's selective Adam): only the rows the last
+// backward passes wrote to (a byte mask the CPU backward fills for free) are updated, and their gradient
+// is zeroed afterwards, so a mapping step costs O(touched rows) instead of three passes over the whole
+// [E, F] table (Adam, then zero_grad). The arithmetic follows torch's fused Adam step for step, so a row
+// gets what torch.optim.Adam would give it (to rounding; the twin in slc2.ops.table_adam is tested against
+// torch.optim.Adam).
+#include <algorithm>
+#include <cmath>
+
+#include "hashgrid/hashgrid.h"
+
+namespace slc2 {
+namespace hashgrid {
+
+namespace {
+
+// Rows per work item: the mask is scanned in blocks so that a thread skips untouched runs quickly.
+constexpr int64_t kRowBlock = 4096;
+
+template <int F>
+int64_t adam_rows(float* __restrict__ p, float* __restrict__ g, float* __restrict__ m, float* __restrict__ v,
+                  uint8_t* __restrict__ touched, int64_t n_rows, float step_size, float bc2_sqrt, float beta1,
+                  float beta2, float eps, int n_threads) {
+  const float one_minus_b1 = 1.0f - beta1, one_minus_b2 = 1.0f - beta2;
+  const int64_t n_blocks = (n_rows + kRowBlock - 1) / kRowBlock;
+  int64_t updated = 0;
+  // static: the blocks cost about the same (the touched fraction is spread over the table by the hash).
+#pragma omp parallel for schedule(static) num_threads(n_threads) reduction(+ : updated) if (n_threads > 1)
+  for (int64_t b = 0; b < n_blocks; ++b) {
+    const int64_t r1 = std::min(n_rows, (b + 1) * kRowBlock);
+    for (int64_t r = b * kRowBlock; r < r1; ++r) {
+      if (touched[r] == 0) continue;
+      touched[r] = 0;
+      ++updated;
+      const int64_t o = r * F;
+      for (int f = 0; f < F; ++f) {
+        const float gr = g[o + f];
+        const float mr = m[o + f] + one_minus_b1 * (gr - m[o + f]);  // lerp(m, g, 1 - beta1)
+        const float vr = beta2 * v[o + f] + one_minus_b2 * (gr * gr);
+        m[o + f] = mr;
+        v[o + f] = vr;
+        const float denom = std::sqrt(vr) / bc2_sqrt + eps;
+        p[o + f] = p[o + f] - step_size * (mr / denom);  // addcdiv(p, m, denom, -step_size)
+        g[o + f] = 0.0f;
+      }
+    }
+  }
+  return updated;
+}
+
+}  // namespace
+
+int64_t adam_rows_cpu(float* params, float* grad, float* exp_avg, float* exp_avg_sq, uint8_t* touched, int64_t n_rows,
+                      int n_features, int64_t step, float lr, float beta1, float beta2, float eps, int n_threads) {
+  if (n_rows == 0) return 0;
+  // Bias corrections in double, then rounded, as torch computes them from the step count on the host.
+  const double bc1 = 1.0 - std::pow(double(beta1), double(step));
+  const double bc2 = 1.0 - std::pow(double(beta2), double(step));
+  const float step_size = static_cast<float>(double(lr) / bc1);  // torch rounds the double scalar likewise
+  const float bc2_sqrt = static_cast<float>(std::sqrt(bc2));
+  const int nt = n_threads < 1 ? 1 : n_threads;
+  switch (n_features) {
+    case 1: return adam_rows<1>(params, grad, exp_avg, exp_avg_sq, touched, n_rows, step_size, bc2_sqrt, beta1, beta2, eps, nt);
+    case 2: return adam_rows<2>(params, grad, exp_avg, exp_avg_sq, touched, n_rows, step_size, bc2_sqrt, beta1, beta2, eps, nt);
+    case 4: return adam_rows<4>(params, grad, exp_avg, exp_avg_sq, touched, n_rows, step_size, bc2_sqrt, beta1, beta2, eps, nt);
+    case 8: return adam_rows<8>(params, grad, exp_avg, exp_avg_sq, touched, n_rows, step_size, bc2_sqrt, beta1, beta2, eps, nt);
+  }
+  return -1;
+}
+
+}  // namespace hashgrid
+}  // namespace slc2
