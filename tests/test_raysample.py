@@ -35,6 +35,11 @@ NATIVE = [
 NEAR, FAR, RANGE = 0.1, 4.0, 0.15
 
 
+def ds(n_uniform=32, n_surface=11, near=NEAR, far=FAR, surface_range=RANGE, perturb=False) -> rs.DepthSampling:
+    """The tests' sampling settings (this file's NEAR, FAR, RANGE unless given)."""
+    return rs.DepthSampling(n_uniform, n_surface, near, far, surface_range, perturb)
+
+
 def random_camera(rng: np.random.Generator, n_poses: int, dtype=torch.float64):
     """Intrinsics (fx, fy, cx, cy) of a 640x480 camera and ``n_poses`` random c2w [n, 4, 4]."""
     intr = (rng.uniform(400, 600), rng.uniform(400, 600), rng.uniform(300, 340), rng.uniform(220, 260))
@@ -82,14 +87,14 @@ def assert_same(a: torch.Tensor, b: torch.Tensor, what: str):
 @pytest.mark.parametrize("n", [37, 5000])  # below and above the OpenMP threshold
 def test_fused_matches_twin_exactly_unperturbed(backend, dtype, per_ray, n):
     pix, intr, c2w, depth = case(1 + n + per_ray, n, per_ray, dtype, backend)
-    kw = dict(n_uniform=32, n_surface=11, near=NEAR, far=FAR, surface_range=RANGE)
-    ref = rs.rays_and_samples(pix, intr, c2w, depth, backend="torch", **kw)
-    got = rs.rays_and_samples(pix, intr, c2w, depth, backend=backend, **kw)
+    sp = ds()
+    ref = rs.rays_and_samples(pix, intr, c2w, depth, sp, backend="torch")
+    got = rs.rays_and_samples(pix, intr, c2w, depth, sp, backend=backend)
     for name, a, b in zip(rs.RaySamples._fields, got, ref):
         assert_same(a, b, name)
     # The separate ops give the same bits as the fused one.
     o, d = rs.pixel_rays(pix, intr, c2w, backend=backend)
-    t = rs.depth_guided_samples(depth, backend=backend, **kw)
+    t = rs.depth_guided_samples(depth, sp, backend=backend)
     assert_same(o, ref.origins, "pixel_rays origins")
     assert_same(d, ref.dirs, "pixel_rays dirs")
     assert_same(t, ref.t, "depth_guided_samples")
@@ -101,24 +106,26 @@ def test_fused_matches_twin_exactly_unperturbed(backend, dtype, per_ray, n):
 @pytest.mark.parametrize("per_ray", [False, True])
 @pytest.mark.parametrize("n", [37, 3000])  # below and above the OpenMP threshold
 def test_fused_matches_twin_exactly_perturbed(backend, dtype, per_ray, n):
-    """The kernels hash the jitter from the seed exactly as the twin does: same bits given the generator."""
+    """The kernels hash the jitter from the seed exactly as the twin does: same bits given the seed (explicit, or
+    drawn from the generator)."""
     pix, intr, c2w, depth = case(7 + n + per_ray, n, per_ray, dtype, backend)
-    kw = dict(n_uniform=32, n_surface=11, near=NEAR, far=FAR, surface_range=RANGE, perturb=True)
-    g = torch.Generator(device=backend)
-    g.manual_seed(1234)
-    ref = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend="torch", **kw)
-    g.manual_seed(1234)
-    got = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend=backend, **kw)
+    sp = ds(perturb=True)
+    ref = rs.rays_and_samples(pix, intr, c2w, depth, sp, seed=1234, backend="torch")
+    got = rs.rays_and_samples(pix, intr, c2w, depth, sp, seed=1234, backend=backend)
     for name, a, b in zip(rs.RaySamples._fields, got, ref):
         assert_same(a, b, name)
-    g.manual_seed(1234)
-    assert_same(rs.depth_guided_samples(depth, generator=g, backend=backend, **kw), ref.t, "depth_guided_samples")
+    assert_same(rs.depth_guided_samples(depth, sp, seed=1234, backend=backend), ref.t, "depth_guided_samples")
+    g = torch.Generator(device=backend)
+    g.manual_seed(77)
+    drawn = rs.rays_and_samples(pix, intr, c2w, depth, sp, generator=g, backend=backend)
+    g.manual_seed(77)
+    seed = int(torch.randint(0, 2**62, (1,), generator=g, device=backend).item())
+    assert_same(drawn.t, rs.rays_and_samples(pix, intr, c2w, depth, sp, seed=seed, backend="torch").t, "drawn seed")
     # The jitter is really used: it moves the samples off the stratum centres, and another seed moves them
     # elsewhere.
-    plain = rs.rays_and_samples(pix, intr, c2w, depth, backend=backend, **dict(kw, perturb=False))
+    plain = rs.rays_and_samples(pix, intr, c2w, depth, ds(), backend=backend)
     assert float((ref.t != plain.t).double().mean()) > 0.99
-    g.manual_seed(99)
-    other = rs.rays_and_samples(pix, intr, c2w, depth, generator=g, backend=backend, **kw)
+    other = rs.rays_and_samples(pix, intr, c2w, depth, sp, seed=99, backend=backend)
     assert float((other.t != ref.t).double().mean()) > 0.99
 
 
@@ -137,7 +144,7 @@ def _hash32_np(x: np.ndarray) -> np.ndarray:
 def _jitter_np(n: int, s: int, seed: int) -> np.ndarray:
     """The documented jitter [n, s] in uint32 arithmetic, independently of the twin's int64 evaluation."""
     key0 = _hash32_np(np.array([(seed & 0xFFFFFFFF) ^ 0x6A09E667]))
-    key1 = _hash32_np(np.array([seed >> 32], dtype=np.uint32) ^ key0)
+    key1 = _hash32_np(np.array([(seed >> 32) ^ 0xBB67AE85], dtype=np.uint32) ^ key0)
     r = np.arange(n, dtype=np.uint64)
     lo, hi = (r & np.uint64(0xFFFFFFFF)).astype(np.uint32), (r >> np.uint64(32)).astype(np.uint32)
     ray = _hash32_np(_hash32_np(lo ^ key0) ^ hi ^ key1)
@@ -161,6 +168,12 @@ def test_jitter_is_the_documented_hash():
     # float32 holds the 24-bit values exactly.
     j32 = ref.raysample_jitter(300, 43, 7, torch.float32, "cpu")
     assert torch.equal(j32.double(), ref.raysample_jitter(300, 43, 7, torch.float64, "cpu"))
+    # The SLAM passes small consecutive counters as seeds: every ray, ray 0 included, must get new jitter
+    # from each (an earlier key schedule gave ray 0 one fixed jitter for all seeds below 2^32).
+    js = torch.stack([ref.raysample_jitter(4, 43, seed, torch.float64, "cpu") for seed in range(6)])
+    for a in range(6):
+        for b in range(a):
+            assert bool((js[a] != js[b]).any(dim=1).all()), (a, b)
     with pytest.raises(ValueError, match="seed: expected 0 <= seed < 2"):
         ref.raysample_jitter(3, 4, -1, torch.float32, "cpu")
 
@@ -172,7 +185,7 @@ def test_jitter_statistics(backend):
     n, s = 20000, 43
     g = torch.Generator().manual_seed(17)
     depth = torch.zeros(n, dtype=torch.float64)
-    kw = dict(n_uniform=s, n_surface=0, near=0.0, far=float(s), surface_range=0.1, perturb=True, generator=g)
+    kw = dict(sampling=rs.DepthSampling(s, 0, 0.0, float(s), 0.1, perturb=True), generator=g)
     k = torch.arange(s, dtype=torch.float64)
     u1 = (rs.depth_guided_samples(depth, backend=backend, **kw) - k).numpy()
     u2 = (rs.depth_guided_samples(depth, backend=backend, **kw) - k).numpy()
@@ -193,26 +206,31 @@ def test_jitter_statistics(backend):
 @pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
 def test_deterministic_given_the_generator(backend):
     depth = holey_depth(np.random.default_rng(3), 500)
-    kw = dict(near=NEAR, far=FAR, surface_range=RANGE, backend=backend)
-    a = rs.depth_guided_samples(depth, perturb=True, generator=torch.Generator().manual_seed(5), **kw)
-    b = rs.depth_guided_samples(depth, perturb=True, generator=torch.Generator().manual_seed(5), **kw)
+    kw = dict(sampling=ds(perturb=True), backend=backend)
+    a = rs.depth_guided_samples(depth, generator=torch.Generator().manual_seed(5), **kw)
+    b = rs.depth_guided_samples(depth, generator=torch.Generator().manual_seed(5), **kw)
     assert torch.equal(a, b)
     # A perturbed call advances the generator by one randint draw (the seed), whatever the batch size, so a
     # caller's later draws do not depend on how many rays it sampled.
     g, ref_g = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-    rs.depth_guided_samples(holey_depth(np.random.default_rng(4), 7000), perturb=True, generator=g, **kw)
+    rs.depth_guided_samples(holey_depth(np.random.default_rng(4), 7000), generator=g, **kw)
     torch.randint(0, 2**62, (1,), generator=ref_g)
     assert torch.equal(g.get_state(), ref_g.get_state())
     # A ray's jitter depends on its row, not on the rest of the batch: a prefix of the batch gets the
     # prefix of the samples.
-    head = rs.depth_guided_samples(depth[:100], perturb=True, generator=torch.Generator().manual_seed(5), **kw)
+    head = rs.depth_guided_samples(depth[:100], generator=torch.Generator().manual_seed(5), **kw)
     assert torch.equal(head, a[:100])
     # Without perturbation the generator is not consumed and the result is the same every time.
     g = torch.Generator().manual_seed(5)
     state = g.get_state()
-    c = rs.depth_guided_samples(depth, perturb=False, generator=g, **kw)
+    c = rs.depth_guided_samples(depth, ds(), generator=g, backend=backend)
     assert torch.equal(g.get_state(), state)
-    assert torch.equal(c, rs.depth_guided_samples(depth, perturb=False, **kw))
+    assert torch.equal(c, rs.depth_guided_samples(depth, ds(), backend=backend))
+    # An explicit seed consumes nothing either, and gives what the generator's draw of that seed gives.
+    rs.depth_guided_samples(depth, seed=123, generator=g, **kw)
+    assert torch.equal(g.get_state(), state)
+    seed = int(torch.randint(0, 2**62, (1,), generator=torch.Generator().manual_seed(5)))
+    assert torch.equal(rs.depth_guided_samples(depth, seed=seed, **kw), a)
 
 
 @needs_native
@@ -224,8 +242,8 @@ def test_native_accepts_non_contiguous_and_flat_index_inputs():
     pix_t = camera.flat_to_pixels(idx, 640).T.contiguous().T  # [N, 2], column-major
     depth = torch.tensor(rng.uniform(0.2, 3.0, size=(2000, 2)), dtype=torch.float32)[:, 1]  # strided
     c2w = poses[0].T.contiguous().T  # non-contiguous [4, 4]
-    ref = rs.rays_and_samples(pix_t, K, c2w, depth, near=NEAR, far=FAR, backend="torch")
-    got = rs.rays_and_samples(idx, K, c2w, depth, near=NEAR, far=FAR, image_size=(480, 640), backend="cpu")
+    ref = rs.rays_and_samples(pix_t, K, c2w, depth, ds(surface_range=0.1), backend="torch")
+    got = rs.rays_and_samples(idx, K, c2w, depth, ds(surface_range=0.1), image_size=(480, 640), backend="cpu")
     for name, a, b in zip(rs.RaySamples._fields, got, ref):
         assert_same(a, b, name)
 
@@ -246,7 +264,7 @@ def test_empty_batch(backend):
 def test_samples_sorted_inside_near_far(backend, perturb):
     depth = holey_depth(np.random.default_rng(4), 4000, torch.float32)
     t = rs.depth_guided_samples(
-        depth, 32, 11, NEAR, FAR, RANGE, perturb=perturb, generator=torch.Generator().manual_seed(0), backend=backend
+        depth, ds(perturb=perturb), generator=torch.Generator().manual_seed(0), backend=backend
     )
     assert t.shape == (4000, 43) and t.dtype == torch.float32
     assert bool(torch.isfinite(t).all())
@@ -259,7 +277,7 @@ def test_surface_samples_centred_on_measured_depth(backend):
     rng = np.random.default_rng(8)
     d = torch.tensor(rng.uniform(NEAR + RANGE, FAR - RANGE, size=3000))
     # Surface samples alone (n_uniform = 0): the band [d - r, d + r], centred on d.
-    t = rs.depth_guided_samples(d, 0, 11, NEAR, FAR, RANGE, backend=backend)
+    t = rs.depth_guided_samples(d, ds(0, 11), backend=backend)
     assert bool((t >= d[:, None] - RANGE - 1e-12).all() and (t <= d[:, None] + RANGE + 1e-12).all())
     torch.testing.assert_close(t.mean(1), d, rtol=0, atol=1e-12)
     torch.testing.assert_close(t[:, 5], d, rtol=0, atol=1e-12)  # odd count: the middle sample sits on d
@@ -267,15 +285,13 @@ def test_surface_samples_centred_on_measured_depth(backend):
     expect = d[:, None] - RANGE + 2 * RANGE * (torch.arange(11, dtype=d.dtype) + 0.5) / 11
     torch.testing.assert_close(t, expect, rtol=0, atol=1e-12)
     # Perturbed: still inside the band, one sample per stratum, mean offset ~ 0 over many rays.
-    tp = rs.depth_guided_samples(
-        d, 0, 11, NEAR, FAR, RANGE, perturb=True, generator=torch.Generator().manual_seed(2), backend=backend
-    )
+    tp = rs.depth_guided_samples(d, ds(0, 11, perturb=True), seed=2, backend=backend)
     off = (tp - d[:, None]) / (2 * RANGE) * 11 + 5.5  # stratum coordinate in [0, 11)
     assert bool(((off >= -1e-9) & (off < 11 + 1e-9)).all())
     assert bool((off.floor().clamp(0, 10) == torch.arange(11, dtype=d.dtype)).float().mean() > 0.999)
     assert abs(float((tp - d[:, None]).mean())) < 3 * RANGE / math.sqrt(3 * tp.numel())
     # With the uniform samples merged in, every valid ray keeps its 11 samples in the band.
-    tm = rs.depth_guided_samples(d, 32, 11, NEAR, FAR, RANGE, backend=backend)
+    tm = rs.depth_guided_samples(d, ds(), backend=backend)
     in_band = ((tm >= d[:, None] - RANGE) & (tm <= d[:, None] + RANGE)).sum(1)
     assert bool((in_band >= 11).all())
 
@@ -283,20 +299,17 @@ def test_surface_samples_centred_on_measured_depth(backend):
 @pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=needs_native)])
 def test_invalid_depth_gets_uniform_samples_only(backend):
     bad = torch.tensor([0.0, float("nan"), -1.0, float("inf"), float("-inf"), FAR * 1.01], dtype=torch.float64)
-    t = rs.depth_guided_samples(bad, 32, 11, NEAR, FAR, RANGE, backend=backend)
+    t = rs.depth_guided_samples(bad, ds(), backend=backend)
     k_u = (np.arange(32) + 0.5) / 32
     k_s = (np.arange(11) + 0.5) / 11
     expect = np.sort(NEAR + (FAR - NEAR) * np.concatenate([k_u, k_s]))
     for row in t:
         np.testing.assert_allclose(row.numpy(), expect, rtol=0, atol=1e-12)
     # Depth exactly at far is still a surface: its band (clamped at far) replaces the extra uniform ones.
-    at_far = rs.depth_guided_samples(torch.tensor([FAR], dtype=torch.float64), 32, 11, NEAR, FAR, RANGE, backend=backend)
+    at_far = rs.depth_guided_samples(torch.tensor([FAR], dtype=torch.float64), ds(), backend=backend)
     assert int((at_far >= FAR - RANGE).sum()) >= 11
     # Perturbed invalid rays: one sample in each of the 32 and each of the 11 strata of [near, far].
-    tp = rs.depth_guided_samples(
-        bad.repeat(50), 32, 11, NEAR, FAR, RANGE, perturb=True, generator=torch.Generator().manual_seed(1),
-        backend=backend,
-    )
+    tp = rs.depth_guided_samples(bad.repeat(50), ds(perturb=True), seed=1, backend=backend)
     x = ((tp - NEAR) / (FAR - NEAR)).numpy()
     for row in x:
         cu = np.bincount(np.minimum((row * 32).astype(int), 31), minlength=32)
@@ -304,10 +317,19 @@ def test_invalid_depth_gets_uniform_samples_only(backend):
         assert cu.min() >= 1 and cs.min() >= 1
 
 
-def test_sampling_config_checks_and_kwargs():
+def test_sampling_config_checks_and_seed_rules():
     cfg = rs.DepthSampling(n_uniform=8, n_surface=3, near=0.2, far=2.0, surface_range=0.05, perturb=True)
-    t = rs.depth_guided_samples(torch.tensor([1.0, 0.0]), generator=torch.Generator().manual_seed(0), **cfg.kwargs())
-    assert t.shape == (2, 11)
+    t = rs.depth_guided_samples(torch.tensor([1.0, 0.0]), cfg, generator=torch.Generator().manual_seed(0))
+    assert t.shape == (2, 11) and cfg.n_samples == 11
+    with pytest.raises(ValueError, match="seed: given, but sampling.perturb is False"):
+        rs.depth_guided_samples(torch.ones(2), rs.DepthSampling(), seed=3)
+    for bad in (-1, 2**63, 1.5, True):
+        with pytest.raises(ValueError, match=r"seed: expected an int in \[0, 2\*\*63\)"):
+            rs.depth_guided_samples(torch.ones(2), cfg, seed=bad)
+    with pytest.raises(TypeError, match="sampling: expected a DepthSampling"):
+        rs.depth_guided_samples(torch.ones(2), dict(n_uniform=3))
+    with pytest.raises(ValueError, match="DepthSampling.perturb: expected a bool"):
+        rs.DepthSampling(perturb=1)
     with pytest.raises(ValueError, match="near, far"):
         rs.DepthSampling(near=2.0, far=1.0)
     with pytest.raises(ValueError, match="n_uniform"):
@@ -334,7 +356,7 @@ def test_pose_gradient_matches_twin(backend, per_ray, shape34):
     grads = {}
     for be in ("torch", backend):
         pose = c2w.clone().requires_grad_(True)
-        out = rs.rays_and_samples(pix, intr, pose, depth, near=NEAR, far=FAR, surface_range=RANGE, backend=be)
+        out = rs.rays_and_samples(pix, intr, pose, depth, ds(), backend=be)
         _loss(out, w).backward()
         grads[be] = pose.grad
         # pixel_rays alone
@@ -358,7 +380,7 @@ def test_pose_gradient_through_one_output(backend, per_ray, used):
     grads = []
     for be in ("torch", backend):
         pose = c2w.clone().requires_grad_(True)
-        out = rs.rays_and_samples(pix, intr, pose, depth, near=NEAR, far=FAR, surface_range=RANGE, backend=be)
+        out = rs.rays_and_samples(pix, intr, pose, depth, ds(), backend=be)
         x = getattr(out, used)
         (x * torch.linspace(-1, 1, x.numel(), dtype=x.dtype, device=x.device).reshape(x.shape)).sum().backward()
         grads.append(pose.grad)
@@ -373,13 +395,13 @@ def test_gradcheck_float64(backend, per_ray):
     c2w = c2w[..., :3, :].contiguous().requires_grad_(True)
 
     def fn(pose):
-        out = rs.rays_and_samples(pix, intr, pose, depth, 4, 3, NEAR, FAR, RANGE, backend=backend)
+        out = rs.rays_and_samples(pix, intr, pose, depth, ds(4, 3), backend=backend)
         return out.origins, out.dirs, out.points
 
     assert torch.autograd.gradcheck(fn, (c2w,), eps=1e-6, atol=1e-6)
 
     def fn_sp(o, d):
-        t = rs.depth_guided_samples(depth, 4, 3, NEAR, FAR, RANGE, backend=backend)
+        t = rs.depth_guided_samples(depth, ds(4, 3), backend=backend)
         return rs.sample_points(o, d, t)
 
     o, d = rs.pixel_rays(pix, intr, c2w.detach(), backend=backend)
@@ -420,9 +442,11 @@ K0 = (500.0, 500.0, 320.0, 240.0)
 )
 def test_bad_input_is_named(kwargs, exc, match):
     args = dict(pixels=torch.zeros(5, 2), K=K0, c2w=torch.eye(4), depth=torch.ones(5))
+    fields = {k: kwargs.pop(k) for k in list(kwargs) if k in rs.DepthSampling.__dataclass_fields__}
     args.update(kwargs)
     with pytest.raises(exc, match=match):
-        rs.rays_and_samples(args.pop("pixels"), args.pop("K"), args.pop("c2w"), args.pop("depth"), **args)
+        sp = rs.DepthSampling(**fields)
+        rs.rays_and_samples(args.pop("pixels"), args.pop("K"), args.pop("c2w"), args.pop("depth"), sp, **args)
 
 
 def test_bad_sample_points_input_is_named():
@@ -448,32 +472,46 @@ def test_cuda_backend_on_cpu_tensors_is_refused():
 def test_native_binding_names_bad_buffers():
     mod = _backend.native_module()
     with pytest.raises(ValueError, match=r"c2w: expected shape \[\*, 3, 4\]"):
-        mod.raysample_pixel_rays_cpu(np.zeros((3, 2), np.float32), *K0, np.zeros((1, 4, 4), np.float32))
+        mod.raysample_pixel_rays_cpu(np.zeros((3, 2), np.float32), *K0, np.zeros((1, 4, 4), np.float32), 1)
     with pytest.raises(ValueError, match=r"seed: expected None or 0 <= seed < 2\*\*63, got -1"):
-        mod.raysample_depth_samples_cpu(np.ones(3), -1, 3, 2, 0.0, 1.0, 0.1)
+        mod.raysample_depth_samples_cpu(np.ones(3), -1, 3, 2, 0.0, 1.0, 0.1, 1)
 
 
-def test_slc2_backend_torch_hides_native():
+def test_slc2_backend_torch_hides_native(tmp_path):
+    """Under SLC2_BACKEND=torch the fallback gives what the native kernel gave in this process (when it is
+    built) and, in any case, the documented rays: origin = translation, dir = R @ ((u - cx) / fx, (v - cy) / fy, 1)."""
+    pix = torch.rand(50, 2, generator=torch.Generator().manual_seed(2)) * 100
+    d = torch.rand(50, generator=torch.Generator().manual_seed(3)) * 3
+    c2w = torch.eye(4)
+    c2w[:3, :3] = torch.tensor(quat_to_rotmat(np.array([0.9, 0.1, -0.2, 0.3])), dtype=torch.float32)
+    c2w[:3, 3] = torch.tensor([1.0, -2.0, 0.5])
+    torch.save(dict(pix=pix, d=d, c2w=c2w), tmp_path / "in.pt")
+    if _backend.has_native("raysample"):
+        sp = rs.DepthSampling(near=0.1, far=3.0, perturb=True)
+        torch.save(tuple(rs.rays_and_samples(pix, (90.0, 95.0, 50.0, 40.0), c2w, d, sp, seed=11, backend="cpu")),
+                   tmp_path / "native.pt")
     code = (
-        "import torch; from slc2 import _backend; from slc2.ops import raysample as rs, _torch_ref as ref\n"
+        "import os, sys, torch; from slc2 import _backend; from slc2.ops import raysample as rs\n"
         "assert _backend.available('raysample') == ['torch'], _backend.available('raysample')\n"
         "assert _backend.default('raysample', 'cpu') == 'torch'\n"
         "try:\n    rs.pixel_rays(torch.zeros(2, 2), (1., 1., 0., 0.), torch.eye(4), backend='cpu')\n"
         "except ValueError as e:\n    assert 'SLC2_BACKEND=torch' in str(e), e\n"
         "else:\n    raise SystemExit('cpu backend not refused')\n"
-        "pix = torch.rand(50, 2) * 100; d = torch.rand(50) * 3; c2w = torch.eye(4); c2w[:3, 3] = 1.0\n"
-        "out = rs.rays_and_samples(pix, (90., 95., 50., 40.), c2w, d, near=0.1, far=3.0)\n"
-        "exp = ref.raysample_rays_and_samples(pix, (90., 95., 50., 40.), c2w[None, :3], d, None, 32, 11, 0.1, 3.0, 0.1)\n"
-        "assert all(torch.equal(a, b) for a, b in zip(out, exp))\n"
-        "g = torch.Generator().manual_seed(3); out = rs.rays_and_samples(pix, (90., 95., 50., 40.), c2w, d, near=0.1,"
-        " far=3.0, perturb=True, generator=g)\n"
-        "seed = int(torch.randint(0, 2**62, (1,), generator=torch.Generator().manual_seed(3)))\n"
-        "exp = ref.raysample_rays_and_samples(pix, (90., 95., 50., 40.), c2w[None, :3], d, seed, 32, 11, 0.1, 3.0, 0.1)\n"
-        "assert all(torch.equal(a, b) for a, b in zip(out, exp))\n"
+        "d = sys.argv[1]; a = torch.load(os.path.join(d, 'in.pt'))\n"
+        "sp = rs.DepthSampling(near=0.1, far=3.0, perturb=True)\n"
+        "out = rs.rays_and_samples(a['pix'], (90., 95., 50., 40.), a['c2w'], a['d'], sp, seed=11)\n"
+        "cam = torch.stack(((a['pix'][:, 0] - 50.) / 90., (a['pix'][:, 1] - 40.) / 95., torch.ones(50)), 1)\n"
+        "assert torch.equal(out.origins, a['c2w'][:3, 3].expand(50, 3))\n"
+        "torch.testing.assert_close(out.dirs, cam @ a['c2w'][:3, :3].T)\n"
+        "torch.testing.assert_close(out.points, out.origins[:, None] + out.dirs[:, None] * out.t[..., None])\n"
+        "nat = os.path.join(d, 'native.pt')\n"
+        "if os.path.exists(nat):\n"
+        "    assert all(torch.equal(x, y) for x, y in zip(out, torch.load(nat))), 'torch fallback != native'\n"
         "print('ok')\n"
     )
     env = dict(os.environ, SLC2_BACKEND="torch", PYTHONPATH=str(ROOT / "python"))
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env,
+                         timeout=300)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
 
 
@@ -535,9 +573,8 @@ def test_pixel_grid_and_flat_indices():
 @needs_cuda
 def test_cuda_matches_cpu_twin_unperturbed():
     pix, intr, c2w, depth = case(31, 4000, True, torch.float32)
-    kw = dict(near=NEAR, far=FAR, surface_range=RANGE)
-    ref = rs.rays_and_samples(pix, intr, c2w, depth, backend="torch", **kw)
-    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), backend="cuda", **kw)
+    ref = rs.rays_and_samples(pix, intr, c2w, depth, ds(), backend="torch")
+    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), ds(), backend="cuda")
     for name, a, b in zip(rs.RaySamples._fields, got, ref):
         assert_same(a, b, name)
 
@@ -553,9 +590,12 @@ def test_cuda_matches_cpu_twin_perturbed():
     g.manual_seed(8)
     seed = int(torch.randint(0, 2**62, (1,), generator=g, device="cuda").item())
     g.manual_seed(8)
-    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), 32, 11, NEAR, FAR, RANGE, perturb=True,
-                              generator=g, backend="cuda")
-    exp = ref.raysample_rays_and_samples(pix, intr, c2w[None, :3], depth, seed, 32, 11, NEAR, FAR, RANGE)
+    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), ds(perturb=True), generator=g, backend="cuda")
+    exp = ref.raysample_rays_and_samples(pix, intr, c2w[None, :3], depth, seed, ds())
+    for name, a, b in zip(rs.RaySamples._fields, got, exp):
+        assert_same(a, b, name)
+    # An explicit seed needs no generator (and no host sync).
+    got = rs.rays_and_samples(pix.cuda(), intr, c2w.cuda(), depth.cuda(), ds(perturb=True), seed=seed, backend="cuda")
     for name, a, b in zip(rs.RaySamples._fields, got, exp):
         assert_same(a, b, name)
 

@@ -42,7 +42,9 @@ struct SampleParams {
 // multipliers are below 2^31 so that every product of a 32-bit value stays below 2^63 there (no overflow).
 //   hash32: x ^= x >> 16; x *= 0x21f0aaad; x ^= x >> 15; x *= 0x735a2d97; x ^= x >> 15   (mod 2^32; a
 //           two-round multiply-xorshift permutation of Wellons' hash-prospector family)
-//   keys:   key0 = hash32(lo32(seed) ^ 0x6a09e667), key1 = hash32(hi32(seed) ^ key0)
+//   keys:   key0 = hash32(lo32(seed) ^ 0x6a09e667), key1 = hash32(hi32(seed) ^ 0xbb67ae85 ^ key0)
+//           (the second constant keeps k_0 from cancelling to hash32(0) for every seed below 2^32, which
+//           the plain hash32(hi32(seed) ^ key0) did: small counter seeds gave ray 0 the same jitter)
 //   ray:    k_r = hash32(hash32(lo32(r) ^ key0) ^ hi32(r) ^ key1)
 //   slot:   u = (hash32(k_r ^ (j * 0x9e3779b9 mod 2^32)) >> 8) * 2^-24, exact in float32, in [0, 1).
 SLC2_HD uint32_t hash32(uint32_t x) {
@@ -56,7 +58,7 @@ SLC2_HD uint32_t hash32(uint32_t x) {
 
 inline void jitter_keys(uint64_t seed, uint32_t& key0, uint32_t& key1) {
   key0 = hash32(static_cast<uint32_t>(seed) ^ 0x6a09e667u);
-  key1 = hash32(static_cast<uint32_t>(seed >> 32) ^ key0);
+  key1 = hash32(static_cast<uint32_t>(seed >> 32) ^ 0xbb67ae85u ^ key0);
 }
 
 SLC2_HD uint32_t ray_key(int64_t r, uint32_t key0, uint32_t key1) {

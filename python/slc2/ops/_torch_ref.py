@@ -109,12 +109,12 @@ def raysample_jitter(n: int, s: int, seed: int, dtype: torch.dtype, device: torc
 
     Entry ``[r, j]`` (slot ``j``, uniform slots first) is ``(hash32(k_r ^ (j * 0x9E3779B9 mod 2^32)) >> 8)
     * 2^-24`` with ray key ``k_r = hash32(hash32(lo32(r) ^ key0) ^ hi32(r) ^ key1)`` and ``key0 =
-    hash32(lo32(seed) ^ 0x6A09E667)``, ``key1 = hash32(hi32(seed) ^ key0)``: 24-bit values, exact in float32.
+    hash32(lo32(seed) ^ 0x6A09E667)``, ``key1 = hash32(hi32(seed) ^ 0xBB67AE85 ^ key0)``: 24-bit values, exact in float32.
     """
     if not 0 <= seed < 2**63:
         raise ValueError(f"seed: expected 0 <= seed < 2**63, got {seed}")
     key0 = _raysample_hash32((seed & _RS_M32) ^ 0x6A09E667)
-    key1 = _raysample_hash32((seed >> 32) ^ key0)
+    key1 = _raysample_hash32((seed >> 32) ^ 0xBB67AE85 ^ key0)
     r = torch.arange(n, dtype=torch.int64, device=device)
     ray = _raysample_hash32(_raysample_hash32((r & _RS_M32) ^ key0) ^ (r >> 32) ^ key1)
     slot = torch.tensor([(j * 0x9E3779B9) & _RS_M32 for j in range(s)], dtype=torch.int64, device=device)
