@@ -308,13 +308,15 @@ def test_wrong_shapes_and_values_are_rejected(backend):
     bad = torch.rand(5, 3)
     bad[2, 1] = float("nan")
     with pytest.raises(ValueError, match="x: contains NaN or inf"):
-        hash_encode(bad, params, cfg, backend=backend)
+        hash_encode(bad, params, cfg, backend=backend, check_finite=True)
+    with pytest.raises(ValueError, match="x: contains NaN or inf"):
+        HashGrid(cfg, backend=backend, check_finite=True)(bad)
     with pytest.raises(ValueError, match="float64"):
         hash_encode(torch.rand(5, 3, dtype=torch.float64), params, cfg, backend=backend)
     with pytest.raises(TypeError, match="cfg: expected a HashGridConfig"):
         hash_encode(torch.rand(5, 3), params, {"n_levels": 2}, backend=backend)
-    # check_finite=False: NaN is read as 0 (never out of bounds) by every backend.
-    out = hash_encode(bad, params.uniform_(), cfg, backend=backend, check_finite=False)
+    # The default (check_finite=False): NaN is read as 0 (never out of bounds) by every backend.
+    out = hash_encode(bad, params.uniform_(), cfg, backend=backend)
     fixed = bad.clone()
     fixed[2, 1] = 0.0
     torch.testing.assert_close(out, hash_encode(fixed, params, cfg, backend=backend))
@@ -379,16 +381,127 @@ def test_native_binding_guards_memory_safety():
     params = np.zeros((lay.n_entries, 2), np.float32)
     out = np.empty((10, 4), np.float32)
     args = [lay.scale, lay.resolution, lay.offset, lay.size]
-    nat.hashgrid_forward(x, params, *args, out)  # a correct call works
+    nat.hashgrid_forward(x, params, *args, out, 2)  # a correct call works
     short = np.zeros((lay.n_entries - 1, 2), np.float32)
     with pytest.raises(ValueError, match="exceed the parameter table"):
-        nat.hashgrid_forward(x, short, *args, out)
+        nat.hashgrid_forward(x, short, *args, out, 2)
     with pytest.raises(ValueError, match=r"out: expected shape \[10, 4\]"):
-        nat.hashgrid_forward(x, params, *args, np.empty((10, 5), np.float32))
+        nat.hashgrid_forward(x, params, *args, np.empty((10, 5), np.float32), 2)
     with pytest.raises(TypeError):  # a float64 output would be silently converted: refused instead
-        nat.hashgrid_forward(x, params, *args, np.empty((10, 4), np.float64))
+        nat.hashgrid_forward(x, params, *args, np.empty((10, 4), np.float64), 2)
     with pytest.raises(ValueError, match="grad_x"):
-        nat.hashgrid_backward(x, params, out, *args, np.zeros_like(params), np.empty((10, 3), np.float64))
+        nat.hashgrid_backward(x, params, out, *args, np.zeros_like(params), np.empty((10, 3), np.float64), None, 2)
+    with pytest.raises(ValueError, match=r"touched: expected shape \[%d\]" % lay.n_entries):
+        nat.hashgrid_backward(x, params, out, *args, np.zeros_like(params), None, np.zeros(3, np.uint8), 2)
+    with pytest.raises(ValueError, match="n_threads: expected >= 1"):
+        nat.hashgrid_forward(x, params, *args, out, 0)
+    # Levels sharing rows would give the backward two writers per row: make_layout refuses them.
+    overlap = lay.offset.copy()
+    overlap[1] = overlap[1] - 1
+    with pytest.raises(ValueError, match="levels 0 and 1 overlap"):
+        nat.hashgrid_forward(x, params, lay.scale, lay.resolution, overlap, lay.size, out, 2)
+    # A subset of levels (the read path) is a valid layout: disjoint, in bounds.
+    nat.hashgrid_forward(x, params, lay.scale[1:], lay.resolution[1:], lay.offset[1:], lay.size[1:],
+                         np.empty((10, 2), np.float32), 2)
+
+
+# ---- the SLAM loop's paths: frozen table, in-place accumulation, touched rows, reads, threads -------------
+
+
+def _grid_case(seed: int = 3, n: int = 3000, log2: int = 12):
+    cfg = HashGridConfig(n_levels=6, features_per_level=2, log2_hashmap_size=log2, base_resolution=4,
+                         per_level_scale=1.8)
+    gen = torch.Generator().manual_seed(seed)
+    grid = HashGrid(cfg)
+    with torch.no_grad():
+        grid.params.copy_(random_params(cfg, gen))
+    x = torch.rand(n, 3, generator=gen) * 0.6 + 0.2
+    dy = torch.randn(n, cfg.n_output_dims, generator=gen)
+    return cfg, grid, x, dy
+
+
+@needs_native
+def test_frozen_table_gives_dx_only_and_matches_the_full_backward():
+    cfg, grid, x, dy = _grid_case()
+    ref = run_impl(x, grid.params, cfg, "torch", dy)
+    xr = x.clone().requires_grad_(True)
+    (grid(xr, table_grad=False) * dy).sum().backward()
+    assert grid.params.grad is None and int(grid.touched.sum()) == 0  # no table gradient at all
+    assert rel_err(xr.grad, ref[2]) < 1e-5
+    # The same through the functional op with a params that does not require grad.
+    xf = x.clone().requires_grad_(True)
+    (hash_encode(xf, grid.params.detach(), cfg, backend="cpu") * dy).sum().backward()
+    assert torch.equal(xf.grad, xr.grad)
+
+
+@needs_native
+def test_table_grad_accumulates_in_place_and_marks_touched_rows():
+    cfg, grid, x, dy = _grid_case()
+    ref = run_impl(x, grid.params, cfg, "torch", dy)
+    xr = x.clone().requires_grad_(True)
+    (grid(xr) * dy).sum().backward()
+    buf = grid.params.grad
+    assert rel_err(buf, ref[1]) < 1e-5 and rel_err(xr.grad, ref[2]) < 1e-5
+    (grid(x) * dy).sum().backward()  # second backward: added into the same buffer, no new tensor
+    assert grid.params.grad is buf
+    assert rel_err(buf, 2 * ref[1]) < 1e-5
+    # touched marks exactly the rows the points' corners address (read off the twin's gradient of the sum
+    # of all outputs: every corner weight of a random point is non-zero).
+    rows = run_impl(x, grid.params, cfg, "torch", torch.ones_like(dy))[1].ne(0).any(dim=1)
+    assert torch.equal(grid.touched.bool(), rows)
+    assert 0 < int(rows.sum()) < rows.numel()
+    # accumulate_grad=False gives the dense autograd gradient instead (torch.autograd.grad works).
+    plain = HashGrid(cfg, accumulate_grad=False)
+    with torch.no_grad():
+        plain.params.copy_(grid.params)
+    (g,) = torch.autograd.grad((plain(x) * dy).sum(), plain.params)
+    assert rel_err(g, ref[1]) < 1e-5
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_read_returns_level_subsets_and_an_in_bounds_mask(backend):
+    if backend not in _backend.available("hashgrid"):
+        pytest.skip(f"backend {backend} not available: {_backend.native().error or 'not built'}")
+    cfg, grid, x, _ = _grid_case(n=200)
+    grid.backend = backend
+    x = x.clone()
+    x[:4] = torch.tensor([[1.0, 0.0, 0.5], [1.2, 0.5, 0.5], [0.5, -1e-3, 0.5], [float("nan"), 0.5, 0.5]])
+    full = hash_encode(x, grid.params.detach(), cfg, backend="torch")
+    codes, inside = grid.read(x)
+    assert not codes.requires_grad and inside.dtype == torch.bool
+    assert inside.tolist()[:4] == [True, False, False, False] and bool(inside[4:].all())
+    assert rel_err(codes, full) < 1e-6
+    F = cfg.features_per_level
+    sub, _ = grid.read(x, levels=[4, 1])
+    assert sub.shape == (200, 2 * F)
+    torch.testing.assert_close(sub, torch.cat((full[:, 4 * F:5 * F], full[:, F:2 * F]), 1), rtol=1e-6, atol=1e-7)
+    # Clamped points read the boundary codes (the mask is what tells them apart).
+    torch.testing.assert_close(codes[1], grid.read(torch.tensor([[1.0, 0.5, 0.5]]))[0][0])
+    for bad in ([], [1, 1], [6], [-1]):
+        with pytest.raises(ValueError, match="levels: expected distinct indices in"):
+            grid.read(x, levels=bad)
+
+
+@needs_native
+def test_backward_deterministic_across_thread_counts(monkeypatch):
+    """The backward gives each level one writer and sums in point order: d/dparams is bitwise the same for any
+    team size, 8 threads (more than this machine has cores) included; d/dx agrees to rounding."""
+    cfg, grid, x, dy = _grid_case(n=40_000, log2=14)
+    ref = run_impl(x, grid.params, cfg, "torch", dy)
+    outs = {}
+    for n_threads in ("1", "3", "8"):
+        monkeypatch.setenv("SLC2_NUM_THREADS", n_threads)
+        assert _backend.num_threads() == int(n_threads)
+        outs[n_threads] = run_impl(x, grid.params, cfg, "cpu", dy)
+    for n_threads, (y, gp, gx) in outs.items():
+        assert torch.equal(gp, outs["1"][1]), f"d/dparams with {n_threads} threads differs from 1 thread"
+        assert torch.equal(y, outs["1"][0])
+        assert rel_err(gx, ref[2]) < 1e-5 and rel_err(gp, ref[1]) < 1e-5
+    again = run_impl(x, grid.params, cfg, "cpu", dy)  # same team size, second run: same bits
+    assert torch.equal(again[1], outs["8"][1])
+    monkeypatch.setenv("SLC2_NUM_THREADS", "zero")
+    with pytest.raises(ValueError, match="SLC2_NUM_THREADS: expected an integer >= 1"):
+        _backend.num_threads()
 
 
 # ---- the module and the backend switch ------------------------------------------------------------------
