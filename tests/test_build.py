@@ -34,7 +34,7 @@ def cmake_configure(build: Path, *defines: str, env: dict | None = None) -> subp
     ninja = _ninja()
     if ninja:
         cmd += ["-G", "Ninja", f"-DCMAKE_MAKE_PROGRAM={ninja}"]
-    full_env = {k: v for k, v in os.environ.items() if k not in ("SLC2_CUDA", "SLC2_CERES")}
+    full_env = {k: v for k, v in os.environ.items() if k not in ("SLC2_CUDA", "SLC2_CERES", "SLC2_REQUIRE_CERES")}
     full_env.update(env or {})
     return subprocess.run(cmd, capture_output=True, text=True, env=full_env, timeout=600)
 
@@ -65,6 +65,14 @@ def test_bad_switch_value_is_rejected(tmp_path):
     out = cmake_configure(tmp_path / "b", "-DSLC2_CUDA=maybe", "-DSLC2_PARTS=hashgrid")
     assert out.returncode != 0
     assert "SLC2_CUDA must be AUTO, ON or OFF" in out.stderr
+
+
+def test_required_ceres_turns_auto_into_on(tmp_path):
+    """SLC2_REQUIRE_CERES=1 (CI) makes a missing Ceres a configure error instead of a quiet torch fallback."""
+    out = cmake_configure(tmp_path / "b", "-DSLC2_CUDA=OFF", "-DCMAKE_DISABLE_FIND_PACKAGE_Ceres=TRUE",
+                          env={"SLC2_REQUIRE_CERES": "1"})
+    assert out.returncode != 0
+    assert "SLC2_CERES=ON but Ceres/Eigen were not found" in out.stderr
 
 
 def test_ceres_forced_on_but_missing_fails_clearly(tmp_path):

@@ -45,6 +45,39 @@ def test_info_json_reports_native_module():
     pg = rep["backends"]["posegraph"]
     assert ("ceres" in pg["available"]) == bool(rep["native"]["features"]["ceres"])
     assert pg["default"] == ("ceres" if rep["native"]["features"]["ceres"] else "torch")
+    assert rep["threads"] == rep["torch"]["num_threads"] and rep["threads_source"] == "torch"
+
+
+def test_info_reports_the_kernel_thread_budget():
+    rep = json.loads(run_slc2("info", "--json", env={"SLC2_NUM_THREADS": "3"}).stdout)
+    assert rep["threads"] == 3 and rep["threads_source"] == "SLC2_NUM_THREADS"
+    rep = json.loads(run_slc2("info", "--json", env={"SLC2_NUM_THREADS": "", "OMP_NUM_THREADS": "1"}).stdout)
+    assert rep["threads"] == 1 == rep["torch"]["num_threads"]
+    bad = run_slc2("info", env={"SLC2_NUM_THREADS": "-2"})
+    assert bad.returncode == 2, bad.stderr
+    assert bad.stderr.strip().splitlines() == ["slc2 info: error: SLC2_NUM_THREADS: expected an integer >= 1, got '-2'"]
+
+
+def test_unknown_slc2_backend_is_an_error_naming_the_variable():
+    bad = run_slc2("info", "--json", env={"SLC2_BACKEND": "cuda-please"})
+    assert bad.returncode == 2, bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "SLC2_BACKEND" in bad.stderr and "cuda-please" in bad.stderr
+    assert bad.stdout == ""
+
+
+def test_other_devices_use_the_torch_twin():
+    for fam in ("hashgrid", "raysample"):
+        assert _backend.default(fam, "mps") == "torch"
+        assert _backend.default(fam, "xpu") == "torch"
+
+
+def test_ceres_is_present_when_required():
+    """CI sets SLC2_REQUIRE_CERES=1 (.ci/run): a build without Ceres must fail the suite there instead of the
+    backend-comparison tests silently comparing torch with torch."""
+    if os.environ.get("SLC2_REQUIRE_CERES") != "1":
+        pytest.skip("SLC2_REQUIRE_CERES is not set")
+    assert "ceres" in _backend.available("posegraph"), _backend.native().error or _backend.native().features
 
 
 def test_info_text_mentions_every_family():

@@ -13,8 +13,12 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .._backend import report
+    from ..cli import CLIError
 
-    rep = report()
+    try:
+        rep = report()
+    except ValueError as exc:  # a bad SLC2_BACKEND / SLC2_NUM_THREADS value, named in the message
+        raise CLIError(str(exc)) from None
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
