@@ -78,7 +78,8 @@ if(OpenMP_CXX_FOUND)
 endif()
 # -ffp-contract=off: GCC contracts a*b+c into an FMA on aarch64 or with -march=native, which would break the
 # bit-exact parity of the CPU kernels with the torch twins and the CUDA kernels (common/devmath.h).
-target_compile_options(_native PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -Wall -ffp-contract=off>)
+# -fno-math-errno lets sqrt vectorise (it changes no result, only whether errno is set).
+target_compile_options(_native PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -Wall -ffp-contract=off -fno-math-errno>)
 
 # The CUDA kernels live in their own object library so that a compile-only check can build just them.
 if(SLC2_WITH_CUDA)

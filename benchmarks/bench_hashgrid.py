@@ -1,18 +1,28 @@
-"""Hash-grid encoding speed: native CPU (and CUDA) kernels vs the pure-torch twin, in one process.
+"""Hash-grid encoding speed: native CPU (and CUDA) kernels vs the pure-torch twin, interleaved in one run.
 
-Times forward, backward and forward+backward of ``hash_encode`` on 2^18 points, 16 levels x 2 features,
-base resolution 16, finest resolution 2048 (InstantNGP's NeRF grid), hash tables of 2^16 and 2^19 rows;
-the median of repeated runs after a warm-up. Each timed iteration runs the forward (inputs requiring grad,
-as in training) then the backward; ``fwd_bwd_ms`` is the median of the whole iteration.
+Cases (16 levels x 2 features, base resolution 16, finest 2048: InstantNGP's / Co-SLAM's grid):
+
+* ``large``: 2^18 uniform points, tables 2^16 and 2^19; forward, backward, forward+backward (inputs and
+  table require grad, the functional ``hash_encode`` on both sides).
+* ``tracking``: 1024 rays x 43 samples (32 uniform + 11 around the depth, from ``rays_and_samples``),
+  table frozen: forward + dL/dx (native: ``HashGrid(x, table_grad=False)``; twin: the torch twin with the
+  table detached).
+* ``mapping``: 2048 rays x 43 samples clustered near a surface, forward + backward + table update. Native:
+  ``HashGrid`` (in-place ``.grad``, touched rows) + the table optimiser the package defaults to; twin:
+  the torch twin + ``torch.optim.Adam(fused=True)`` + ``zero_grad`` -- what plain torch would run.
+  Also ``mapping_native_fused_adam``: the native encoding with ``Adam(fused=True)``, to pick the default.
+* ``adam``: the optimiser step alone on a mapping batch's gradient, touched-row ``TableAdam`` vs
+  ``torch.optim.Adam(fused=True)`` (+ its ``zero_grad``), with the touched fraction of the table.
+
+Every case alternates its implementations inside each repeat (benchmarks/_timing.py), so the ratios come
+from one run under the same load; times are best-of-N wall ms (medians in ``median_ms``).
 
     python benchmarks/bench_hashgrid.py [--quick] [--json PATH]
 
-``--quick`` uses fewer repetitions (under a minute on 2 cores). JSON::
-
-    {"name": "hashgrid", "config": {...},
-     "cases": [{"impl", "points", "log2_table", "fwd_ms", "bwd_ms", "fwd_bwd_ms"}, ...],
-     "summary": {"cpu_speedup_fwd_bwd": torch ms / native ms at 2^18 points, table 2^16,
-                 "max_rel_err": largest max|native - twin| / max|twin| over forward, d/dparams, d/dx, ...}}
+JSON ``summary``: ``cpu_speedup_fwd_bwd`` (2^18 points, table 2^16), ``cpu_speedup_fwd_bwd_2e19`` (table
+2^19), ``tracking_ms`` / ``mapping_ms`` ``{"cpu", "torch"}`` with ``tracking_speedup`` / ``mapping_speedup``,
+``adam_ms`` ``{"table_adam", "fused_adam"}``, ``touched_fraction``, ``max_rel_err`` (native vs twin over
+forward, d/dparams and d/dx).
 """
 
 from __future__ import annotations
@@ -20,47 +30,43 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 
-from slc2 import _backend
-from slc2.ops.hashgrid import HashGridConfig, hash_encode, level_layout
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import time_interleaved  # noqa: E402
+
+from slc2 import _backend  # noqa: E402
+from slc2.ops import raysample as rs  # noqa: E402
+from slc2.ops.hashgrid import HashGrid, HashGridConfig, hash_encode  # noqa: E402
+from slc2.ops.table_adam import TableAdam  # noqa: E402
 
 POINTS = 2**18
-TABLES = (16, 19)
+SAMPLING = rs.DepthSampling(n_uniform=32, n_surface=11, near=0.0, far=5.0, surface_range=0.1, perturb=True)
+INTR = (585.0, 585.0, 320.0, 240.0)
+# Scene box the points are normalised by: the camera frustum out to far = 5 m.
+BOX_LO = torch.tensor([-2.9, -2.2, 0.0])
+BOX_HI = torch.tensor([2.9, 2.2, 5.2])
 
 
-def _sync(device: str) -> None:
-    if device == "cuda":
-        torch.cuda.synchronize()
+def grid_config(log2_table: int) -> HashGridConfig:
+    return HashGridConfig(n_levels=16, features_per_level=2, log2_hashmap_size=log2_table, base_resolution=16,
+                          finest_resolution=2048)
 
 
-def time_impl(backend: str, device: str, cfg: HashGridConfig, x0, p0, dy, reps: int, warmup: int):
-    """Median forward / backward / whole-iteration milliseconds, and the last outputs."""
-    fwd, bwd, tot = [], [], []
-    out = None
-    for i in range(warmup + reps):
-        x = x0.detach().requires_grad_(True)
-        p = p0.detach().requires_grad_(True)
-        _sync(device)
-        t0 = time.perf_counter()
-        y = hash_encode(x, p, cfg, backend=backend, check_finite=False)
-        _sync(device)
-        t1 = time.perf_counter()
-        y.backward(dy)
-        _sync(device)
-        t2 = time.perf_counter()
-        if i >= warmup:
-            fwd.append(t1 - t0)
-            bwd.append(t2 - t1)
-            tot.append(t2 - t0)
-        out = (y.detach(), p.grad, x.grad)
-        del y
-    ms = lambda v: round(statistics.median(v) * 1e3, 3)  # noqa: E731
-    return ms(fwd), ms(bwd), ms(tot), out
+def surface_points(n_rays: int, seed: int) -> torch.Tensor:
+    """``[n_rays * 43, 3]`` normalised sample points of rays from a camera facing a bumpy wall ~2-3 m away:
+    32 stratified along each ray, 11 within 10 cm of the surface (what mapping and tracking encode)."""
+    gen = torch.Generator().manual_seed(seed)
+    pix = torch.rand(n_rays, 2, generator=gen) * torch.tensor([640.0, 480.0])
+    u, v = pix[:, 0] / 640.0, pix[:, 1] / 480.0
+    depth = 2.0 + 0.8 * u + 0.2 * torch.sin(12.0 * v) * torch.cos(9.0 * u)
+    depth[torch.rand(n_rays, generator=gen) < 0.05] = 0.0  # holes
+    rays = rs.rays_and_samples(pix, INTR, torch.eye(4), depth, SAMPLING, seed=seed)
+    return ((rays.points.reshape(-1, 3) - BOX_LO) / (BOX_HI - BOX_LO)).clamp(0.0, 1.0).contiguous()
 
 
 def rel_err(a: torch.Tensor, ref: torch.Tensor) -> float:
@@ -68,67 +74,186 @@ def rel_err(a: torch.Tensor, ref: torch.Tensor) -> float:
     return float((a - ref).abs().max() / ref.abs().max().clamp_min(1e-30))
 
 
+def fwd_bwd(backend: str, cfg, x0, p0, dy):
+    """Forward then backward of the functional op; returns (y, d/dparams, d/dx)."""
+    x = x0.detach().requires_grad_(True)
+    p = p0.detach().requires_grad_(True)
+    y = hash_encode(x, p, cfg, backend=backend)
+    y.backward(dy)
+    return y.detach(), p.grad, x.grad
+
+
+def large_cases(impls, reps, gen) -> tuple[list, dict]:
+    cases, errs = [], {}
+    x = torch.rand(POINTS, 3, generator=gen)
+    for log2_table in (16, 19):
+        cfg = grid_config(log2_table)
+        p = torch.rand(HashGrid(cfg).params.shape, generator=gen) * 2e-4 - 1e-4
+        dy = torch.randn(POINTS, cfg.n_output_dims, generator=gen)
+        ref = fwd_bwd("torch", cfg, x, p, dy)
+        if "cpu" in impls:
+            errs[f"large_2^{log2_table}"] = max(rel_err(a, b) for a, b in zip(fwd_bwd("cpu", cfg, x, p, dy), ref))
+        fns = {be: (lambda be=be: fwd_bwd(be, cfg, x, p, dy)) for be in impls}
+        fwd = {be: (lambda be=be: hash_encode(x, p, cfg, backend=be)) for be in impls}
+        print(f"  large table 2^{log2_table} ...", file=sys.stderr, flush=True)
+        t = time_interleaved(fns, "cpu", {be: reps["twin" if be == "torch" else "native"] for be in impls})
+        tf = time_interleaved(fwd, "cpu", {be: reps["twin" if be == "torch" else "native"] for be in impls})
+        for be in impls:
+            cases.append(dict(case="large", impl=be, points=POINTS, log2_table=log2_table, fwd_ms=tf[be]["min"],
+                              fwd_bwd_ms=t[be]["min"], median_ms=t[be]["median"], n=t[be]["n"]))
+    return cases, errs
+
+
+def tracking_case(impls, reps, log2_table: int = 16) -> tuple[dict, float]:
+    cfg = grid_config(log2_table)
+    torch.manual_seed(1)
+    grid = HashGrid(cfg)
+    x0 = surface_points(1024, seed=3)
+    dy = torch.randn(x0.shape[0], cfg.n_output_dims, generator=torch.Generator().manual_seed(4))
+
+    def native():
+        x = x0.detach().requires_grad_(True)
+        grid(x, table_grad=False).backward(dy)
+        return x.grad
+
+    def twin():
+        x = x0.detach().requires_grad_(True)
+        hash_encode(x, grid.params.detach(), cfg, backend="torch").backward(dy)
+        return x.grad
+
+    fns = {"torch": twin}
+    if "cpu" in impls:
+        fns["cpu"] = native
+    err = rel_err(native(), twin()) if "cpu" in impls else 0.0
+    print("  tracking ...", file=sys.stderr, flush=True)
+    t = time_interleaved(fns, "cpu", {k: reps["small_twin" if k == "torch" else "small"] for k in fns}, warmup=2)
+    return {k: dict(ms=v["min"], median_ms=v["median"], n=v["n"]) for k, v in t.items()}, err
+
+
+def mapping_case(impls, reps, log2_table: int, lr: float = 1e-2) -> dict:
+    cfg = grid_config(log2_table)
+    x0 = surface_points(2048, seed=5)
+    dy = torch.randn(x0.shape[0], cfg.n_output_dims, generator=torch.Generator().manual_seed(6))
+    torch.manual_seed(2)
+    g_native, g_fused, g_twin = HashGrid(cfg), HashGrid(cfg), HashGrid(cfg, backend="torch")
+    table_adam = TableAdam(g_native, lr=lr)
+    fused_native = torch.optim.Adam(g_fused.parameters(), lr=lr, fused=True)
+    fused_twin = torch.optim.Adam(g_twin.parameters(), lr=lr, fused=True)
+
+    def native():
+        g_native(x0).backward(dy)
+        table_adam.step()
+
+    def native_fused():
+        g_fused(x0).backward(dy)
+        fused_native.step()
+        fused_native.zero_grad(set_to_none=False)
+        g_fused.touched.zero_()
+
+    def twin():
+        g_twin(x0).backward(dy)
+        fused_twin.step()
+        fused_twin.zero_grad(set_to_none=False)
+
+    fns = {"torch": twin}
+    if "cpu" in impls:
+        fns["cpu"] = native
+        fns["cpu_fused_adam"] = native_fused
+    print(f"  mapping table 2^{log2_table} ...", file=sys.stderr, flush=True)
+    t = time_interleaved(fns, "cpu", {k: reps["small_twin" if k == "torch" else "small"] for k in fns}, warmup=2)
+    out = {k: dict(ms=v["min"], median_ms=v["median"], n=v["n"]) for k, v in t.items()}
+    if "cpu" in impls:
+        out["touched_fraction"] = table_adam.last_rows / g_native.params.shape[0]
+    return out
+
+
+def adam_case(log2_table: int, reps: int) -> dict:
+    """The optimiser step alone on one mapping batch's gradient (re-created before every step)."""
+    cfg = grid_config(log2_table)
+    x0 = surface_points(2048, seed=5)
+    dy = torch.randn(x0.shape[0], cfg.n_output_dims, generator=torch.Generator().manual_seed(6))
+    torch.manual_seed(2)
+    g_sparse, g_dense = HashGrid(cfg), HashGrid(cfg)
+    g_sparse(x0).backward(dy)
+    g_dense(x0).backward(dy)
+    grad, touched = g_sparse.params.grad.clone(), g_sparse.touched.clone()
+    opt_s = TableAdam(g_sparse, lr=1e-2)
+    opt_d = torch.optim.Adam(g_dense.parameters(), lr=1e-2, fused=True)
+
+    def sparse():
+        g_sparse.params.grad.copy_(grad)  # the copies are outside the step's cost in both; see prepare below
+        g_sparse.touched.copy_(touched)
+        t0 = time.perf_counter()
+        opt_s.step()
+        return time.perf_counter() - t0
+
+    def dense():
+        g_dense.params.grad.copy_(grad)
+        t0 = time.perf_counter()
+        opt_d.step()
+        opt_d.zero_grad(set_to_none=False)
+        return time.perf_counter() - t0
+
+    times = {"table_adam": [], "fused_adam": []}
+    for i in range(reps + 1):
+        for name, fn in (("table_adam", sparse), ("fused_adam", dense))[:: 1 if i % 2 == 0 else -1]:
+            dt = fn()
+            if i > 0:
+                times[name].append(dt * 1e3)
+    return {k: round(min(v), 3) for k, v in times.items()} | {
+        "touched_fraction": round(float(touched.float().mean()), 4),
+        "rows": int(touched.numel()),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute on 2 cores)")
-    ap.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (a few minutes on 2 busy cores)")
+    ap.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH (atomically)")
     args = ap.parse_args(argv)
 
-    impls = _backend.available("hashgrid")
+    impls = [b for b in _backend.available("hashgrid") if b in ("torch", "cpu")]
     if "cpu" not in impls:
         print(f"bench_hashgrid: native kernels unavailable ({_backend.native().error}); timing the twin only",
               file=sys.stderr)
-    cuda = "cuda" in impls
-    torch_reps, native_reps, gpu_reps = (2, 3, 10) if args.quick else (5, 11, 50)
+    reps = (dict(twin=2, native=4, small_twin=5, small=15, adam=10) if args.quick
+            else dict(twin=3, native=9, small_twin=11, small=41, adam=30))
+    load_start = os.getloadavg()
     gen = torch.Generator().manual_seed(0)
-    x_cpu = torch.rand(POINTS, 3, generator=gen)
-    cases, errs, results = [], {}, {}
-    cfg_info = None
-    for log2_table in TABLES:
-        cfg = HashGridConfig(n_levels=16, features_per_level=2, log2_hashmap_size=log2_table,
-                             base_resolution=16, finest_resolution=2048)
-        cfg_info = dict(n_levels=16, features_per_level=2, base_resolution=16, finest_resolution=2048,
-                        per_level_scale=cfg.level_scale_factor, torch_threads=torch.get_num_threads(),
-                        omp_threads=(_backend.native().features or {}).get("omp_max_threads"))
-        n_rows = level_layout(cfg).n_entries
-        p_cpu = torch.rand(n_rows, 2, generator=gen) * 2e-4 - 1e-4
-        dy_cpu = torch.randn(POINTS, cfg.n_output_dims, generator=gen)
-        runs = [("torch", "cpu", torch_reps, 1)]
-        if "cpu" in impls:
-            runs.append(("cpu", "cpu", native_reps, 2))
-        if cuda:
-            runs += [("torch_cuda", "cuda", gpu_reps, 3), ("cuda", "cuda", gpu_reps, 3)]
-        outs = {}
-        for impl, device, reps, warmup in runs:
-            backend = "torch" if impl.startswith("torch") else impl
-            dev = lambda t: t.to(device)  # noqa: E731
-            print(f"  {impl:<10} table 2^{log2_table} ...", file=sys.stderr, flush=True)
-            f, b, t, out = time_impl(backend, device, cfg, dev(x_cpu), dev(p_cpu), dev(dy_cpu), reps, warmup)
-            outs[impl] = out
-            results[(impl, log2_table)] = t
-            cases.append(dict(impl=impl, points=POINTS, log2_table=log2_table, fwd_ms=f, bwd_ms=b, fwd_bwd_ms=t))
-            print(f"{impl:<10} 2^18 pts table 2^{log2_table}: fwd {f:9.2f} ms  bwd {b:9.2f} ms  "
-                  f"fwd+bwd {t:9.2f} ms  ({POINTS * 16 / t / 1e3:7.1f} M point-levels/s)", flush=True)
-        for impl, ref in (("cpu", "torch"), ("cuda", "torch_cuda"), ("cuda", "cpu")):
-            if impl in outs and ref in outs:
-                errs[f"{impl}_vs_{ref}_2^{log2_table}"] = max(rel_err(a, r) for a, r in zip(outs[impl], outs[ref]))
-        del outs
+    cases, errs = large_cases(impls, reps, gen)
+    tracking, errs["tracking_dx"] = tracking_case(impls, reps)
+    mapping = {t: mapping_case(impls, reps, t) for t in (16, 19)}
+    adam = {t: adam_case(t, reps["adam"]) for t in (16, 19)} if "cpu" in impls else {}
 
-    summary = {"max_rel_err": max(errs.values()) if errs else None, "rel_err": errs}
-    if ("cpu", 16) in results:
-        summary["cpu_speedup_fwd_bwd"] = round(results[("torch", 16)] / results[("cpu", 16)], 2)
-        summary["cpu_mpl_per_s_fwd_bwd"] = round(POINTS * 16 / results[("cpu", 16)] / 1e3, 2)
-    else:
-        summary["cpu_speedup_fwd_bwd"] = None
-    if cuda:
-        summary["cuda_speedup_fwd_bwd"] = round(results[("torch_cuda", 16)] / results[("cuda", 16)], 2)
-        summary["cuda_mpl_per_s_fwd_bwd"] = round(POINTS * 16 / results[("cuda", 16)] / 1e3, 2)
-        summary["gpu"] = torch.cuda.get_device_name()
-    # Wall times on a shared machine depend on what else runs: keep the load next to the numbers.
-    cfg_info["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
-    report = {"name": "hashgrid", "quick": args.quick, "config": cfg_info, "cases": cases, "summary": summary}
+    def large_ms(impl, log2):
+        return next(c["fwd_bwd_ms"] for c in cases if c["impl"] == impl and c["log2_table"] == log2)
+
+    summary: dict = {"max_rel_err": max(errs.values()) if errs else None, "rel_err": errs}
+    if "cpu" in impls:
+        summary["cpu_speedup_fwd_bwd"] = round(large_ms("torch", 16) / large_ms("cpu", 16), 2)
+        summary["cpu_speedup_fwd_bwd_2e19"] = round(large_ms("torch", 19) / large_ms("cpu", 19), 2)
+        summary["tracking_ms"] = {k: round(tracking[k]["ms"], 3) for k in ("cpu", "torch")}
+        summary["tracking_speedup"] = round(tracking["torch"]["ms"] / tracking["cpu"]["ms"], 2)
+        m = mapping[16]
+        summary["mapping_ms"] = {k: round(m[k]["ms"], 3) for k in ("cpu", "torch")}
+        summary["mapping_speedup"] = round(m["torch"]["ms"] / m["cpu"]["ms"], 2)
+        summary["mapping_native_fused_adam_ms"] = round(m["cpu_fused_adam"]["ms"], 3)
+        summary["mapping_2e19_ms"] = {k: round(mapping[19][k]["ms"], 3) for k in ("cpu", "torch", "cpu_fused_adam")}
+        summary["mapping_2e19_speedup"] = round(mapping[19]["torch"]["ms"] / mapping[19]["cpu"]["ms"], 2)
+        summary["touched_fraction"] = {f"2^{t}": round(mapping[t]["touched_fraction"], 4) for t in (16, 19)}
+        summary["adam_ms"] = {f"2^{t}": {k: adam[t][k] for k in ("table_adam", "fused_adam")} for t in (16, 19)}
+    config = dict(n_levels=16, features_per_level=2, base_resolution=16, finest_resolution=2048,
+                  torch_threads=torch.get_num_threads(), kernel_threads=_backend.num_threads(),
+                  load_avg_start=[round(v, 2) for v in load_start],
+                  load_avg_end=[round(v, 2) for v in os.getloadavg()])
+    report = {"name": "hashgrid", "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": args.quick,
+              "config": config, "cases": cases, "tracking": tracking,
+              "mapping": {f"2^{t}": v for t, v in mapping.items()}, "adam": {f"2^{t}": v for t, v in adam.items()},
+              "summary": summary}
+    for c in cases:
+        print(f"{c['impl']:6s} large 2^{c['log2_table']}: fwd {c['fwd_ms']:9.2f} ms  fwd+bwd {c['fwd_bwd_ms']:9.2f} ms")
     print(json.dumps(summary, indent=2))
-    print(f"load average (1 min) at the end: {cfg_info['load_avg_1min_at_end']}")
+    print(f"load average: start {config['load_avg_start']}, end {config['load_avg_end']}")
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as fh:

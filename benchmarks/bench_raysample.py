@@ -6,8 +6,11 @@ outputs are compared with the twin's (max |difference|; 0 means bit-identical).
 Cases: 4096 and 65536 rays, 32 uniform + 11 surface samples, one shared pose (tracking) and one pose per
 ray (mapping), depth with ~20% holes. Operations:
 
-* ``fwd``: forward with ``perturb=True`` (the training setting): both draw one seed from the generator; the
-  kernels hash the jitter from it inline, the twin evaluates the same hash with int64 tensor ops.
+* ``fwd``: forward with ``perturb=True`` (the training setting), the native kernels given an explicit
+  ``seed`` (as the SLAM calls them, no host sync) and hashing the jitter inline. For the *timing* the twin
+  draws its jitter with ``torch.rand`` as a user of plain torch would
+  (``_torch_ref.raysample_rays_and_samples(..., jitter=torch.rand(N, S))``); the *error* column compares
+  with the hash-matching twin (same seed, so 0 means bit-identical).
 * ``fwd_unperturbed``: forward without jitter.
 * ``fwd_bwd``: forward + backward of a dense gradient on the points to the pose.
 
@@ -30,7 +33,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
 import tempfile
 import time
@@ -39,8 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import time_interleaved  # noqa: E402
+
 from slc2 import _backend
 from slc2.geometry.se3 import quat_to_rotmat
+from slc2.ops import _torch_ref
 from slc2.ops import raysample as rs
 
 N_UNIFORM, N_SURFACE = 32, 11
@@ -62,43 +68,26 @@ def make_inputs(n: int, per_ray: bool, device: str, seed: int = 0):
     return pix, c2w, torch.tensor(depth, dtype=torch.float32, device=device)
 
 
-def run_op(op: str, backend: str, pix, c2w, depth, gen, grad_points=None):
+SEED = 20261215
+
+
+def run_op(op: str, backend: str, pix, c2w, depth, gen, grad_points=None, rand_twin: bool = False):
+    """One call of ``op``; ``rand_twin``: the twin draws its jitter with torch.rand (timing) instead of the
+    seed hash (parity)."""
     perturb = op != "fwd_unperturbed"
+    sampling = rs.DepthSampling(N_UNIFORM, N_SURFACE, NEAR, FAR, RANGE, perturb=perturb)
     pose = c2w.detach().requires_grad_(True) if op == "fwd_bwd" else c2w
-    out = rs.rays_and_samples(
-        pix, INTR, pose, depth, N_UNIFORM, N_SURFACE, NEAR, FAR, RANGE, perturb=perturb, generator=gen, backend=backend
-    )
+    if backend == "torch" and perturb and rand_twin:
+        jitter = torch.rand((pix.shape[0], N_UNIFORM + N_SURFACE), generator=gen, device=pix.device)
+        blocks = pose[None, :3] if pose.ndim == 2 else pose[:, :3]
+        out = rs.RaySamples(*_torch_ref.raysample_rays_and_samples(pix, INTR, blocks, depth, None, sampling, jitter))
+    else:
+        out = rs.rays_and_samples(pix, INTR, pose, depth, sampling, seed=SEED if perturb else None, backend=backend)
     if op == "fwd_bwd":
         # A dense upstream gradient, as a rendering loss gives (not the stride-0 one of .sum()).
         out.points.backward(grad_points)
         return out, pose.grad
     return out, None
-
-
-def sync(device: str) -> None:
-    if device == "cuda":
-        torch.cuda.synchronize()
-
-
-def time_interleaved(fns: dict, device: str, repeats: int, warmup: int = 1) -> dict:
-    """Best-of-``repeats`` wall ms of each function, run in alternation so that load from other processes
-    on a shared machine hits every backend alike (the minimum estimates the uncontended time)."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    sync(device)
-    times: dict = {k: [] for k in fns}
-    cpu_times: dict = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            c0, t0 = time.process_time(), time.perf_counter()
-            fn()
-            sync(device)
-            times[k].append((time.perf_counter() - t0) * 1e3)
-            cpu_times[k].append((time.process_time() - c0) * 1e3)
-    return {
-        k: {"min": min(v), "median": statistics.median(v), "cpu": min(cpu_times[k])} for k, v in times.items()
-    }
 
 
 def max_err(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -142,7 +131,8 @@ def bench(quick: bool) -> dict:
                             row["max_abs_err"][be] = max(errs)
                     gen = torch.Generator(device=device)
                     timed = time_interleaved(
-                        {be: (lambda be=be: run_op(op, be, pix, c2w, depth, gen, gp)) for be in backends}, device, repeats
+                        {be: (lambda be=be: run_op(op, be, pix, c2w, depth, gen, gp, rand_twin=True)) for be in backends},
+                        device, repeats,
                     )
                     row["ms"] = {be: v["min"] for be, v in timed.items()}
                     row["ms_median"] = {be: v["median"] for be, v in timed.items()}

@@ -6,6 +6,7 @@
 // torch.optim.Adam).
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 
 #include "hashgrid/hashgrid.h"
 
@@ -14,8 +15,22 @@ namespace hashgrid {
 
 namespace {
 
-// Rows per work item: the mask is scanned in blocks so that a thread skips untouched runs quickly.
-constexpr int64_t kRowBlock = 4096;
+// Rows per work item. Within a block the update is computed for every row and kept through a select on
+// the mask (branch-free, so it vectorises); a block without a touched row is skipped. The touched rows of a
+// mapping batch are spread over the table by the hash, so nearly every cache line holds one and a per-row
+// branch would save no memory traffic, only vectorisation.
+constexpr int64_t kRowBlock = 64;
+
+// a where every bit of mask is set, else b: a bitwise blend, which vectorises where a ?: did not.
+inline float select(uint32_t mask, float a, float b) {
+  uint32_t ua, ub;
+  std::memcpy(&ua, &a, 4);
+  std::memcpy(&ub, &b, 4);
+  const uint32_t r = (ua & mask) | (ub & ~mask);
+  float out;
+  std::memcpy(&out, &r, 4);
+  return out;
+}
 
 template <int F>
 int64_t adam_rows(float* __restrict__ p, float* __restrict__ g, float* __restrict__ m, float* __restrict__ v,
@@ -24,26 +39,34 @@ int64_t adam_rows(float* __restrict__ p, float* __restrict__ g, float* __restric
   const float one_minus_b1 = 1.0f - beta1, one_minus_b2 = 1.0f - beta2;
   const int64_t n_blocks = (n_rows + kRowBlock - 1) / kRowBlock;
   int64_t updated = 0;
-  // static: the blocks cost about the same (the touched fraction is spread over the table by the hash).
+  // static: the blocks cost about the same (the touched rows are spread over the table by the hash).
 #pragma omp parallel for schedule(static) num_threads(n_threads) reduction(+ : updated) if (n_threads > 1)
   for (int64_t b = 0; b < n_blocks; ++b) {
-    const int64_t r1 = std::min(n_rows, (b + 1) * kRowBlock);
-    for (int64_t r = b * kRowBlock; r < r1; ++r) {
-      if (touched[r] == 0) continue;
-      touched[r] = 0;
-      ++updated;
-      const int64_t o = r * F;
-      for (int f = 0; f < F; ++f) {
-        const float gr = g[o + f];
-        const float mr = m[o + f] + one_minus_b1 * (gr - m[o + f]);  // lerp(m, g, 1 - beta1)
-        const float vr = beta2 * v[o + f] + one_minus_b2 * (gr * gr);
-        m[o + f] = mr;
-        v[o + f] = vr;
-        const float denom = std::sqrt(vr) / bc2_sqrt + eps;
-        p[o + f] = p[o + f] - step_size * (mr / denom);  // addcdiv(p, m, denom, -step_size)
-        g[o + f] = 0.0f;
-      }
+    const int64_t r0 = b * kRowBlock, r1 = std::min(n_rows, r0 + kRowBlock);
+    int count = 0;
+    for (int64_t r = r0; r < r1; ++r) count += touched[r] != 0;
+    if (count == 0) continue;
+    updated += count;
+    // The mask widened to one flag per element, so that the update below is a plain vectorisable loop.
+    alignas(64) uint32_t on[kRowBlock * F];
+    const int n_el = static_cast<int>(r1 - r0) * F;
+    for (int i = 0; i < n_el; ++i) on[i] = touched[r0 + i / F] != 0 ? 0xffffffffu : 0u;
+    float* __restrict__ pb = p + r0 * F;
+    float* __restrict__ gb = g + r0 * F;
+    float* __restrict__ mb = m + r0 * F;
+    float* __restrict__ vb = v + r0 * F;
+    for (int i = 0; i < n_el; ++i) {
+      const float gr = gb[i], m0 = mb[i], v0 = vb[i], p0 = pb[i];
+      const float mr = m0 + one_minus_b1 * (gr - m0);  // lerp(m, g, 1 - beta1)
+      const float vr = beta2 * v0 + one_minus_b2 * (gr * gr);
+      const float denom = std::sqrt(vr) / bc2_sqrt + eps;
+      const float pr = p0 - step_size * (mr / denom);  // addcdiv(p, m, denom, -step_size)
+      mb[i] = select(on[i], mr, m0);
+      vb[i] = select(on[i], vr, v0);
+      pb[i] = select(on[i], pr, p0);
+      gb[i] = select(on[i], 0.0f, gr);
     }
+    std::memset(touched + r0, 0, size_t(r1 - r0));
   }
   return updated;
 }
