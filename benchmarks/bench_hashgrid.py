@@ -104,6 +104,25 @@ def large_cases(impls, reps, gen) -> tuple[list, dict]:
     return cases, errs
 
 
+def cuda_cases(reps: int, gen) -> tuple[list, dict]:
+    """``large`` on the GPU: the CUDA kernel against the twin on CUDA tensors (fwd+bwd, synchronised)."""
+    cases, errs = [], {}
+    x = torch.rand(POINTS, 3, generator=gen).cuda()
+    for log2_table in (16, 19):
+        cfg = grid_config(log2_table)
+        p = (torch.rand(HashGrid(cfg).params.shape, generator=gen) * 2e-4 - 1e-4).cuda()
+        dy = torch.randn(POINTS, cfg.n_output_dims, generator=gen).cuda()
+        errs[f"cuda_large_2^{log2_table}"] = max(
+            rel_err(a, b) for a, b in zip(fwd_bwd("cuda", cfg, x, p, dy), fwd_bwd("torch", cfg, x, p, dy))
+        )
+        t = time_interleaved({be: (lambda be=be: fwd_bwd(be, cfg, x, p, dy)) for be in ("torch", "cuda")}, "cuda",
+                             reps, warmup=3)
+        for be, name in (("torch", "torch_cuda"), ("cuda", "cuda")):
+            cases.append(dict(case="large", impl=name, points=POINTS, log2_table=log2_table, fwd_ms=None,
+                              fwd_bwd_ms=t[be]["min"], median_ms=t[be]["median"], n=t[be]["n"]))
+    return cases, errs
+
+
 def tracking_case(impls, reps, log2_table: int = 16) -> tuple[dict, float]:
     cfg = grid_config(log2_table)
     torch.manual_seed(1)
@@ -183,24 +202,27 @@ def adam_case(log2_table: int, reps: int) -> dict:
     def sparse():
         g_sparse.params.grad.copy_(grad)  # the copies are outside the step's cost in both; see prepare below
         g_sparse.touched.copy_(touched)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         opt_s.step()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     def dense():
         g_dense.params.grad.copy_(grad)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         opt_d.step()
         opt_d.zero_grad(set_to_none=False)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     times = {"table_adam": [], "fused_adam": []}
+    cpu = {"table_adam": [], "fused_adam": []}
     for i in range(reps + 1):
         for name, fn in (("table_adam", sparse), ("fused_adam", dense))[:: 1 if i % 2 == 0 else -1]:
-            dt = fn()
+            dt, dc = fn()
             if i > 0:
                 times[name].append(dt * 1e3)
-    return {k: round(min(v), 3) for k, v in times.items()} | {
+                cpu[name].append(dc * 1e3)
+    # Wall time (min) and process CPU time of all threads (min: the work, less sensitive to other load).
+    return {k: round(min(v), 3) for k, v in times.items()} | {f"{k}_cpu": round(min(v), 3) for k, v in cpu.items()} | {
         "touched_fraction": round(float(touched.float().mean()), 4),
         "rows": int(touched.numel()),
     }
@@ -210,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (a few minutes on 2 busy cores)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH (atomically)")
+    ap.add_argument("--device", choices=("cpu", "cuda", "all"), default="all",
+                    help="cpu: the CPU cases only; cuda: the GPU large case only (benchmarks/gpu.sh); all: both")
     args = ap.parse_args(argv)
 
     impls = [b for b in _backend.available("hashgrid") if b in ("torch", "cpu")]
@@ -220,16 +244,27 @@ def main(argv: list[str] | None = None) -> int:
             else dict(twin=3, native=9, small_twin=11, small=41, adam=30))
     load_start = os.getloadavg()
     gen = torch.Generator().manual_seed(0)
-    cases, errs = large_cases(impls, reps, gen)
-    tracking, errs["tracking_dx"] = tracking_case(impls, reps)
-    mapping = {t: mapping_case(impls, reps, t) for t in (16, 19)}
-    adam = {t: adam_case(t, reps["adam"]) for t in (16, 19)} if "cpu" in impls else {}
+    cases, errs, tracking, mapping, adam = [], {}, {}, {}, {}
+    summary: dict = {}
+    if args.device in ("cuda", "all") and "cuda" in _backend.available("hashgrid"):
+        cases, errs = cuda_cases(reps["native"] * 5, gen)
+        ms = {(c["impl"], c["log2_table"]): c["fwd_bwd_ms"] for c in cases}
+        summary["cuda_speedup_fwd_bwd"] = round(ms[("torch_cuda", 16)] / ms[("cuda", 16)], 2)
+        summary["cuda_speedup_fwd_bwd_2e19"] = round(ms[("torch_cuda", 19)] / ms[("cuda", 19)], 2)
+        summary["gpu"] = torch.cuda.get_device_name()
+    if args.device in ("cpu", "all"):
+        more, errs_cpu = large_cases(impls, reps, gen)
+        cases += more
+        errs.update(errs_cpu)
+        tracking, errs["tracking_dx"] = tracking_case(impls, reps)
+        mapping = {t: mapping_case(impls, reps, t) for t in (16, 19)}
+        adam = {t: adam_case(t, reps["adam"]) for t in (16, 19)} if "cpu" in impls else {}
 
     def large_ms(impl, log2):
         return next(c["fwd_bwd_ms"] for c in cases if c["impl"] == impl and c["log2_table"] == log2)
 
-    summary: dict = {"max_rel_err": max(errs.values()) if errs else None, "rel_err": errs}
-    if "cpu" in impls:
+    summary.update({"max_rel_err": max(errs.values()) if errs else None, "rel_err": errs})
+    if "cpu" in impls and tracking:
         summary["cpu_speedup_fwd_bwd"] = round(large_ms("torch", 16) / large_ms("cpu", 16), 2)
         summary["cpu_speedup_fwd_bwd_2e19"] = round(large_ms("torch", 19) / large_ms("cpu", 19), 2)
         summary["tracking_ms"] = {k: round(tracking[k]["ms"], 3) for k in ("cpu", "torch")}
@@ -242,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
         summary["mapping_2e19_speedup"] = round(mapping[19]["torch"]["ms"] / mapping[19]["cpu"]["ms"], 2)
         summary["touched_fraction"] = {f"2^{t}": round(mapping[t]["touched_fraction"], 4) for t in (16, 19)}
         summary["adam_ms"] = {f"2^{t}": {k: adam[t][k] for k in ("table_adam", "fused_adam")} for t in (16, 19)}
+        summary["adam_cpu_ms"] = {f"2^{t}": {k: adam[t][f"{k}_cpu"] for k in ("table_adam", "fused_adam")}
+                                  for t in (16, 19)}
     config = dict(n_levels=16, features_per_level=2, base_resolution=16, finest_resolution=2048,
                   torch_threads=torch.get_num_threads(), kernel_threads=_backend.num_threads(),
                   load_avg_start=[round(v, 2) for v in load_start],
@@ -251,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
               "mapping": {f"2^{t}": v for t, v in mapping.items()}, "adam": {f"2^{t}": v for t, v in adam.items()},
               "summary": summary}
     for c in cases:
-        print(f"{c['impl']:6s} large 2^{c['log2_table']}: fwd {c['fwd_ms']:9.2f} ms  fwd+bwd {c['fwd_bwd_ms']:9.2f} ms")
+        print(f"{c['impl']:10s} large 2^{c['log2_table']}: fwd+bwd {c['fwd_bwd_ms']:9.2f} ms")
     print(json.dumps(summary, indent=2))
     print(f"load average: start {config['load_avg_start']}, end {config['load_avg_end']}")
     if args.json:

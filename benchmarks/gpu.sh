@@ -71,10 +71,12 @@ step benchmarks
 for bench in benchmarks/bench_hashgrid.py benchmarks/bench_raysample.py; do
   [ -f "$bench" ] || continue
   name=$(basename "$bench" .py)
+  # bench_hashgrid's CPU cases (slow torch twin on the CPU) are not what this run is for: GPU case only.
+  extra=(); [ "$name" = bench_hashgrid ] && extra=(--device cuda)
   # Full run first; where it would not fit the time left, the quick one.
-  if ! timeout "$(left 75)" "$PY" "$bench" --json "$RESULTS/$name.json" >"$RESULTS/$name.log" 2>&1; then
+  if ! timeout "$(left 75)" "$PY" "$bench" "${extra[@]}" --json "$RESULTS/$name.json" >"$RESULTS/$name.log" 2>&1; then
     echo "gpu.sh: $name full run failed or ran long; trying --quick" >&2
-    timeout "$(left 45)" "$PY" "$bench" --quick --json "$RESULTS/$name.json" >"$RESULTS/$name.log" 2>&1 \
+    timeout "$(left 45)" "$PY" "$bench" "${extra[@]}" --quick --json "$RESULTS/$name.json" >"$RESULTS/$name.log" 2>&1 \
       || fail "$name failed ($name.log)"
   fi
   cat "$RESULTS/$name.log" >&2

@@ -32,11 +32,31 @@ inline float select(uint32_t mask, float a, float b) {
   return out;
 }
 
+// The update of n elements where on[i] is all ones (others are left as they are). Compiled twice, for
+// AVX2 and the baseline, and picked at load time (GCC function multiversioning): the baseline build has
+// only SSE2, half the width torch's fused Adam gets from its own AVX2 dispatch. "avx2" brings no FMA, and
+// -ffp-contract=off holds anyway, so both clones round alike.
+__attribute__((target_clones("avx2", "default"))) void adam_block(
+    float* __restrict__ pb, float* __restrict__ gb, float* __restrict__ mb, float* __restrict__ vb,
+    const uint32_t* __restrict__ on, int n, float step_size, float bc2_sqrt, float beta1, float beta2, float eps) {
+  const float one_minus_b1 = 1.0f - beta1, one_minus_b2 = 1.0f - beta2;
+  for (int i = 0; i < n; ++i) {
+    const float gr = gb[i], m0 = mb[i], v0 = vb[i], p0 = pb[i];
+    const float mr = m0 + one_minus_b1 * (gr - m0);  // lerp(m, g, 1 - beta1)
+    const float vr = beta2 * v0 + one_minus_b2 * (gr * gr);
+    const float denom = std::sqrt(vr) / bc2_sqrt + eps;
+    const float pr = p0 - step_size * (mr / denom);  // addcdiv(p, m, denom, -step_size)
+    mb[i] = select(on[i], mr, m0);
+    vb[i] = select(on[i], vr, v0);
+    pb[i] = select(on[i], pr, p0);
+    gb[i] = select(on[i], 0.0f, gr);
+  }
+}
+
 template <int F>
 int64_t adam_rows(float* __restrict__ p, float* __restrict__ g, float* __restrict__ m, float* __restrict__ v,
                   uint8_t* __restrict__ touched, int64_t n_rows, float step_size, float bc2_sqrt, float beta1,
                   float beta2, float eps, int n_threads) {
-  const float one_minus_b1 = 1.0f - beta1, one_minus_b2 = 1.0f - beta2;
   const int64_t n_blocks = (n_rows + kRowBlock - 1) / kRowBlock;
   int64_t updated = 0;
   // static: the blocks cost about the same (the touched rows are spread over the table by the hash).
@@ -51,21 +71,7 @@ int64_t adam_rows(float* __restrict__ p, float* __restrict__ g, float* __restric
     alignas(64) uint32_t on[kRowBlock * F];
     const int n_el = static_cast<int>(r1 - r0) * F;
     for (int i = 0; i < n_el; ++i) on[i] = touched[r0 + i / F] != 0 ? 0xffffffffu : 0u;
-    float* __restrict__ pb = p + r0 * F;
-    float* __restrict__ gb = g + r0 * F;
-    float* __restrict__ mb = m + r0 * F;
-    float* __restrict__ vb = v + r0 * F;
-    for (int i = 0; i < n_el; ++i) {
-      const float gr = gb[i], m0 = mb[i], v0 = vb[i], p0 = pb[i];
-      const float mr = m0 + one_minus_b1 * (gr - m0);  // lerp(m, g, 1 - beta1)
-      const float vr = beta2 * v0 + one_minus_b2 * (gr * gr);
-      const float denom = std::sqrt(vr) / bc2_sqrt + eps;
-      const float pr = p0 - step_size * (mr / denom);  // addcdiv(p, m, denom, -step_size)
-      mb[i] = select(on[i], mr, m0);
-      vb[i] = select(on[i], vr, v0);
-      pb[i] = select(on[i], pr, p0);
-      gb[i] = select(on[i], 0.0f, gr);
-    }
+    adam_block(p + r0 * F, g + r0 * F, m + r0 * F, v + r0 * F, on, n_el, step_size, bc2_sqrt, beta1, beta2, eps);
     std::memset(touched + r0, 0, size_t(r1 - r0));
   }
   return updated;

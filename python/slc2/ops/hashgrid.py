@@ -428,7 +428,11 @@ def hash_encode(
     Returns:
         ``[N, L*F]`` features in ``x``'s dtype; column ``l*F + f`` is feature ``f`` of level ``l``.
     """
-    impl = _resolve(x, params, cfg, backend, check_finite)
+    return _encode(x, params, cfg, _resolve(x, params, cfg, backend, check_finite))
+
+
+def _encode(x: torch.Tensor, params: torch.Tensor, cfg: HashGridConfig, impl: str) -> torch.Tensor:
+    """:func:`hash_encode` after its checks (``impl`` resolved)."""
     x = x.contiguous()
     params = params.contiguous()
     _, *arrays = _cfg_levels(cfg)
@@ -518,7 +522,7 @@ class HashGrid(nn.Module):
             or not (params.requires_grad and torch.is_grad_enabled())
             or torch.compiler.is_compiling()
         ):
-            return hash_encode(x, params, self.cfg, backend=impl)
+            return _encode(x, params, self.cfg, impl)
         return _HashEncodeAccum.apply(x.contiguous(), params, _Levels.of(self.layout), self.touched)
 
     @torch.no_grad()
