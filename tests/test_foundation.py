@@ -121,3 +121,29 @@ def test_resolve_rejects_unavailable_and_unknown():
         _backend.resolve("hashgrid", "tpu")
     assert _backend.resolve("hashgrid", None) == _backend.default("hashgrid")
     assert _backend.resolve("hashgrid", "torch") == "torch"
+
+
+def test_cuda_usable_probes_the_module_and_falls_back_with_one_warning(monkeypatch):
+    """A CUDA build whose kernels cannot launch (driver older than its runtime) is reported unusable, with
+    one warning naming the reason, instead of every call raising later."""
+    calls = []
+
+    class FakeModule:
+        def cuda_probe(self):
+            calls.append(1)
+            return "probe kernel: CUDA driver version is insufficient for CUDA runtime version"
+
+    fake = _backend.NativeStatus(FakeModule(), "/fake/_native.so", None, {"cuda": True, "parts": ["hashgrid"]})
+    monkeypatch.setattr(_backend, "native", lambda: fake)
+    monkeypatch.setattr(_backend, "_torch_cuda", lambda: True)
+    probe = _backend.cuda_usable.__wrapped__
+    with pytest.warns(RuntimeWarning, match="driver version is insufficient"):
+        assert probe() is False
+    assert calls == [1]
+
+    class GoodModule:
+        def cuda_probe(self):
+            return ""
+
+    monkeypatch.setattr(_backend, "native", lambda: _backend.NativeStatus(GoodModule(), "/x", None, {"cuda": True}))
+    assert probe() is True
