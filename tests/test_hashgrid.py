@@ -504,6 +504,30 @@ def test_backward_deterministic_across_thread_counts(monkeypatch):
         _backend.num_threads()
 
 
+@needs_native
+def test_backward_under_omp_num_threads_8_matches_one_thread(tmp_path, monkeypatch):
+    """A fresh process with OMP_NUM_THREADS=8 on 2 cores: d/dparams is bitwise what one thread gives. torch caps
+    get_num_threads() at the core count (it reports 2 under OMP_NUM_THREADS=8 here), so the child asks for 8
+    team threads through SLC2_NUM_THREADS."""
+    cfg, grid, x, dy = _grid_case(n=30_000, log2=13)
+    torch.save(dict(x=x, p=grid.params.detach(), dy=dy), tmp_path / "in.pt")
+    code = (
+        "import sys, torch; from slc2 import _backend; from slc2.ops.hashgrid import HashGridConfig, hash_encode\n"
+        "assert _backend.num_threads() == 8, _backend.num_threads()\n"
+        "a = torch.load(sys.argv[1] + '/in.pt'); p = a['p'].clone().requires_grad_(True)\n"
+        f"cfg = HashGridConfig(**{dict(n_levels=6, features_per_level=2, log2_hashmap_size=13, base_resolution=4, per_level_scale=1.8)!r})\n"
+        "(hash_encode(a['x'], p, cfg, backend='cpu') * a['dy']).sum().backward()\n"
+        "torch.save(p.grad, sys.argv[1] + '/grad.pt')\n"
+    )
+    env = dict(os.environ, OMP_NUM_THREADS="8", SLC2_NUM_THREADS="8", PYTHONPATH=os.path.join(ROOT, "python"))
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    monkeypatch.setenv("SLC2_NUM_THREADS", "1")
+    one = run_impl(x, grid.params, cfg, "cpu", dy)[1]
+    assert torch.equal(torch.load(tmp_path / "grad.pt"), one)
+
+
 # ---- the module and the backend switch ------------------------------------------------------------------
 
 

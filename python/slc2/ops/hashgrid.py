@@ -40,7 +40,15 @@ Convention (level ``l = 0 .. L-1``, all in float32 exactly as below)::
 
 Backends (``slc2._backend``): ``cpu`` (OpenMP, levels outermost, backward partitioned by level without
 atomics), ``cuda`` (one launch over points x levels, fp32 atomic backward) and ``torch`` (the pure-torch twin
-in :mod:`slc2.ops._torch_ref`; the only one with double backward and float64 support).
+in :mod:`slc2.ops._torch_ref`; the only one with double backward and float64 support). The native path is
+the ``torch.library`` op ``torch.ops.slc2.hash_encode`` (fake kernel + autograd formula: traceable by
+``torch.compile``); CPU kernels take their thread count from :func:`slc2._backend.num_threads`. The CUDA
+output keeps the point-major ``[N, L*F]`` layout (csrc/hashgrid/hashgrid.h says why).
+
+Who checks what: :func:`hash_encode` / :class:`HashGrid` check shapes, dtypes and devices on every call
+(host-side, no sync); finiteness only with ``check_finite=True``; ``make_layout`` (C++) re-validates the
+level layout against the table (rows in bounds, levels disjoint, hashed sizes powers of two) on every
+native call, so no input can make a kernel touch memory outside the table.
 """
 
 from __future__ import annotations
