@@ -9,74 +9,13 @@
 #pragma once
 #include <cstdint>
 
-#if defined(__CUDACC__)
-#define SLC2_HD __host__ __device__ __forceinline__
-#else
-#define SLC2_HD inline
-#endif
+#include "common/devmath.h"
 
 namespace slc2 {
 namespace raysample {
 
-// Device code is built with --use_fast_math, which would contract a*b+c into an FMA and approximate
-// divisions; the round-to-nearest intrinsics keep every operation a separately rounded IEEE op like the
-// CPU kernel and torch. The host build has no FMA target (no -march), so plain operators are separate ops.
-SLC2_HD float mul(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-SLC2_HD double mul(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dmul_rn(a, b);
-#else
-  return a * b;
-#endif
-}
-SLC2_HD float add(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fadd_rn(a, b);
-#else
-  return a + b;
-#endif
-}
-SLC2_HD double add(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dadd_rn(a, b);
-#else
-  return a + b;
-#endif
-}
-SLC2_HD float sub(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fsub_rn(a, b);
-#else
-  return a - b;
-#endif
-}
-SLC2_HD double sub(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __dsub_rn(a, b);
-#else
-  return a - b;
-#endif
-}
-SLC2_HD float div(float a, float b) {
-#if defined(__CUDA_ARCH__)
-  return __fdiv_rn(a, b);
-#else
-  return a / b;
-#endif
-}
-SLC2_HD double div(double a, double b) {
-#if defined(__CUDA_ARCH__)
-  return __ddiv_rn(a, b);
-#else
-  return a / b;
-#endif
-}
+// add / sub / mul / div: correctly rounded on both sides (common/devmath.h), so the CPU and CUDA kernels
+// and the twin evaluate the same IEEE operations.
 
 // Pinhole intrinsics; skew is rejected by the Python wrapper.
 template <typename T>
@@ -103,7 +42,9 @@ struct SampleParams {
 // multipliers are below 2^31 so that every product of a 32-bit value stays below 2^63 there (no overflow).
 //   hash32: x ^= x >> 16; x *= 0x21f0aaad; x ^= x >> 15; x *= 0x735a2d97; x ^= x >> 15   (mod 2^32; a
 //           two-round multiply-xorshift permutation of Wellons' hash-prospector family)
-//   keys:   key0 = hash32(lo32(seed) ^ 0x6a09e667), key1 = hash32(hi32(seed) ^ key0)
+//   keys:   key0 = hash32(lo32(seed) ^ 0x6a09e667), key1 = hash32(hi32(seed) ^ 0xbb67ae85 ^ key0)
+//           (the second constant keeps k_0 from cancelling to hash32(0) for every seed below 2^32, which
+//           the plain hash32(hi32(seed) ^ key0) did: small counter seeds gave ray 0 the same jitter)
 //   ray:    k_r = hash32(hash32(lo32(r) ^ key0) ^ hi32(r) ^ key1)
 //   slot:   u = (hash32(k_r ^ (j * 0x9e3779b9 mod 2^32)) >> 8) * 2^-24, exact in float32, in [0, 1).
 SLC2_HD uint32_t hash32(uint32_t x) {
@@ -117,7 +58,7 @@ SLC2_HD uint32_t hash32(uint32_t x) {
 
 inline void jitter_keys(uint64_t seed, uint32_t& key0, uint32_t& key1) {
   key0 = hash32(static_cast<uint32_t>(seed) ^ 0x6a09e667u);
-  key1 = hash32(static_cast<uint32_t>(seed >> 32) ^ key0);
+  key1 = hash32(static_cast<uint32_t>(seed >> 32) ^ 0xbb67ae85u ^ key0);
 }
 
 SLC2_HD uint32_t ray_key(int64_t r, uint32_t key0, uint32_t key1) {
@@ -234,20 +175,21 @@ SLC2_HD void ray_samples(T depth, const SampleParams<T>& p, Jitter jitter, Emit 
 }
 
 // ---- CPU (OpenMP) entry points: raw host pointers, C-contiguous ----------------------------------------
+// n_threads: the most OpenMP threads to use (slc2._backend.num_threads()); small batches run on one.
 // pixels [n, 2] (u, v); c2w [n_poses, 3, 4] with n_poses 1 (shared) or n (per ray); origins, dirs [n, 3].
 template <typename T>
 void pixel_rays_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses, T* origins,
-                    T* dirs);
+                    T* dirs, int n_threads);
 
 // depth [n]; t [n, S] with S = n_uniform + n_surface.
 template <typename T>
-void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t);
+void depth_samples_cpu(int64_t n, const T* depth, SampleParams<T> p, T* t, int n_threads);
 
 // The fused step: rays, sorted samples and points [n, S, 3] = origin + dir * t in one pass.
 template <typename T>
 void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* c2w, int64_t n_poses,
                           const T* depth, SampleParams<T> p, T* origins, T* dirs, T* t,
-                          T* points);
+                          T* points, int n_threads);
 
 // Gradient of a loss w.r.t. the c2w blocks [n_poses, 3, 4] given its gradients w.r.t. origins, dirs [n, 3]
 // and points [n, S, 3] (each may be nullptr: no gradient): points = o + d * t fold into o and d, then
@@ -255,7 +197,7 @@ void rays_and_samples_cpu(int64_t n, const T* pixels, Intrinsics<T> k, const T* 
 // the result does not depend on scheduling.
 template <typename T>
 void pose_grad_cpu(int64_t n, const T* pixels, Intrinsics<T> k, int64_t n_poses, int64_t S, const T* t,
-                   const T* grad_o, const T* grad_d, const T* grad_points, T* grad_c2w);
+                   const T* grad_o, const T* grad_d, const T* grad_points, T* grad_c2w, int n_threads);
 
 // ---- CUDA entry points: device pointers, enqueued on `stream` (a cudaStream_t), asynchronous ------------
 // Throw std::runtime_error when the launch fails. Defined in raysample_cuda.cu.

@@ -13,8 +13,12 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .._backend import report
+    from ..cli import CLIError
 
-    rep = report()
+    try:
+        rep = report()
+    except ValueError as exc:  # a bad SLC2_BACKEND / SLC2_NUM_THREADS value, named in the message
+        raise CLIError(str(exc)) from None
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
@@ -22,6 +26,7 @@ def run(args) -> int:
     print(f"slc2 {rep['version']} (Python {rep['python']})")
     t = rep["torch"]
     print(f"torch {t['version']} on {t['device']} ({t['num_threads']} threads)")
+    print(f"CPU kernels: {rep['threads']} threads (from {rep['threads_source']})")
     if nat["loaded"]:
         f = nat["features"]
         print(f"native module: {nat['path']}")
