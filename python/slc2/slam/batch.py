@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -9,7 +10,7 @@ import torch
 from ..model.field import SceneField
 from ..model.losses import LossWeights, slam_losses
 from ..model.render import render_along_rays, sdf_to_weights
-from ..ops.raysample import rays_and_samples
+from ..ops.raysample import DepthSampling, rays_and_samples
 from .config import SamplingConfig
 
 
@@ -34,6 +35,11 @@ class RayBatch:
         return out
 
 
+@functools.lru_cache(maxsize=16)
+def _depth_sampling(s: SamplingConfig, perturb: bool) -> DepthSampling:
+    return DepthSampling(s.n_uniform, s.n_surface, s.near, s.far, s.surface_range, perturb)
+
+
 def render_batch(
     field: SceneField,
     batch: RayBatch,
@@ -49,20 +55,15 @@ def render_batch(
 
     Args:
         c2w: ``[4, 4]`` shared pose or ``[R, 4, 4]`` one per ray (differentiable).
-        seed: jitter seed for perturbed sampling, or None for stratum centres.
+        seed: jitter seed for perturbed sampling (an explicit integer: no host sync), or None for the
+            stratum centres.
 
     Returns:
         ``(rendered, sdf [R, S], t [R, S])``; ``rendered`` has ``rgb``, ``depth``, ``depth_var`` and, with
         semantics, ``logits``.
     """
-    gen = None
-    perturb = seed is not None
-    if perturb:
-        gen = torch.Generator(device=batch.depth.device).manual_seed(int(seed))
-    rays = rays_and_samples(
-        batch.pixels, K, c2w, batch.depth, n_uniform=sampling.n_uniform, n_surface=sampling.n_surface,
-        near=sampling.near, far=sampling.far, surface_range=sampling.surface_range, perturb=perturb, generator=gen,
-    )
+    rays = rays_and_samples(batch.pixels, K, c2w, batch.depth, _depth_sampling(sampling, seed is not None),
+                            seed=seed)
     r, s = rays.t.shape
     out = field(rays.points.reshape(-1, 3), semantics=semantics)
     sdf = out["sdf"].reshape(r, s)

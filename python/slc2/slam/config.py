@@ -78,6 +78,8 @@ class MappingConfig:
         optimize_poses: refine keyframe poses during BA (the first keyframe stays fixed).
         lr_grid, lr_decoder, lr_pose: Adam learning rates.
         smooth_points: random points per iteration for the feature-smoothness loss (0 disables).
+        table_optimizer: ``touched`` (Adam on the rows the batch touched, :class:`slc2.ops.table_adam.TableAdam`;
+            untouched rows keep their moments) or ``dense`` (``torch.optim.Adam`` on the whole table, Co-SLAM's).
     """
 
     first_iters: int = 200
@@ -93,6 +95,7 @@ class MappingConfig:
     lr_decoder: float = 1e-2
     lr_pose: float = 1e-3
     smooth_points: int = 256
+    table_optimizer: str = "dense"
 
 
 @dataclass(frozen=True)
@@ -174,6 +177,7 @@ _RANGES = {
     "mapping.store_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
     "mapping.store_max_rays": (lambda v: v >= 0, ">= 0"),
     "mapping.smooth_points": (lambda v: v >= 0, ">= 0"),
+    "mapping.table_optimizer": (lambda v: v in ("touched", "dense"), "touched or dense"),
     "sampling.n_uniform": (lambda v: v >= 0, ">= 0"),
     "sampling.n_surface": (lambda v: v >= 0, ">= 0"),
     "sampling.near": (lambda v: v >= 0, ">= 0"),

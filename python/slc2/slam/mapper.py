@@ -7,6 +7,7 @@ import torch
 from ..geometry.lie import se3_exp_matrix
 from ..model.field import SceneField
 from ..model.losses import LossWeights
+from ..ops.table_adam import TableAdam
 from .batch import RayBatch, batch_loss
 from .config import MappingConfig, SamplingConfig
 from .frames import FrameTensors
@@ -14,12 +15,51 @@ from .keyframes import KeyframeStore
 from .tracker import sample_pixels
 
 
-def make_map_optimizer(field: SceneField, cfg: MappingConfig) -> torch.optim.Adam:
-    """Adam over the hash table and the decoders (their own learning rates); persists across BA calls."""
-    return torch.optim.Adam(
-        [{"params": [field.grid.params], "lr": cfg.lr_grid}, {"params": field.decoder_parameters(), "lr": cfg.lr_decoder}],
-        betas=(0.9, 0.99),
-    )
+class MapOptimizer:
+    """Adam for the map, persisting across BA calls: the hash table through :class:`TableAdam` (updates only
+    the rows the batch touched; the native backward accumulates the table gradient in place) and the
+    decoders through ``torch.optim.Adam``; Co-SLAM's betas (0.9, 0.99)."""
+
+    BETAS = (0.9, 0.99)
+
+    def __init__(self, field: SceneField, cfg: MappingConfig) -> None:
+        self.dense = cfg.table_optimizer == "dense"
+        if self.dense:
+            self.table = torch.optim.Adam([field.grid.params], lr=cfg.lr_grid, betas=self.BETAS)
+        else:
+            self.table = TableAdam(field.grid, lr=cfg.lr_grid, betas=self.BETAS)
+        self.decoders = torch.optim.Adam(field.decoder_parameters(), lr=cfg.lr_decoder, betas=self.BETAS)
+
+    def zero_grad(self) -> None:
+        # TableAdam re-zeroes the table's gradient in its own step.
+        self.decoders.zero_grad(set_to_none=True)
+        if self.dense:
+            self.table.zero_grad(set_to_none=False)
+
+    def step(self) -> None:
+        self.table.step()
+        self.decoders.step()
+
+    def state_dict(self) -> dict:
+        if self.dense:
+            return {"decoders": self.decoders.state_dict(), "table": self.table.state_dict()}
+        t = self.table
+        return {"decoders": self.decoders.state_dict(), "table_steps": t.steps, "table_exp_avg": t.exp_avg,
+                "table_exp_avg_sq": t.exp_avg_sq}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.decoders.load_state_dict(s["decoders"])
+        if self.dense:
+            self.table.load_state_dict(s["table"])
+            return
+        self.table.steps = int(s["table_steps"])
+        self.table.exp_avg.copy_(s["table_exp_avg"])
+        self.table.exp_avg_sq.copy_(s["table_exp_avg_sq"])
+
+
+def make_map_optimizer(field: SceneField, cfg: MappingConfig) -> MapOptimizer:
+    """The map's optimiser (see :class:`MapOptimizer`)."""
+    return MapOptimizer(field, cfg)
 
 
 def smoothness_loss(field: SceneField, n: int, gen: torch.Generator) -> torch.Tensor:
@@ -38,7 +78,7 @@ def smoothness_loss(field: SceneField, n: int, gen: torch.Generator) -> torch.Te
 
 def bundle_adjust(
     field: SceneField,
-    opt: torch.optim.Adam,
+    opt: MapOptimizer,
     store: KeyframeStore,
     kf_poses: torch.Tensor,
     K: torch.Tensor,
@@ -98,7 +138,7 @@ def bundle_adjust(
                              semantics=merged.labels is not None, seed=seed_base + it)
         if cfg.smooth_points and weights.smooth > 0:
             loss = loss + weights.smooth * smoothness_loss(field, cfg.smooth_points, gen)
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         if pose_opt is not None:
             pose_opt.zero_grad(set_to_none=True)
         loss.backward()
