@@ -8,7 +8,7 @@
 # Debian packages, so no Ceres (SLC2_CERES=OFF). Environment: PYTHON (interpreter, default python3),
 # SLC2_GPU_BUILD (build folder, default build/gpu), CUDA_ARCH (default 90: H100/H200).
 # GPU_SH_BUDGET_S (default 290) bounds the whole run; each step gets what is left.
-# The device tool returns at most 8 files from $OUT, so only the results go there (7 files); configure,
+# The device tool returns at most 8 files from $OUT, so only the results go there (8 files); configure,
 # build and junit logs stay in $BUILD/logs and their tails go to stderr when a step fails.
 # Exit status: 0 when the build, every test run and every benchmark succeeded.
 set -uo pipefail
@@ -81,6 +81,21 @@ for bench in benchmarks/bench_hashgrid.py benchmarks/bench_raysample.py; do
   fi
   cat "$RESULTS/$name.log" >&2
 done
+
+step "SLAM: slc2 run --preset paper --device cuda on the first 300 7-Scenes frames"
+SEVEN="$PWD/../shared/data/7scenes-redkitchen"
+if [ -d "$SEVEN" ]; then
+  # One file back: run.json (fps, ms per tracking / mapping iteration, peak GPU memory, ATE) or the error.
+  if timeout "$(left 150)" "$PY" -m slc2 run "$SEVEN" --preset paper --device cuda --frames 0:300 --no-loop \
+      --no-mesh --quiet --overwrite --out "$BUILD/slam_paper" >"$LOGS/slam_paper.log" 2>&1; then
+    cp "$BUILD/slam_paper/run.json" "$RESULTS/slam_paper.json"
+    "$PY" -c "import json,sys; r=json.load(open(sys.argv[1])); print('SLAM paper preset:', round(r['fps'],2), 'fps,', round(r['ms_per_track_iter'],2), 'ms/track iter,', round(r['ms_per_map_iter'],2), 'ms/map iter, peak GPU', r['peak_gpu_mb'], 'MB, ATE', r.get('metrics', {}).get('ate_rmse_cm'), 'cm')" "$RESULTS/slam_paper.json" >&2
+  else
+    cp "$LOGS/slam_paper.log" "$RESULTS/slam_paper.json"; fail "slc2 run --device cuda failed (slam_paper.json holds the log)"
+  fi
+else
+  echo "gpu.sh: $SEVEN not found, SLAM step skipped" >&2
+fi
 
 step "done, status $status; results in $RESULTS"
 exit $status

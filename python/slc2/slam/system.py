@@ -70,6 +70,7 @@ class SLAM:
         self.bounds_source = ""
         self.timer = PhaseTimer()
         self.next_frame = 0
+        self.map_iters = 0
         self.frame_ids: list[int] = []  # dataset index of each processed frame
         self.skipped: list[tuple[int, str]] = []
 
@@ -195,6 +196,7 @@ class SLAM:
         self.rel_poses.append(torch.linalg.inv(self.kf_poses[k]) @ pose)
 
     def _ba(self, ft, pose, iters, optimize_poses):
+        self.map_iters += iters
         cfg = self.cfg
         return bundle_adjust(
             self.field, self.map_opt, self.store, self.kf_poses, self.K, ft, pose, iters, cfg.mapping,
@@ -221,6 +223,7 @@ class SLAM:
             "rel_poses": torch.stack(self.rel_poses) if self.rel_poses else torch.empty(0, 4, 4),
             "gen": self.gen.get_state(),
             "seed_counter": self.seed_counter,
+            "map_iters": self.map_iters,
             "track_log": self.track_log,
             "phases": dict(self.timer.seconds),
         }
@@ -238,6 +241,7 @@ class SLAM:
         self.rel_poses = list(s["rel_poses"].unbind(0))
         self.gen.set_state(s["gen"])
         self.seed_counter = int(s["seed_counter"])
+        self.map_iters = int(s["map_iters"])
         self.track_log = list(s["track_log"])
         self.timer.seconds = dict(s["phases"])
         self.bounds_source = s["bounds_source"]

@@ -6,13 +6,13 @@ truncation: 0.1
 sharpness: 0.1
 checkpoint_every: 100
 threads: 1
-field: {n_levels: 16, features_per_level: 2, log2_hashmap_size: 16, voxel_size: 0.04, oneblob_bins: 16,
+field: {n_levels: 16, features_per_level: 2, log2_hashmap_size: 16, voxel_size: 0.02, oneblob_bins: 16,
         hidden: 32, geo_feature: 15}
 sampling: {n_uniform: 12, n_surface: 11, near: 0.0, far: 5.0, surface_range: 0.1}
 loss: {rgb: 5.0, depth: 0.1, sdf: 1000.0, fs: 10.0, sem: 10.0, smooth: 1.0e-6}
-tracking: {iters: 10, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3}
+tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3}
 mapping: {first_iters: 150, iters: 10, map_every: 5, keyframe_every: 5, rays: 1024, current_rays: 256,
           store_fraction: 0.1, store_max_rays: 200000, optimize_poses: true, lr_grid: 1.0e-2,
           lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0}
 bounds: {source: auto, margin: 2.5}
-mesh: {voxel_size: 0.04}
+mesh: {voxel_size: 0.02}
