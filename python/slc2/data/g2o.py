@@ -23,13 +23,14 @@ are never skipped silently: by default they raise one error listing every unknow
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .._atomic import atomic_write
 
 VERTEX = "VERTEX_SE3:QUAT"
 EDGE = "EDGE_SE3:QUAT"
@@ -258,14 +259,4 @@ def write_g2o(graph, path: str | os.PathLike, fixed: bool = True) -> None:
         )
     if fixed and graph.fixed:
         lines.append(" ".join([FIX] + [str(int(ids[f])) for f in graph.fixed]))
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write("\n".join(lines) + "\n")
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private (0600); the output is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, "\n".join(lines) + "\n")

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .._atomic import atomic_path
 from ..geometry.se3 import invert_pose, pose_from_tq, pose_to_tq, rotation_angle_deg
 
 
@@ -124,17 +124,9 @@ def write_tum(path: str | os.PathLike, traj: Trajectory) -> None:
     path = Path(path)
     t, q = pose_to_tq(traj.poses)
     rows = np.concatenate([traj.timestamps[:, None], t, q], axis=1)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write("# timestamp tx ty tz qx qy qz qw\n")
-            np.savetxt(f, rows, fmt="%.9f")
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; the result is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        np.savetxt(f, rows, fmt="%.9f")
 
 
 def associate(
@@ -459,16 +451,8 @@ def plot_trajectory(ev: TrajectoryEvaluation, path: str | os.PathLike, up_axis: 
         fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=path.name, suffix=".png")
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=100, format="png")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def trajectory_from_frames(frames, source: str = "<dataset>") -> Trajectory:

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -51,6 +50,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from .._atomic import atomic_write
 from ..geometry.camera import intrinsics_params, project_points, transform_points
 from ..geometry.se3 import invert_pose
 
@@ -502,14 +502,4 @@ def write_ply(path: str | os.PathLike, mesh: Mesh, colors: np.ndarray | None = N
         rgb = np.asarray(rgb)
         if rgb.shape != (len(verts), 3) or rgb.dtype != np.uint8:
             raise ValueError(f"write_ply: colours must be uint8 [{len(verts)}, 3], got {rgb.dtype} {list(rgb.shape)}")
-    data = _ply_bytes(verts, faces, rgb)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private (0600); the output is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, _ply_bytes(verts, faces, rgb))

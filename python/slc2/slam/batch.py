@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -11,7 +12,6 @@ from ..model.field import SceneField
 from ..model.losses import LossWeights, slam_losses
 from ..model.render import render_along_rays, sdf_to_weights
 from ..ops.raysample import DepthSampling, rays_and_samples
-from .config import SamplingConfig
 
 
 @dataclass
@@ -36,8 +36,8 @@ class RayBatch:
 
 
 @functools.lru_cache(maxsize=16)
-def _depth_sampling(s: SamplingConfig, perturb: bool) -> DepthSampling:
-    return DepthSampling(s.n_uniform, s.n_surface, s.near, s.far, s.surface_range, perturb)
+def _depth_sampling(s: DepthSampling, perturb: bool) -> DepthSampling:
+    return dataclasses.replace(s, perturb=perturb)
 
 
 def render_batch(
@@ -45,7 +45,7 @@ def render_batch(
     batch: RayBatch,
     K: torch.Tensor,
     c2w: torch.Tensor,
-    sampling: SamplingConfig,
+    sampling: DepthSampling,
     sharpness: float,
     truncation: float,
     semantics: bool = True,

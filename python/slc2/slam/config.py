@@ -16,6 +16,7 @@ import yaml
 
 from ..model.field import FieldConfig
 from ..model.losses import LossWeights
+from ..ops.raysample import DepthSampling
 
 __all__ = ["ConfigError", "SLAMConfig", "load_config", "PRESETS", "config_to_dict"]
 
@@ -25,17 +26,6 @@ PRESETS = ("cpu", "paper")
 
 class ConfigError(ValueError):
     """A configuration key is unknown or has a bad value; the message names the key."""
-
-
-@dataclass(frozen=True)
-class SamplingConfig:
-    """Samples per ray (Co-SLAM's depth-guided sampling)."""
-
-    n_uniform: int = 32
-    n_surface: int = 11
-    near: float = 0.0
-    far: float = 5.0
-    surface_range: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -147,7 +137,7 @@ class SLAMConfig:
     checkpoint_every: int = 100
     threads: int = 0
     field: FieldConfig = _field(default_factory=FieldConfig)
-    sampling: SamplingConfig = _field(default_factory=SamplingConfig)
+    sampling: DepthSampling = _field(default_factory=DepthSampling)
     loss: LossWeights = _field(default_factory=LossWeights)
     tracking: TrackingConfig = _field(default_factory=TrackingConfig)
     mapping: MappingConfig = _field(default_factory=MappingConfig)
@@ -183,6 +173,7 @@ _RANGES = {
     "sampling.near": (lambda v: v >= 0, ">= 0"),
     "sampling.far": (lambda v: v > 0, "> 0"),
     "sampling.surface_range": (lambda v: v >= 0, ">= 0"),
+    "sampling.perturb": (lambda v: v is False, "false (mapping jitters its samples with the run's seeds; tracking never)"),
     "bounds.source": (lambda v: v in ("auto", "dataset", "config", "estimate"), "auto, dataset, config or estimate"),
     "bounds.margin": (lambda v: v >= 0, ">= 0"),
     "mesh.voxel_size": (lambda v: v > 0, "> 0"),

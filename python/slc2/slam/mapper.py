@@ -8,8 +8,9 @@ from ..geometry.lie import se3_exp_matrix
 from ..model.field import SceneField
 from ..model.losses import LossWeights
 from ..ops.table_adam import TableAdam
+from ..ops.raysample import DepthSampling
 from .batch import RayBatch, batch_loss
-from .config import MappingConfig, SamplingConfig
+from .config import MappingConfig
 from .frames import FrameTensors
 from .keyframes import KeyframeStore
 from .tracker import sample_pixels
@@ -86,7 +87,7 @@ def bundle_adjust(
     current_c2w: torch.Tensor | None,
     iters: int,
     cfg: MappingConfig,
-    sampling: SamplingConfig,
+    sampling: DepthSampling,
     weights: LossWeights,
     sharpness: float,
     truncation: float,

@@ -167,6 +167,9 @@ class SLAM:
             res = track_frame(self.field, ft, init, cfg.tracking, cfg.sampling, cfg.loss, cfg.sharpness,
                               cfg.truncation, self.gen, loss_ref=ref)
             pose = res.c2w
+            if not bool(torch.isfinite(pose).all()):
+                # Checked once per frame here, so the kernels need no per-call validation.
+                raise FrameError(f"frame {d}: tracking diverged (non-finite pose); the map or the input is broken")
             self.timer.add("track", time.perf_counter() - t1)
             rec = {"frame": d, "loss": res.loss, "first_loss": res.first_loss, "iters": res.iters}
             t2 = time.perf_counter()

@@ -9,8 +9,9 @@ import torch
 from ..geometry.lie import se3_exp_matrix
 from ..model.field import SceneField
 from ..model.losses import LossWeights
+from ..ops.raysample import DepthSampling
 from .batch import RayBatch, batch_loss
-from .config import SamplingConfig, TrackingConfig
+from .config import TrackingConfig
 from .frames import FrameTensors
 
 
@@ -57,7 +58,7 @@ def track_frame(
     frame: FrameTensors,
     init_c2w: torch.Tensor,
     cfg: TrackingConfig,
-    sampling: SamplingConfig,
+    sampling: DepthSampling,
     weights: LossWeights,
     sharpness: float,
     truncation: float,
