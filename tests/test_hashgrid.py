@@ -519,7 +519,12 @@ def test_backward_under_omp_num_threads_8_matches_one_thread(tmp_path, monkeypat
         "(hash_encode(a['x'], p, cfg, backend='cpu') * a['dy']).sum().backward()\n"
         "torch.save(p.grad, sys.argv[1] + '/grad.pt')\n"
     )
-    env = dict(os.environ, OMP_NUM_THREADS="8", SLC2_NUM_THREADS="8", PYTHONPATH=os.path.join(ROOT, "python"))
+    import slc2
+
+    # The child imports the same slc2 as this process (the installed package in CI, a source tree with
+    # SLC2_NATIVE_DIR when developing), so it finds the same native module.
+    pkg_parent = os.path.dirname(os.path.dirname(os.path.abspath(slc2.__file__)))
+    env = dict(os.environ, OMP_NUM_THREADS="8", SLC2_NUM_THREADS="8", PYTHONPATH=pkg_parent)
     res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 0, res.stderr

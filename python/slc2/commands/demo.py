@@ -28,7 +28,7 @@ def register(sub) -> None:
                    "preset works at 160 pixels wide)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scene and the SLAM (default 0)")
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="SLAM preset (default cpu)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: the preset's; the cpu preset uses 1)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
@@ -66,9 +66,13 @@ def run(args) -> int:
     out = Path(args.out)
 
     from .._atomic import atomic_write
+    from ..data.errors import DatasetError
     from ..data.synth import SynthConfig, synthesize
     from ..data.synth.writer import GENERATOR_VERSION
-    from ..slam.run import RunOptions, run_slam
+    from ..slam.checkpoint import CheckpointError
+    from ..slam.config import ConfigError
+    from ..slam.frames import FrameError
+    from ..slam.run import RunError, RunOptions, run_slam
 
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -80,15 +84,20 @@ def run(args) -> int:
     stamp_text = json.dumps({"seed": args.seed, "frames": args.frames, "size": [w, h],
                              "generator": GENERATOR_VERSION}, sort_keys=True)
     t0 = time.perf_counter()
-    if scene.exists() and stamp.exists() and stamp.read_text() == stamp_text:
-        _log(f"reusing the synthetic scene in {scene}", args.quiet)
-    else:
-        _log(f"1/2 generating the synthetic scene ({args.frames} frames, {w}x{h}) into {scene}", args.quiet)
-        synthesize(scene, cfg, overwrite=True, quiet=args.quiet)
-        atomic_write(stamp, stamp_text)
-    _log(f"2/2 slc2 run {scene} --preset {args.preset} --out {out / 'run'}", args.quiet)
-    rep = run_slam(RunOptions(dataset=str(scene), out=str(out / "run"), preset=args.preset, seed=args.seed,
-                              threads=args.threads, quiet=args.quiet, overwrite_ok=True))
+    try:
+        if scene.exists() and stamp.exists() and stamp.read_text() == stamp_text:
+            _log(f"reusing the synthetic scene in {scene}", args.quiet)
+        else:
+            _log(f"1/2 generating the synthetic scene ({args.frames} frames, {w}x{h}) into {scene}", args.quiet)
+            synthesize(scene, cfg, overwrite=True, quiet=args.quiet)
+            atomic_write(stamp, stamp_text)
+        _log(f"2/2 slc2 run {scene} --preset {args.preset} --out {out / 'run'}", args.quiet)
+        rep = run_slam(RunOptions(dataset=str(scene), out=str(out / "run"), preset=args.preset, seed=args.seed,
+                                  threads=args.threads, quiet=args.quiet, overwrite_ok=True))
+    except (CheckpointError, ConfigError, DatasetError, FrameError, RunError, ValueError) as exc:
+        raise CLIError(str(exc)) from None
+    except OSError as exc:
+        raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
     m = rep.get("metrics", {})
     summary = {
         "scene": str(scene),

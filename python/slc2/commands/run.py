@@ -16,7 +16,7 @@ def register(sub) -> None:
         "frame 0's pose under --align-first-gt); it is used afterwards for metrics.json.",
     )
     p.add_argument("dataset", help="sequence folder")
-    p.add_argument("--kind", default=None, help="dataset reader (7scenes, replica, scannet, tum, synth); default: detected")
+    p.add_argument("--kind", default=None, help="dataset reader (7scenes, replica, scannet, tum; slc2 synth writes the replica layout); default: detected")
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"],
                    help="configuration preset: cpu (2 cores, ~160x120) or paper (Co-SLAM's settings, GPU) (cpu)")
     p.add_argument("--config", metavar="FILE", help="YAML file overriding preset keys (unknown keys are errors)")
@@ -79,6 +79,10 @@ def run(args) -> int:
 
     out = Path(args.resume) if args.resume else Path(args.out)
     if args.resume:
+        given = [f for f, v in (("--config", args.config), ("--frames", args.frames), ("--overwrite", args.overwrite),
+                                ("--align-first-gt", args.align_first_gt)) if v]
+        if given:
+            raise CLIError(f"{given[0]}: not allowed with --resume (the run continues with its own settings)")
         check_out_dir(args.resume, "--resume", reuse=True)
     else:
         if out.is_dir() and any(out.iterdir()) and not args.overwrite:

@@ -7,6 +7,7 @@ naming the dotted key (``tracking.iters``). The resolved configuration is writte
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass
 from dataclasses import field as _field
@@ -64,7 +65,8 @@ class MappingConfig:
         rays: rays per BA iteration (drawn across the keyframe store and the current frame).
         current_rays: of those, how many come from the current frame.
         store_fraction: fraction of a keyframe's valid pixels kept in the ray store.
-        store_max_rays: cap of the ray store (oldest keyframes are thinned to stay under it); 0 = no cap.
+        store_max_rays: cap of the ray store (every keyframe's rays are thinned uniformly to stay under it);
+            0 = no cap.
         optimize_poses: refine keyframe poses during BA (the first keyframe stays fixed).
         lr_grid, lr_decoder, lr_pose: Adam learning rates.
         smooth_points: random points per iteration for the feature-smoothness loss (0 disables).
@@ -179,6 +181,22 @@ _RANGES = {
     "mesh.voxel_size": (lambda v: v > 0, "> 0"),
     "field.voxel_size": (lambda v: v > 0, "> 0"),
     "field.n_classes": (lambda v: v >= 0, ">= 0"),
+    "field.n_levels": (lambda v: 1 <= v <= 32, "in [1, 32]"),
+    "field.features_per_level": (lambda v: v in (1, 2, 4, 8), "1, 2, 4 or 8"),
+    "field.log2_hashmap_size": (lambda v: 3 <= v <= 24, "in [3, 24]"),
+    "field.base_resolution": (lambda v: v >= 1, ">= 1"),
+    "field.oneblob_bins": (lambda v: v >= 1, ">= 1"),
+    "field.hidden": (lambda v: v >= 1, ">= 1"),
+    "field.geo_feature": (lambda v: v >= 1, ">= 1"),
+    "field.geo_layers": (lambda v: v >= 0, ">= 0"),
+    "field.color_layers": (lambda v: v >= 0, ">= 0"),
+    "field.sem_layers": (lambda v: v >= 0, ">= 0"),
+    "tracking.lr_rot": (lambda v: v > 0, "> 0"),
+    "tracking.lr_trans": (lambda v: v > 0, "> 0"),
+    "mapping.lr_grid": (lambda v: v > 0, "> 0"),
+    "mapping.lr_decoder": (lambda v: v > 0, "> 0"),
+    "mapping.lr_pose": (lambda v: v > 0, "> 0"),
+    **{f"loss.{k}": (lambda v: v >= 0, ">= 0") for k in ("rgb", "depth", "sdf", "fs", "sem", "smooth")},
 }
 
 
@@ -193,8 +211,8 @@ def _coerce(key: str, value, typ):
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
         return value
     if typ is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         return float(value)
     if typ is str:
         if not isinstance(value, str):
@@ -263,8 +281,12 @@ def load_config(preset: str = "cpu", path: str | Path | None = None, overrides: 
         raise ConfigError("sampling.n_uniform: n_uniform + n_surface must be >= 1")
     if s.far <= s.near:
         raise ConfigError(f"sampling.far: must be > sampling.near ({s.near}), got {s.far}")
-    if cfg.bounds.source == "config" and (len(cfg.bounds.min) != 3 or len(cfg.bounds.max) != 3):
-        raise ConfigError("bounds.min: source 'config' needs bounds.min and bounds.max as 3 numbers each")
+    if cfg.bounds.source == "config":
+        if len(cfg.bounds.min) != 3 or len(cfg.bounds.max) != 3:
+            raise ConfigError("bounds.min: source 'config' needs bounds.min and bounds.max as 3 numbers each")
+        if not all(a < b for a, b in zip(cfg.bounds.min, cfg.bounds.max)):
+            raise ConfigError(f"bounds.max: must exceed bounds.min on every axis, got {list(cfg.bounds.min)} "
+                              f"and {list(cfg.bounds.max)}")
     return cfg
 
 

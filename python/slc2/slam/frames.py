@@ -57,7 +57,9 @@ class SLAMView:
         if not self.align_first_gt:
             return None
         pose = self._ds[0].pose
-        return None if pose is None else np.asarray(pose, np.float64)
+        if pose is None or not np.isfinite(np.asarray(pose, np.float64)).all():
+            return None
+        return np.asarray(pose, np.float64)
 
     def __getitem__(self, i: int) -> Frame:
         f = self._ds[i]
@@ -86,15 +88,17 @@ class FrameError(ValueError):
     """A frame the SLAM cannot use (names the frame and the reason)."""
 
 
-def to_tensors(frame, device: str = "cpu", max_depth: float = 1e3) -> FrameTensors:
-    """Validate a :class:`slc2.data.Frame` once and convert it (the kernels do not re-check per call)."""
+def to_tensors(frame, device: str = "cpu", far: float = 1e3) -> FrameTensors:
+    """Validate a :class:`slc2.data.Frame` once and convert it (the kernels do not re-check per call).
+
+    Depth beyond ``far`` (the sampling range) is set invalid, as Co-SLAM does: no sample can reach it, so it
+    would only bias the depth and free-space terms."""
     depth = np.asarray(frame.depth, np.float32)
     if not np.isfinite(depth).all() or (depth < 0).any():
         raise FrameError(f"frame {frame.index}: depth has NaN, inf or negative values")
-    if depth.max(initial=0.0) > max_depth:
-        raise FrameError(f"frame {frame.index}: depth above {max_depth} m")
+    depth = np.where(depth > far, np.float32(0.0), depth)
     if not (depth > 0).any():
-        raise FrameError(f"frame {frame.index}: no valid depth")
+        raise FrameError(f"frame {frame.index}: no valid depth (within {far:g} m)")
     rgb = torch.from_numpy(np.asarray(frame.rgb, np.float32) / 255.0)
     labels = None
     if frame.semantics is not None:

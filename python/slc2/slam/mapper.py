@@ -17,9 +17,10 @@ from .tracker import sample_pixels
 
 
 class MapOptimizer:
-    """Adam for the map, persisting across BA calls: the hash table through :class:`TableAdam` (updates only
-    the rows the batch touched; the native backward accumulates the table gradient in place) and the
-    decoders through ``torch.optim.Adam``; Co-SLAM's betas (0.9, 0.99)."""
+    """Adam for the map, persisting across BA calls: the hash table through ``torch.optim.Adam``
+    (``mapping.table_optimizer: dense``, the default) or :class:`TableAdam` (``touched``: only the rows the
+    batch touched; the native backward accumulates the table gradient in place), the decoders through
+    ``torch.optim.Adam``; Co-SLAM's betas (0.9, 0.99)."""
 
     BETAS = (0.9, 0.99)
 

@@ -29,7 +29,10 @@ from .config import SLAMConfig, config_to_dict, load_config
 from .frames import SLAMView
 from .system import SLAM
 
-__all__ = ["RunOptions", "run_slam", "RunError"]
+__all__ = ["OUTPUTS", "RunOptions", "run_slam", "RunError"]
+
+OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
+           "trajectory.png", "run.json", "metrics.json")
 
 
 class RunError(ValueError):
@@ -189,7 +192,10 @@ def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_pat
     from ..eval.trajectory import Trajectory, evaluate_trajectory, plot_trajectory
 
     gt_all = ds.poses()
-    if not np.isfinite(gt_all).all(axis=(1, 2)).any():
+    n_gt = int(np.isfinite(gt_all[ids]).all(axis=(1, 2)).sum())
+    if n_gt < 3:
+        if n_gt:
+            log(f"only {n_gt} frames with ground truth: no metrics (ATE needs at least 3)", quiet)
         return None
     gt = Trajectory(ds.timestamps(), gt_all, source=str(ds.info.root))
     est = Trajectory(stamps, poses, source="estimate")
@@ -240,25 +246,30 @@ def run_slam(opts: RunOptions) -> dict:
         "skip_bad_frames": bool(opts.skip_bad_frames),
     }
     if opts.resume:
+        if ck["meta"].get("finished"):
+            raise RunError(f"--resume: the run in {out} is complete (nothing to resume)")
         slam.load_state_dict(ck["state"])
         log(f"resuming {out} at frame {slam.next_frame} of {len(ds)}", opts.quiet)
     else:
         if out.is_dir() and any(out.iterdir()) and not opts.overwrite_ok:
             raise RunError(f"{out}: folder is not empty (resume it, or choose another output folder)")
         out.mkdir(parents=True, exist_ok=True)
-        for stale in ("metrics.json", "mesh_semantic.ply", "checkpoint.pt"):
+        for stale in OUTPUTS:
             (out / stale).unlink(missing_ok=True)  # an earlier run's files must not pass for this run's
+        for tmp in out.glob(".*.tmp") if out.is_dir() else ():
+            tmp.unlink(missing_ok=True)  # temp files of a killed run
         atomic_write(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
     n = len(ds)
     log(f"{ds!r}, preset {opts.preset}, {n - slam.next_frame} frames to go, device {opts.device}", opts.quiet)
     prog = Progress(n, opts.quiet)
     wall0 = time.perf_counter()
     every = cfg.checkpoint_every
-    done_before = slam.next_frame
+    done_before_ids = len(slam.frame_ids)
     while slam.next_frame < n:
         rec = slam.step(skip_bad=opts.skip_bad_frames)
         prog.update(slam.next_frame, None if rec is None else rec["loss"])
-        if every and slam.next_frame % every == 0 and slam.next_frame < n:
+        # A checkpoint right after frame 0 (the long first mapping) and then every `every` frames.
+        if (slam.next_frame == 1 or (every and slam.next_frame % every == 0)) and slam.next_frame < n:
             save_checkpoint(out, slam.state_dict(), meta)
     poses = slam.poses()
     ids = slam.frame_ids
@@ -270,7 +281,7 @@ def run_slam(opts: RunOptions) -> dict:
     kf_ids = list(slam.kf_frames)  # dataset indices of the keyframes
     kf_extra = [f"{k} {ds.source_index(k)}" for k in kf_ids]
     _write_poses(out / "keyframes.txt", all_stamps[kf_ids], slam.kf_poses.double().numpy(), kf_extra)
-    save_checkpoint(out, slam.state_dict(), meta)
+    save_checkpoint(out, slam.state_dict(), {**meta, "finished": True})
     phases = dict(slam.timer.seconds)
     mesh_info = None
     if opts.mesh and cfg.mesh.enabled:
@@ -286,7 +297,7 @@ def run_slam(opts: RunOptions) -> dict:
         _plot_plain(out / "trajectory.png", poses)
     else:
         atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    processed = n - done_before
+    processed = len(ids) - done_before_ids
     skipped = [{"source_index": int(i), "reason": r} for i, r in list(ds.info.skipped) + slam.skipped]
     report = {
         "fps": processed / wall if wall > 0 else 0.0,

@@ -92,7 +92,7 @@ class SLAM:
         return s
 
     # ------------------------------------------------------------------ setup
-    def _init_map(self, frame, c2w0: np.ndarray) -> None:
+    def _init_map(self, ft: FrameTensors, c2w0: np.ndarray) -> None:
         bcfg = self.cfg.bounds
         src = bcfg.source
         if src == "auto":
@@ -107,15 +107,21 @@ class SLAM:
         elif src == "config":
             bounds = np.array([bcfg.min, bcfg.max], np.float64)
         else:
-            bounds = estimate_bounds(frame.depth, frame.K, c2w0, bcfg.margin)
+            bounds = estimate_bounds(ft.depth.cpu().numpy(), self.view.K, c2w0, bcfg.margin)
         if not np.all(bounds[1] > bounds[0]):
             raise ConfigError(f"bounds: empty box {bounds.tolist()}")
         self.bounds_source = src
         fcfg = self.cfg.field
         if fcfg.n_classes == 0 and self.n_classes:
             fcfg = FieldConfig(**{**fcfg.__dict__, "n_classes": self.n_classes})
+        elif fcfg.n_classes and fcfg.n_classes < self.n_classes:
+            raise ConfigError(f"field.n_classes: {fcfg.n_classes} is below the dataset's {self.n_classes} classes "
+                              "(0 takes them from the dataset)")
         torch.manual_seed(self._next_seed())
-        self.field = SceneField(fcfg, bounds).to(self.device)
+        try:
+            self.field = SceneField(fcfg, bounds).to(self.device)
+        except ValueError as exc:  # the hash grid rejects what the config ranges cannot see (e.g. box size)
+            raise ConfigError(f"field: {exc}") from None
         self.map_opt = make_map_optimizer(self.field, self.cfg.mapping)
 
     # ------------------------------------------------------------------ one frame
@@ -133,7 +139,7 @@ class SLAM:
         t0 = time.perf_counter()
         try:
             raw = self.view[d]
-            ft = to_tensors(raw, self.device)
+            ft = to_tensors(raw, self.device, far=self.cfg.sampling.far)
         except (DatasetError, FrameError) as exc:
             if not skip_bad or (d == 0):
                 raise FrameError(str(exc)) from None
@@ -148,7 +154,7 @@ class SLAM:
             if self.view.align_first_gt and first is None:
                 raise FrameError(f"frame {d}: --align-first-gt but frame 0 has no valid ground-truth pose")
             c2w0 = first if first is not None else np.eye(4)
-            self._init_map(raw, c2w0)
+            self._init_map(ft, c2w0)
             pose = torch.as_tensor(c2w0, dtype=torch.float32)
             self._add_keyframe(ft, pose, d)
             t1 = time.perf_counter()
@@ -172,16 +178,17 @@ class SLAM:
                 raise FrameError(f"frame {d}: tracking diverged (non-finite pose); the map or the input is broken")
             self.timer.add("track", time.perf_counter() - t1)
             rec = {"frame": d, "loss": res.loss, "first_loss": res.first_loss, "iters": res.iters}
+            if d % cfg.mapping.map_every == 0 and cfg.mapping.iters:
+                # BA before the frame joins the store (Co-SLAM's order): its rays enter once, as the current frame.
+                t3 = time.perf_counter()
+                self.kf_poses, _ = self._ba(ft, pose, cfg.mapping.iters, cfg.mapping.optimize_poses)
+                self.timer.add("map", time.perf_counter() - t3)
             t2 = time.perf_counter()
             if d % cfg.mapping.keyframe_every == 0:
                 self._add_keyframe(ft, pose, d)
             else:
                 self._anchor(pose)
             self.timer.add("keyframe", time.perf_counter() - t2)
-            if d % cfg.mapping.map_every == 0 and cfg.mapping.iters:
-                t3 = time.perf_counter()
-                self.kf_poses, _ = self._ba(ft, self.pose(i), cfg.mapping.iters, cfg.mapping.optimize_poses)
-                self.timer.add("map", time.perf_counter() - t3)
         self.track_log.append(rec)
         return rec
 

@@ -76,6 +76,9 @@ def track_frame(
     phi = torch.zeros(3, device=init_c2w.device, requires_grad=True)
     opt = torch.optim.Adam([{"params": [rho], "lr": cfg.lr_trans}, {"params": [phi], "lr": cfg.lr_rot}])
     best_loss, best_pose, first = float("inf"), init_c2w.clone(), None
+    # One pixel set for the whole frame (as Co-SLAM): losses of different iterations stay comparable, so the
+    # lowest one picks the best pose rather than the luckiest draw.
+    batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
     it = 0
     with _Frozen(field):
         while True:
@@ -83,7 +86,6 @@ def track_frame(
                                     or best_loss <= cfg.high_loss_factor * loss_ref):
                 break
             c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
-            batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
             loss, _ = batch_loss(field, batch, frame.K, c2w, sampling, weights, sharpness, truncation, semantics=False)
             value = float(loss.detach())
             if first is None:
