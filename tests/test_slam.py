@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Small and fast, still the cpu preset's method.
 FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
-        "tracking": {"iters": 8, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08}}
+        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
+        "field": {"voxel_size": 0.04}}
 
 
 @pytest.fixture(scope="module")
@@ -242,3 +243,74 @@ def test_nan_depth_frame_is_named(seq, tmp_path):
 
     with pytest.raises(FrameError, match="frame 1: depth has NaN"):
         to_tensors(f)
+
+
+def test_run_reads_no_ground_truth_before_the_metrics(seq, tmp_path, monkeypatch):
+    """The whole `run_slam` path (not only the SLAM class): GT poses are touched only by the metrics."""
+    import slc2.data
+    import slc2.slam.run as run_mod
+
+    real_open, real_metrics = slc2.data.open_dataset, run_mod._metrics
+    guards = []
+
+    def guarded_open(*a, **k):
+        g = _NoGT(real_open(*a, **k))
+        guards.append(g)
+        return g
+
+    def metrics_after_the_loop(ds, *a, **k):
+        ds.poses = ds._ds.poses  # evaluation may read GT now
+        ds.__getitem__ = ds._ds.__getitem__
+        return real_metrics(ds._ds, *a, **k)
+
+    monkeypatch.setattr(slc2.data, "open_dataset", guarded_open)
+    monkeypatch.setattr(run_mod, "_metrics", metrics_after_the_loop)
+    import yaml
+
+    cfgfile = tmp_path / "fast.yaml"
+    cfgfile.write_text(yaml.safe_dump(FAST))
+    rep = run_slam(RunOptions(dataset=str(seq), out=str(tmp_path / "r"), config=str(cfgfile), quiet=True,
+                              frames=(0, 10), mesh=False))
+    assert guards and rep["frames"] == 10 and rep["bounds_source"] == "estimate"
+    assert rep["metrics"]["frames"] == 10
+
+
+def test_short_runs_overwrite_and_resume_rules(seq, tmp_path):
+    out = tmp_path / "o"
+    # Two frames: too few for an ATE; the run still completes with run.json and no metrics.
+    r = _cli("run", str(seq), "--frames", "0:2", "--out", str(out), "--quiet", "--no-mesh")
+    assert r.returncode == 0, r.stderr
+    assert (out / "run.json").is_file() and not (out / "metrics.json").exists()
+    # A finished run cannot be resumed; flags that would change it are refused with --resume.
+    r = _cli("run", str(seq), "--resume", str(out))
+    assert r.returncode == 2 and "complete" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _cli("run", str(seq), "--resume", str(out), "--frames", "0:5")
+    assert r.returncode == 2 and "--frames" in r.stderr
+    # --overwrite clears every output of the earlier run (no stale mesh beside a mesh-less run).
+    (out / "mesh.ply").write_text("stale")
+    r = _cli("run", str(seq), "--frames", "0:3", "--out", str(out), "--overwrite", "--quiet", "--no-mesh")
+    assert r.returncode == 0, r.stderr
+    assert not (out / "mesh.ply").exists()
+    assert json.loads((out / "run.json").read_text())["frames"] == 3
+
+
+@pytest.mark.parametrize("override, key", [
+    ({"field": {"n_levels": 0}}, "field.n_levels"),
+    ({"loss": {"rgb": float("nan")}}, "loss.rgb"),
+    ({"loss": {"sdf": -1.0}}, "loss.sdf"),
+    ({"tracking": {"lr_rot": -1.0}}, "tracking.lr_rot"),
+    ({"mapping": {"lr_grid": 0.0}}, "mapping.lr_grid"),
+    ({"field": {"hidden": 0}}, "field.hidden"),
+    ({"sampling": {"perturb": True}}, "sampling.perturb"),
+    ({"bounds": {"source": "config", "min": [0, 0, 0], "max": [1, 0, 1]}}, "bounds.max"),
+])
+def test_config_ranges(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config("cpu", overrides=override)
+
+
+def test_n_classes_below_the_dataset_is_a_config_error(seq):
+    ds = open_dataset(seq, max_frames=1)
+    slam = SLAM(SLAMView(ds), load_config("cpu", overrides={**FAST, "field": {"n_classes": 2}}), seed=0)
+    with pytest.raises(ConfigError, match="field.n_classes"):
+        slam.step()
