@@ -66,13 +66,9 @@ def run(args) -> int:
     out = Path(args.out)
 
     from .._atomic import atomic_write
-    from ..data.errors import DatasetError
     from ..data.synth import SynthConfig, synthesize
     from ..data.synth.writer import GENERATOR_VERSION
-    from ..slam.checkpoint import CheckpointError
-    from ..slam.config import ConfigError
-    from ..slam.frames import FrameError
-    from ..slam.run import RunError, RunOptions, run_slam
+    from ..slam.run import USER_ERRORS, RunOptions, run_slam
 
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -94,7 +90,7 @@ def run(args) -> int:
         _log(f"2/2 slc2 run {scene} --preset {args.preset} --out {out / 'run'}", args.quiet)
         rep = run_slam(RunOptions(dataset=str(scene), out=str(out / "run"), preset=args.preset, seed=args.seed,
                                   threads=args.threads, quiet=args.quiet, overwrite_ok=True))
-    except (CheckpointError, ConfigError, DatasetError, FrameError, RunError, ValueError) as exc:
+    except (*USER_ERRORS, ValueError) as exc:  # ValueError: synthesize's config checks
         raise CLIError(str(exc)) from None
     except OSError as exc:
         raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None

@@ -89,11 +89,7 @@ def run(args) -> int:
             raise CLIError(f"--out: {out} is not empty (use --overwrite, --resume {out}, or another --out)")
         check_out_dir(args.out, "--out", reuse=True)
 
-    from ..data.errors import DatasetError
-    from ..slam.checkpoint import CheckpointError
-    from ..slam.config import ConfigError
-    from ..slam.frames import FrameError
-    from ..slam.run import RunError, RunOptions, run_slam
+    from ..slam.run import USER_ERRORS, RunOptions, run_slam
 
     opts = RunOptions(
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
@@ -103,7 +99,7 @@ def run(args) -> int:
     )
     try:
         rep = run_slam(opts)
-    except (CheckpointError, ConfigError, DatasetError, FrameError, RunError) as exc:
+    except USER_ERRORS as exc:
         raise CLIError(str(exc)) from None
     except OSError as exc:
         raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None

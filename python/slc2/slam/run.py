@@ -24,12 +24,14 @@ import torch
 import yaml
 
 from .._atomic import atomic_path, atomic_write
-from .checkpoint import load_checkpoint, save_checkpoint
-from .config import SLAMConfig, config_to_dict, load_config
-from .frames import SLAMView
+from ..data.errors import DatasetError
+from ..eval.trajectory import Trajectory, write_tum
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .config import ConfigError, SLAMConfig, config_to_dict, load_config
+from .frames import FrameError, SLAMView
 from .system import SLAM
 
-__all__ = ["OUTPUTS", "RunOptions", "run_slam", "RunError"]
+__all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
            "trajectory.png", "run.json", "metrics.json")
@@ -37,6 +39,10 @@ OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "m
 
 class RunError(ValueError):
     """A run that cannot start or continue (message names the file, folder or option)."""
+
+
+# What a run raises for bad input (one line for the user, naming the file, frame or key).
+USER_ERRORS = (CheckpointError, ConfigError, DatasetError, FrameError, RunError)
 
 
 @dataclass
@@ -118,16 +124,13 @@ def _open(opts: RunOptions, cfg: SLAMConfig):
     )
 
 
-def _write_poses(path: Path, stamps: np.ndarray, poses: np.ndarray, extra: list[str] | None = None) -> None:
+def _write_keyframes(path: Path, frames: list[int], sources: list[int], stamps: np.ndarray, poses: np.ndarray) -> None:
     from ..geometry.se3 import pose_to_tq
 
     t, q = pose_to_tq(poses)
-    lines = []
-    for k in range(len(stamps)):
-        pre = f"{extra[k]} " if extra else ""
-        lines.append(pre + " ".join(f"{v:.9f}" for v in [stamps[k], *t[k], *q[k]]))
-    head = "# frame source_index timestamp tx ty tz qx qy qz qw\n" if extra else "# timestamp tx ty tz qx qy qz qw\n"
-    atomic_write(path, head + "\n".join(lines) + "\n")
+    rows = [" ".join([str(f), str(src)] + [f"{v:.9f}" for v in [st, *tk, *qk]])
+            for f, src, st, tk, qk in zip(frames, sources, stamps, t, q)]
+    atomic_write(path, "# frame source_index timestamp tx ty tz qx qy qz qw\n" + "\n".join(rows) + "\n")
 
 
 def _versions() -> dict:
@@ -189,7 +192,7 @@ def _plot_plain(path: Path, poses: np.ndarray) -> None:
 
 def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_path: Path | None, out: Path, quiet: bool) -> dict | None:
     """ATE (and mesh metrics where the dataset has a GT mesh); None without GT poses."""
-    from ..eval.trajectory import Trajectory, evaluate_trajectory, plot_trajectory
+    from ..eval.trajectory import evaluate_trajectory, plot_trajectory
 
     gt_all = ds.poses()
     n_gt = int(np.isfinite(gt_all[ids]).all(axis=(1, 2)).sum())
@@ -275,12 +278,12 @@ def run_slam(opts: RunOptions) -> dict:
     ids = slam.frame_ids
     all_stamps = ds.timestamps()
     stamps = all_stamps[ids]
-    _write_poses(out / "trajectory.txt", stamps, poses)
+    write_tum(out / "trajectory.txt", Trajectory(stamps, poses, source="estimate"))
     wall = time.perf_counter() - wall0
     prog.close()
     kf_ids = list(slam.kf_frames)  # dataset indices of the keyframes
-    kf_extra = [f"{k} {ds.source_index(k)}" for k in kf_ids]
-    _write_poses(out / "keyframes.txt", all_stamps[kf_ids], slam.kf_poses.double().numpy(), kf_extra)
+    _write_keyframes(out / "keyframes.txt", kf_ids, [ds.source_index(k) for k in kf_ids], all_stamps[kf_ids],
+                     slam.kf_poses.double().numpy())
     save_checkpoint(out, slam.state_dict(), {**meta, "finished": True})
     phases = dict(slam.timer.seconds)
     mesh_info = None
