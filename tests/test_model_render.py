@@ -146,3 +146,15 @@ def test_field_fits_a_plane_and_renders_its_depth(shift):
         sdf = f.sdf(pts.reshape(-1, 3)).reshape(16, 96)
     depth = render_along_rays(sdf_to_weights(sdf, t, 0.1, TR), t, {})["depth"]
     assert (depth - d).abs().max() < 0.03
+
+
+def test_rgb_missing_weights_rays_without_depth():
+    r = 4
+    rendered = {"rgb": torch.zeros(r, 3), "depth": torch.ones(r)}
+    sdf, t = torch.zeros(r, 5), torch.linspace(0.5, 1.5, 5).expand(r, -1)
+    target = {"rgb": torch.ones(r, 3), "depth": torch.tensor([1.0, 1.0, 0.0, 0.0])}
+    _, plain = slam_losses(rendered, sdf, t, target, LossWeights(), TR)
+    _, co = slam_losses(rendered, sdf, t, target, LossWeights(rgb_missing=0.05), TR)
+    assert torch.isclose(plain["rgb"], torch.tensor(1.0))
+    # Co-SLAM: mse(rgb * w, target * w), w = 0.05 where depth is missing: (2 * 1 + 2 * 0.05^2) / 4 per channel.
+    assert torch.isclose(co["rgb"], torch.tensor((2 + 2 * 0.05**2) / 4))

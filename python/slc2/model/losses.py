@@ -18,7 +18,11 @@ __all__ = ["LossWeights", "sdf_losses", "slam_losses"]
 
 @dataclass(frozen=True)
 class LossWeights:
-    """Weights of the loss terms (defaults: Co-SLAM's, semantic weight SLC2-SLAM's)."""
+    """Weights of the loss terms (defaults: Co-SLAM's, semantic weight SLC2-SLAM's).
+
+    ``rgb_missing`` scales the colour error of rays without valid depth (Co-SLAM's ``rgb_missing``: 0.05 in
+    its configs, the ``paper`` preset's value; 1.0 treats every ray alike).
+    """
 
     rgb: float = 5.0
     depth: float = 0.1
@@ -26,6 +30,7 @@ class LossWeights:
     fs: float = 10.0
     sem: float = 10.0
     smooth: float = 1e-6
+    rgb_missing: float = 1.0
 
 
 def sdf_losses(sdf: torch.Tensor, t: torch.Tensor, target_depth: torch.Tensor, truncation: float):
@@ -78,7 +83,11 @@ def slam_losses(
         ``(total, terms)`` with the unweighted terms (detached) for logging.
     """
     valid = target["depth"] > 0
-    rgb = F.mse_loss(rendered["rgb"], target["rgb"])
+    if weights.rgb_missing == 1.0:
+        rgb = F.mse_loss(rendered["rgb"], target["rgb"])
+    else:  # Co-SLAM: mse(rgb * w, target * w) with w = 1 on rays with depth, rgb_missing elsewhere
+        w = torch.where(valid, 1.0, weights.rgb_missing).to(rendered["rgb"].dtype)[:, None]
+        rgb = F.mse_loss(rendered["rgb"] * w, target["rgb"] * w)
     n_valid = valid.sum().clamp_min(1)
     depth = (((rendered["depth"] - target["depth"]) ** 2) * valid).sum() / n_valid
     fs, near = sdf_losses(sdf, t, target["depth"], truncation)

@@ -68,6 +68,7 @@ class MappingConfig:
         store_max_rays: cap of the ray store (every keyframe's rays are thinned uniformly to stay under it);
             0 = no cap.
         optimize_poses: refine keyframe poses during BA (the first keyframe stays fixed).
+        pose_every: BA iterations whose pose gradients are accumulated into one pose step (Co-SLAM: 5).
         lr_grid, lr_decoder, lr_pose: Adam learning rates.
         smooth_points: random points per iteration for the feature-smoothness loss (0 disables).
         table_optimizer: ``touched`` (Adam on the rows the batch touched, :class:`slc2.ops.table_adam.TableAdam`;
@@ -83,6 +84,7 @@ class MappingConfig:
     store_fraction: float = 0.05
     store_max_rays: int = 0
     optimize_poses: bool = True
+    pose_every: int = 1
     lr_grid: float = 1e-2
     lr_decoder: float = 1e-2
     lr_pose: float = 1e-3
@@ -169,6 +171,7 @@ _RANGES = {
     "mapping.store_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
     "mapping.store_max_rays": (lambda v: v >= 0, ">= 0"),
     "mapping.smooth_points": (lambda v: v >= 0, ">= 0"),
+    "mapping.pose_every": (lambda v: v >= 1, ">= 1"),
     "mapping.table_optimizer": (lambda v: v in ("touched", "dense"), "touched or dense"),
     "sampling.n_uniform": (lambda v: v >= 0, ">= 0"),
     "sampling.n_surface": (lambda v: v >= 0, ">= 0"),
@@ -196,7 +199,7 @@ _RANGES = {
     "mapping.lr_grid": (lambda v: v > 0, "> 0"),
     "mapping.lr_decoder": (lambda v: v > 0, "> 0"),
     "mapping.lr_pose": (lambda v: v > 0, "> 0"),
-    **{f"loss.{k}": (lambda v: v >= 0, ">= 0") for k in ("rgb", "depth", "sdf", "fs", "sem", "smooth")},
+    **{f"loss.{k}": (lambda v: v >= 0, ">= 0") for k in ("rgb", "depth", "sdf", "fs", "sem", "smooth", "rgb_missing")},
 }
 
 

@@ -115,6 +115,8 @@ def bundle_adjust(
     n_kf = kf_poses.shape[0]
     xi = torch.zeros(n_kf, 6, device=device, requires_grad=optimize_poses and n_kf > 1)
     pose_opt = torch.optim.Adam([xi], lr=cfg.lr_pose) if xi.requires_grad else None
+    if pose_opt is not None:
+        pose_opt.zero_grad(set_to_none=True)
     fixed = torch.ones(n_kf, 1, device=device)
     fixed[0] = 0.0
     n_cur = min(cfg.current_rays, cfg.rays) if current is not None else 0
@@ -141,12 +143,12 @@ def bundle_adjust(
         if cfg.smooth_points and weights.smooth > 0:
             loss = loss + weights.smooth * smoothness_loss(field, cfg.smooth_points, gen)
         opt.zero_grad()
-        if pose_opt is not None:
-            pose_opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if pose_opt is not None:
+        # Co-SLAM accumulates the pose gradients over `pose_every` iterations before one pose step.
+        if pose_opt is not None and (it + 1) % cfg.pose_every == 0:
             pose_opt.step()
+            pose_opt.zero_grad(set_to_none=True)
         last = float(loss.detach())
     if pose_opt is not None:
         with torch.no_grad():
