@@ -89,6 +89,8 @@ def test_run_end_to_end(seq, tmp_path):
         assert key in run
     assert run["frames"] == 30 and run["frames_skipped"] == 0 and run["keyframes"] == 6
     assert run["bounds_source"] == "dataset"  # synthetic bounds, usable under --align-first-gt
+    # The scene's own box is tight around its walls: a few cm of pose error puts some wall points outside.
+    assert 0.0 <= run["out_of_bounds_fraction"] < 0.1
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 30
     assert m["ate_rmse_cm"] < 8.0, m  # 30 frames at 80x60 with a reduced budget; a lost track is metres off
@@ -314,3 +316,15 @@ def test_n_classes_below_the_dataset_is_a_config_error(seq):
     slam = SLAM(SLAMView(ds), load_config("cpu", overrides={**FAST, "field": {"n_classes": 2}}), seed=0)
     with pytest.raises(ConfigError, match="field.n_classes"):
         slam.step()
+
+
+def test_too_small_bounds_are_reported(seq, tmp_path, capsys):
+    import yaml
+
+    cfgfile = tmp_path / "small.yaml"
+    cfgfile.write_text(yaml.safe_dump({**FAST, "bounds": {"source": "config", "min": [-0.5, -0.5, 0.0],
+                                                          "max": [0.5, 0.5, 1.0]}}))
+    rep = run_slam(RunOptions(dataset=str(seq), out=str(tmp_path / "r"), config=str(cfgfile), quiet=True,
+                              frames=(0, 5), mesh=False))
+    assert rep["bounds_source"] == "config" and rep["out_of_bounds_fraction"] > 0.5
+    assert "outside the map bounds" in capsys.readouterr().err

@@ -174,6 +174,23 @@ def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
     return info
 
 
+def out_of_bounds_fraction(slam: SLAM, step: int = 4, tol: float = 0.05) -> float:
+    """Share of the keyframes' back-projected depth points (every ``step``-th pixel) more than ``tol`` metres
+    outside the map's bounds: the hash grid clamps those, so a large share means the bounds were too small for
+    the sequence (surfaces lying on a tight box, such as the synthetic scene's walls, sit within ``tol``)."""
+    from ..geometry.camera import backproject_depth, transform_points
+
+    lo, hi = slam.field.bounds
+    out = total = 0
+    for depth, pose in zip(slam.kf_depths, slam.kf_poses.double().numpy()):
+        d = depth.numpy().astype(np.float64)
+        pts = backproject_depth(d, slam.view.K)[::step, ::step][d[::step, ::step] > 0]
+        world = transform_points(pts, pose)
+        out += int((~((world >= lo - tol) & (world <= hi + tol)).all(axis=1)).sum())
+        total += len(world)
+    return out / max(total, 1)
+
+
 def _plot_plain(path: Path, poses: np.ndarray) -> None:
     from matplotlib.figure import Figure
 
@@ -301,6 +318,10 @@ def run_slam(opts: RunOptions) -> dict:
     else:
         atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     processed = len(ids) - done_before_ids
+    oob = out_of_bounds_fraction(slam)
+    if oob > 0.01:
+        log(f"warning: {oob:.1%} of the keyframes' depth lies outside the map bounds (clamped); raise "
+            f"bounds.margin or give bounds.source: config", False)
     skipped = [{"source_index": int(i), "reason": r} for i, r in list(ds.info.skipped) + slam.skipped]
     report = {
         "fps": processed / wall if wall > 0 else 0.0,
@@ -313,6 +334,7 @@ def run_slam(opts: RunOptions) -> dict:
         "phases": {k: {"seconds": v, "ms_per_frame": 1000.0 * v / max(len(ids), 1)} for k, v in phases.items()},
         "bounds_source": slam.bounds_source,
         "bounds": slam.field.bounds.tolist(),
+        "out_of_bounds_fraction": oob,
         "ray_store": {"rays": len(slam.store), "bytes": slam.store.nbytes},
         "tracking_iters_mean": float(np.mean([r["iters"] for r in slam.track_log[1:]] or [0])),
         "ms_per_track_iter": 1000.0 * phases.get("track", 0.0) / max(1, sum(r["iters"] for r in slam.track_log)),
