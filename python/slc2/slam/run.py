@@ -178,14 +178,12 @@ def out_of_bounds_fraction(slam: SLAM, step: int = 4, tol: float = 0.05) -> floa
     """Share of the keyframes' back-projected depth points (every ``step``-th pixel) more than ``tol`` metres
     outside the map's bounds: the hash grid clamps those, so a large share means the bounds were too small for
     the sequence (surfaces lying on a tight box, such as the synthetic scene's walls, sit within ``tol``)."""
-    from ..geometry.camera import backproject_depth, transform_points
+    from ..geometry.overlap import make_view
 
     lo, hi = slam.field.bounds
     out = total = 0
     for depth, pose in zip(slam.kf_depths, slam.kf_poses.double().numpy()):
-        d = depth.numpy().astype(np.float64)
-        pts = backproject_depth(d, slam.view.K)[::step, ::step][d[::step, ::step] > 0]
-        world = transform_points(pts, pose)
+        world = make_view(depth.numpy(), slam.view.K, pose, step=step).points
         out += int((~((world >= lo - tol) & (world <= hi + tol)).all(axis=1)).sum())
         total += len(world)
     return out / max(total, 1)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..geometry.camera import backproject_depth, transform_points
+from ..geometry.overlap import make_view
 from ..model.field import FieldConfig, SceneField
 from .config import ConfigError, SLAMConfig
 from .frames import FrameError, FrameTensors, SLAMView, to_tensors
@@ -26,9 +26,7 @@ __all__ = ["SLAM", "estimate_bounds"]
 
 def estimate_bounds(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, margin: float) -> np.ndarray:
     """Box around the back-projected valid depth of one frame and its camera centre, grown by ``margin``."""
-    ok = depth > 0
-    pts = transform_points(backproject_depth(depth.astype(np.float64), K)[ok], c2w)
-    pts = np.vstack([pts, c2w[None, :3, 3]])
+    pts = np.vstack([make_view(depth, K, c2w).points, c2w[None, :3, 3]])
     return np.stack([pts.min(0) - margin, pts.max(0) + margin])
 
 
