@@ -80,13 +80,19 @@ def test_synth_out_is_a_file_or_empty_or_unwritable(tmp_path):
     assert leftovers(tmp_path) == ["a_file"]
 
 
+def _default_sigint() -> None:
+    # A shell's background job starts with SIGINT ignored, and Python keeps an ignored SIGINT ignored: give
+    # the child the default, which Python turns into KeyboardInterrupt, as a terminal user's process has.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig, status, word", [(signal.SIGTERM, 128 + 15, "terminated"),
                                                (signal.SIGINT, 130, "interrupted")])
 def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
     # into folders that do not exist yet: they are made, and removed again with the temp folder
     proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "a" / "b" / "s"),
                              "--frames", "2000", "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True,
-                            env=_env())
+                            env=_env(), preexec_fn=_default_sigint)
     deadline = time.time() + 120
     while time.time() < deadline and not any(tmp_path.glob("a/b/.s.tmp-*/results/depth000001.png")):
         time.sleep(0.05)  # until frames are being written

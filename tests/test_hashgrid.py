@@ -421,7 +421,10 @@ def _grid_case(seed: int = 3, n: int = 3000, log2: int = 12):
 
 
 @needs_native
-def test_frozen_table_gives_dx_only_and_matches_the_full_backward():
+def test_frozen_table_gives_dx_only_and_matches_the_full_backward(monkeypatch):
+    # One thread: with several, dL/dx sums the levels in the order the threads took them (the kernel's
+    # documented trade), so two runs agree to rounding only; with one the paths must agree bit for bit.
+    monkeypatch.setenv("SLC2_NUM_THREADS", "1")
     cfg, grid, x, dy = _grid_case()
     ref = run_impl(x, grid.params, cfg, "torch", dy)
     xr = x.clone().requires_grad_(True)
