@@ -1,5 +1,6 @@
 """The SLAM end to end: ``slc2 run --preset cpu --no-loop`` on the default synthetic scene (300 frames) and on
-the real 7-Scenes RedKitchen sequence (1000 frames), each in its own process (so peak memory is the run's).
+the real 7-Scenes RedKitchen sequence (1000 frames) beside Open3D's frame-to-model SLAM, each in its own
+process (so peak memory is the run's).
 
 Records per sequence: ATE (after SE(3) alignment and unaligned), frames/s (frames / wall seconds from the
 first frame read to the last pose written), peak RSS, mesh metrics where the dataset has a GT mesh, and the
@@ -7,10 +8,13 @@ per-phase milliseconds per frame.
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_slam.py [--quick] [--json PATH] [--only synth|7scenes]
-        [--preset cpu] [--out DIR] [--extra ARG ...]
+    PYTHONPATH=python python benchmarks/bench_slam.py [--quick] [--json PATH]
+        [--only synth|7scenes|open3d|scaling ...] [--preset cpu] [--out DIR] [--extra ARG ...]
 
-``--quick``: 60 synthetic and 100 7-Scenes frames (a smoke run, not the recorded figures).
+Parts: ``synth`` (default synthetic scene, 300 frames), ``7scenes`` (1000 frames), ``open3d`` (Open3D's
+frame-to-model SLAM on the same 7-Scenes frames at 640x480, right after ours: ``summary.open3d`` and
+``summary.vs_open3d``), ``scaling`` (the first 300 7-Scenes frames at 160, 320 and 640 pixels wide:
+``summary.scaling``). ``--quick``: 60 synthetic and 100 7-Scenes frames (a smoke run, not the recorded figures).
 """
 
 from __future__ import annotations
@@ -56,19 +60,38 @@ def run_one(name: str, dataset: Path, frames: str | None, out: Path, preset: str
     return res
 
 
+def run_open3d(dataset: Path, frames: str | None, width: int) -> dict:
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "open3d_f2m.py"), str(dataset), "--width", str(width)]
+    if frames:
+        cmd += ["--frames", frames]
+    load_before = _load()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_slam: open3d baseline failed:\n{r.stderr[-2000:]}")
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    res.update(command=" ".join(cmd[1:]), load_before=load_before, load_after=_load())
+    print(f"open3d {res['size'][0]}x{res['size'][1]}: {res['frames']} frames, ATE {res['ate_cm']:.2f} cm, "
+          f"{res['fps']:.2f} fps, peak {res['peak_rss_mb']:.0f} MB (load {load_before} -> {res['load_after']})",
+          file=sys.stderr)
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="60 synthetic / 100 7-Scenes frames (smoke run)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    ap.add_argument("--only", choices=["synth", "7scenes"], help="run one sequence")
+    ap.add_argument("--only", choices=["synth", "7scenes", "open3d", "scaling"], action="append",
+                    help="run only these parts (repeatable; default: all four)")
     ap.add_argument("--preset", default="cpu", help="SLAM preset (cpu)")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_slam"), help="work folder (out/bench_slam)")
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="further `slc2 run` arguments")
     args = ap.parse_args()
+    parts = set(args.only or ["synth", "7scenes", "open3d", "scaling"])
     work = Path(args.out)
     work.mkdir(parents=True, exist_ok=True)
     results: dict = {}
-    if args.only in (None, "synth"):
+    seven_frames = "0:100" if args.quick else None
+    if "synth" in parts:
         scene = work / "synth-default"
         if not (scene / "scene.json").is_file():
             from slc2.data.synth import SynthConfig, synthesize
@@ -76,14 +99,37 @@ def main() -> int:
             synthesize(scene, SynthConfig(), overwrite=True)
         results["synth"] = run_one("synth", scene, "0:60" if args.quick else None, work / "run-synth",
                                    args.preset, args.extra)
-    if args.only in (None, "7scenes"):
-        if SEVEN.is_dir():
-            results["7scenes"] = run_one("7scenes", SEVEN, "0:100" if args.quick else None, work / "run-7scenes",
-                                         args.preset, args.extra)
-        else:
-            print(f"bench_slam: {SEVEN} not found, 7-Scenes skipped", file=sys.stderr)
-    summary = {name: {"ate_cm": r["ate_cm"], "fps": r["fps"], "peak_rss_mb": r["peak_rss_mb"]}
-               for name, r in results.items()}
+    if parts & {"7scenes", "open3d", "scaling"} and not SEVEN.is_dir():
+        print(f"bench_slam: {SEVEN} not found, 7-Scenes parts skipped", file=sys.stderr)
+        parts -= {"7scenes", "open3d", "scaling"}
+    # slc2 and Open3D one after the other on the same frames, so that the comparison is one of the same time.
+    if "7scenes" in parts:
+        results["7scenes"] = run_one("7scenes", SEVEN, seven_frames, work / "run-7scenes", args.preset, args.extra)
+    if "open3d" in parts:
+        results["open3d"] = run_open3d(SEVEN, seven_frames, 640)
+    if "scaling" in parts:
+        # The cost of resolution: the first 300 frames at three image sizes (rays per iteration stay fixed,
+        # so what grows is reading, the keyframe store and the depth kept per keyframe).
+        frames = "0:50" if args.quick else "0:300"
+        results["scaling"] = {}
+        for width in (160, 320, 640):
+            r = run_one(f"7scenes@{width}", SEVEN, frames, work / f"run-7scenes-{width}", args.preset,
+                        [*args.extra, "--config", str(_width_config(work, width))])
+            results["scaling"][str(width)] = {k: r[k] for k in ("frames", "ate_cm", "fps", "peak_rss_mb", "command")}
+    summary = {name: {"ate_cm": r["ate_cm"], "fps": r["fps"], "peak_rss_mb": r["peak_rss_mb"],
+                      **({"phases_ms_per_frame": r["phases_ms_per_frame"]} if "phases_ms_per_frame" in r else {})}
+               for name, r in results.items() if name in ("synth", "7scenes")}
+    if "open3d" in results:
+        o = results["open3d"]
+        summary["open3d"] = {"ate_cm": o["ate_cm"], "fps": o["fps"], "peak_rss_mb": o["peak_rss_mb"],
+                             "size": o["size"], "tracking_failures": o["tracking_failures"]}
+        if "7scenes" in results:
+            s7 = results["7scenes"]
+            summary["vs_open3d"] = {"ate_ratio": s7["ate_cm"] / o["ate_cm"], "fps_ratio": s7["fps"] / o["fps"],
+                                    "ate_not_worse": s7["ate_cm"] <= o["ate_cm"]}
+    if "scaling" in results:
+        summary["scaling"] = {w: {"fps": r["fps"], "peak_rss_mb": r["peak_rss_mb"], "ate_cm": r["ate_cm"]}
+                              for w, r in results["scaling"].items()}
     out = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "quick": args.quick,
            "results": results, "summary": summary}
@@ -92,6 +138,12 @@ def main() -> int:
         Path(args.json).write_text(text + "\n")
     print(text)
     return 0
+
+
+def _width_config(work: Path, width: int) -> Path:
+    p = work / f"width-{width}.yaml"
+    p.write_text(f"image_width: {width}\n")
+    return p
 
 
 if __name__ == "__main__":

@@ -38,6 +38,10 @@ def register(sub) -> None:
                    help="torch CPU threads (0: the preset's: 1 for cpu, torch's default for paper)")
     p.add_argument("--no-mesh", action="store_true", help="skip mesh extraction at the end")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--profile", action="store_true",
+                   help="write profile.json: ms per frame and share of wall time per phase, and per op "
+                        "(ray generation, encode, MLP, rendering, losses, optimiser; forward and backward) "
+                        "from torch.profiler on 5 frames in every 50; also printed at the end")
     p.set_defaults(func=run)
 
 
@@ -95,7 +99,7 @@ def run(args) -> int:
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
         device=args.device, seed=args.seed, align_first_gt=args.align_first_gt, resume=bool(args.resume),
         skip_bad_frames=args.skip_bad_frames, threads=args.threads, quiet=args.quiet, mesh=not args.no_mesh,
-        overwrite_ok=args.overwrite,
+        overwrite_ok=args.overwrite, profile=args.profile,
     )
     try:
         rep = run_slam(opts)

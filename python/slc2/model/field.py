@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from ..ops.hashgrid import HashGrid, HashGridConfig
 
@@ -121,9 +122,12 @@ class SceneField(nn.Module):
     def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """GeomNet at world points ``x`` ``[N, 3]``: ``sdf [N]`` (truncation units), ``feature [N, G]`` and
         the OneBlob code ``[N, 3*bins]`` that the heads reuse."""
-        u = self.normalise(x)
-        blob = oneblob(u.clamp(0.0, 1.0), self.cfg.oneblob_bins)
-        h = self.geo(torch.cat([self.grid(u), blob], dim=-1))
+        with record_function("slc2/encode"):
+            u = self.normalise(x)
+            blob = oneblob(u.clamp(0.0, 1.0), self.cfg.oneblob_bins)
+            code = torch.cat([self.grid(u), blob], dim=-1)
+        with record_function("slc2/mlp"):
+            h = self.geo(code)
         return h[:, 0], h[:, 1:], blob
 
     def forward(self, x: torch.Tensor, semantics: bool = True) -> dict[str, torch.Tensor]:
@@ -133,10 +137,11 @@ class SceneField(nn.Module):
             ``{"sdf": [N], "rgb": [N, 3]}`` plus ``"logits": [N, C]`` when SemNet is on and ``semantics``.
         """
         sdf, feat, blob = self.geometry(x)
-        head_in = torch.cat([blob, feat], dim=-1)
-        out = {"sdf": sdf, "rgb": torch.sigmoid(self.color(head_in))}
-        if semantics and self.sem is not None:
-            out["logits"] = self.sem(head_in)
+        with record_function("slc2/mlp"):
+            head_in = torch.cat([blob, feat], dim=-1)
+            out = {"sdf": sdf, "rgb": torch.sigmoid(self.color(head_in))}
+            if semantics and self.sem is not None:
+                out["logits"] = self.sem(head_in)
         return out
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:

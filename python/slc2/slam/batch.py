@@ -7,6 +7,7 @@ import functools
 from dataclasses import dataclass
 
 import torch
+from torch.profiler import record_function
 
 from ..model.field import SceneField
 from ..model.losses import LossWeights, slam_losses
@@ -62,19 +63,22 @@ def render_batch(
         ``(rendered, sdf [R, S], t [R, S])``; ``rendered`` has ``rgb``, ``depth``, ``depth_var`` and, with
         semantics, ``logits``.
     """
-    rays = rays_and_samples(batch.pixels, K, c2w, batch.depth, _depth_sampling(sampling, seed is not None),
-                            seed=seed)
+    with record_function("slc2/raygen"):
+        rays = rays_and_samples(batch.pixels, K, c2w, batch.depth, _depth_sampling(sampling, seed is not None),
+                                seed=seed)
     r, s = rays.t.shape
     out = field(rays.points.reshape(-1, 3), semantics=semantics)
-    sdf = out["sdf"].reshape(r, s)
-    w = sdf_to_weights(sdf, rays.t, sharpness, truncation)
-    values = {"rgb": out["rgb"].reshape(r, s, 3)}
-    if "logits" in out:
-        values["logits"] = out["logits"].reshape(r, s, -1)
-    return render_along_rays(w, rays.t, values), sdf, rays.t
+    with record_function("slc2/render"):
+        sdf = out["sdf"].reshape(r, s)
+        w = sdf_to_weights(sdf, rays.t, sharpness, truncation)
+        values = {"rgb": out["rgb"].reshape(r, s, 3)}
+        if "logits" in out:
+            values["logits"] = out["logits"].reshape(r, s, -1)
+        return render_along_rays(w, rays.t, values), sdf, rays.t
 
 
 def batch_loss(field, batch, K, c2w, sampling, weights: LossWeights, sharpness, truncation, semantics=True, seed=None):
     """:func:`render_batch` then :func:`slc2.model.losses.slam_losses`: ``(total, terms)``."""
     rendered, sdf, t = render_batch(field, batch, K, c2w, sampling, sharpness, truncation, semantics, seed)
-    return slam_losses(rendered, sdf, t, batch.targets(), weights, truncation)
+    with record_function("slc2/loss"):
+        return slam_losses(rendered, sdf, t, batch.targets(), weights, truncation)

@@ -42,6 +42,10 @@ class TrackingConfig:
         rays: pixels sampled per iteration.
         border: pixels ignored at each image edge.
         lr_rot, lr_trans: Adam learning rates of the pose twist (radians, metres).
+        n_uniform: uniform samples per tracking ray; -1 = ``sampling.n_uniform`` (as mapping). The surface
+            samples carry the pose signal; the uniform ones mostly feed the free-space term.
+        converge_tol, converge_window: stop before ``iters`` once the best loss fell by less than
+            ``converge_tol`` (relative) over the last ``converge_window`` iterations; 0 = never.
     """
 
     iters: int = 10
@@ -51,6 +55,9 @@ class TrackingConfig:
     border: int = 20
     lr_rot: float = 1e-3
     lr_trans: float = 1e-3
+    n_uniform: int = -1
+    converge_tol: float = 0.0
+    converge_window: int = 3
 
 
 @dataclass(frozen=True)
@@ -162,6 +169,9 @@ _RANGES = {
     "tracking.extra_iters": (lambda v: v >= 0, ">= 0"),
     "tracking.rays": (lambda v: v >= 1, ">= 1"),
     "tracking.border": (lambda v: v >= 0, ">= 0"),
+    "tracking.n_uniform": (lambda v: v >= -1, ">= -1 (-1: sampling.n_uniform)"),
+    "tracking.converge_tol": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "tracking.converge_window": (lambda v: v >= 1, ">= 1"),
     "mapping.first_iters": (lambda v: v >= 1, ">= 1"),
     "mapping.iters": (lambda v: v >= 0, ">= 0"),
     "mapping.map_every": (lambda v: v >= 1, ">= 1"),
@@ -282,6 +292,8 @@ def load_config(preset: str = "cpu", path: str | Path | None = None, overrides: 
     s = cfg.sampling
     if s.n_uniform + s.n_surface < 1:
         raise ConfigError("sampling.n_uniform: n_uniform + n_surface must be >= 1")
+    if cfg.tracking.n_uniform >= 0 and cfg.tracking.n_uniform + s.n_surface < 1:
+        raise ConfigError("tracking.n_uniform: tracking.n_uniform + sampling.n_surface must be >= 1")
     if s.far <= s.near:
         raise ConfigError(f"sampling.far: must be > sampling.near ({s.near}), got {s.far}")
     if cfg.bounds.source == "config":

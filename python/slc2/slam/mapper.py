@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from torch.profiler import record_function
 
 from ..geometry.lie import se3_exp_matrix
 from ..model.field import SceneField
@@ -122,33 +123,40 @@ def bundle_adjust(
     n_cur = min(cfg.current_rays, cfg.rays) if current is not None else 0
     last = float("nan")
     for it in range(iters):
-        batch, kf_ids = store.sample(cfg.rays - n_cur, gen, device) if len(store) else (None, None)
-        poses = kf_poses @ se3_exp_matrix(xi * fixed) if pose_opt is not None else kf_poses
-        parts, c2ws = [], []
-        if batch is not None:
-            parts.append(batch)
-            c2ws.append(poses[kf_ids])
-        if n_cur:
-            cb = sample_pixels(current, n_cur, 0, gen)
-            parts.append(cb)
-            c2ws.append(current_c2w.expand(n_cur, 4, 4))
-        merged = RayBatch(
-            torch.cat([p.pixels for p in parts]),
-            torch.cat([p.rgb for p in parts]),
-            torch.cat([p.depth for p in parts]),
-            None if any(p.labels is None for p in parts) else torch.cat([p.labels for p in parts]),
-        )
-        loss, _ = batch_loss(field, merged, K, torch.cat(c2ws), sampling, weights, sharpness, truncation,
+        with record_function("slc2/pixels"):
+            batch, kf_ids = store.sample(cfg.rays - n_cur, gen, device) if len(store) else (None, None)
+            cb = sample_pixels(current, n_cur, 0, gen) if n_cur else None
+        with record_function("slc2/pose"):
+            poses = kf_poses @ se3_exp_matrix(xi * fixed) if pose_opt is not None else kf_poses
+            parts, c2ws = [], []
+            if batch is not None:
+                parts.append(batch)
+                c2ws.append(poses[kf_ids])
+            if cb is not None:
+                parts.append(cb)
+                c2ws.append(current_c2w.expand(n_cur, 4, 4))
+            c2w = torch.cat(c2ws)
+        with record_function("slc2/pixels"):
+            merged = RayBatch(
+                torch.cat([p.pixels for p in parts]),
+                torch.cat([p.rgb for p in parts]),
+                torch.cat([p.depth for p in parts]),
+                None if any(p.labels is None for p in parts) else torch.cat([p.labels for p in parts]),
+            )
+        loss, _ = batch_loss(field, merged, K, c2w, sampling, weights, sharpness, truncation,
                              semantics=merged.labels is not None, seed=seed_base + it)
         if cfg.smooth_points and weights.smooth > 0:
-            loss = loss + weights.smooth * smoothness_loss(field, cfg.smooth_points, gen)
-        opt.zero_grad()
+            with record_function("slc2/loss"):
+                loss = loss + weights.smooth * smoothness_loss(field, cfg.smooth_points, gen)
+        with record_function("slc2/optim"):
+            opt.zero_grad()
         loss.backward()
-        opt.step()
-        # Co-SLAM accumulates the pose gradients over `pose_every` iterations before one pose step.
-        if pose_opt is not None and (it + 1) % cfg.pose_every == 0:
-            pose_opt.step()
-            pose_opt.zero_grad(set_to_none=True)
+        with record_function("slc2/optim"):
+            opt.step()
+            # Co-SLAM accumulates the pose gradients over `pose_every` iterations before one pose step.
+            if pose_opt is not None and (it + 1) % cfg.pose_every == 0:
+                pose_opt.step()
+                pose_opt.zero_grad(set_to_none=True)
         last = float(loss.detach())
     if pose_opt is not None:
         with torch.no_grad():

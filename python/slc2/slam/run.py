@@ -3,8 +3,8 @@
 Folder contents (every file written under a temp name, then renamed, so an interrupted run leaves complete
 files only): ``config.yaml`` (resolved configuration), ``checkpoint.pt`` (every ``checkpoint_every`` frames
 and at the end; ``--resume`` continues from it), and at the end ``trajectory.txt`` (TUM), ``keyframes.txt``,
-``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json`` and, with ground truth,
-``metrics.json``.
+``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json``, with ground truth
+``metrics.json``, and with ``--profile`` ``profile.json`` (:mod:`slc2.slam.profile`).
 
 Ground truth is read only here, after the SLAM has finished, for ``metrics.json`` and the plot.
 """
@@ -29,12 +29,13 @@ from ..eval.trajectory import Trajectory, write_tum
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ConfigError, SLAMConfig, config_to_dict, load_config
 from .frames import FrameError, SLAMView
+from .profile import OpProfiler
 from .system import SLAM
 
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
-           "trajectory.png", "run.json", "metrics.json")
+           "trajectory.png", "run.json", "metrics.json", "profile.json")
 
 
 class RunError(ValueError):
@@ -62,6 +63,7 @@ class RunOptions:
         quiet: no progress output.
         mesh: extract the mesh at the end.
         overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
+        profile: write ``profile.json`` (per phase and per op; :mod:`slc2.slam.profile`).
     """
 
     dataset: str
@@ -79,6 +81,7 @@ class RunOptions:
     quiet: bool = False
     mesh: bool = True
     overwrite_ok: bool = False
+    profile: bool = False
 
 
 class Progress:
@@ -238,6 +241,15 @@ def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_pat
     return m
 
 
+def _profile_table(prof: dict) -> str:
+    rows = ["profile (ms per frame, share of wall time):"]
+    for k, v in prof["phases"].items():
+        rows.append(f"  phase {k:<22s} {v['ms_per_frame']:8.1f} ms  {100 * v['share']:5.1f} %")
+    for k, v in prof["ops"].items():
+        rows.append(f"  op    {k:<22s} {v['ms_per_frame']:8.1f} ms  {100 * v['share']:5.1f} %  (profiled frames)")
+    return "\n".join(rows)
+
+
 def run_slam(opts: RunOptions) -> dict:
     """Run the SLAM as ``slc2 run`` does; returns ``run.json``'s content."""
     out = Path(opts.out)
@@ -283,8 +295,13 @@ def run_slam(opts: RunOptions) -> dict:
     wall0 = time.perf_counter()
     every = cfg.checkpoint_every
     done_before_ids = len(slam.frame_ids)
+    profiler = OpProfiler() if opts.profile else None
     while slam.next_frame < n:
-        rec = slam.step(skip_bad=opts.skip_bad_frames)
+        if profiler is None:
+            rec = slam.step(skip_bad=opts.skip_bad_frames)
+        else:
+            with profiler.frame(slam.next_frame, slam.timer.seconds):
+                rec = slam.step(skip_bad=opts.skip_bad_frames)
         prog.update(slam.next_frame, None if rec is None else rec["loss"])
         # A checkpoint right after frame 0 (the long first mapping) and then every `every` frames.
         if (slam.next_frame == 1 or (every and slam.next_frame % every == 0)) and slam.next_frame < n:
@@ -349,5 +366,10 @@ def run_slam(opts: RunOptions) -> dict:
     }
     if metrics is not None:
         report["metrics"] = metrics
+    if profiler is not None:
+        run_phases = {k: v for k, v in phases.items() if k != "eval"}
+        prof = profiler.report(run_phases, len(ids), wall + phases.get("mesh", 0.0))
+        atomic_write(out / "profile.json", json.dumps(prof, indent=2) + "\n")
+        log(_profile_table(prof), opts.quiet)
     atomic_write(out / "run.json", json.dumps(report, indent=2) + "\n")
     return report

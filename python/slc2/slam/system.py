@@ -7,11 +7,13 @@ so BA (and later loop corrections) that move a keyframe move its frames too.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch.profiler import record_function
 
 from ..geometry.overlap import make_view
 from ..model.field import FieldConfig, SceneField
@@ -52,6 +54,8 @@ class SLAM:
 
     def __init__(self, view: SLAMView, cfg: SLAMConfig, seed: int = 0, device: str = "cpu") -> None:
         self.view, self.cfg, self.device = view, cfg, device
+        nu = cfg.tracking.n_uniform
+        self._track_sampling = cfg.sampling if nu < 0 else dataclasses.replace(cfg.sampling, n_uniform=nu)
         self.gen = torch.Generator().manual_seed(int(seed))
         self.seed_counter = int(seed) * 1_000_003
         self.K = torch.as_tensor(view.K, dtype=torch.float32, device=device)
@@ -168,8 +172,9 @@ class SLAM:
                 init = prev
             recent = [r["loss"] for r in self.track_log[-10:] if "first_loss" in r]
             ref = float(np.median(recent)) if recent else None
-            res = track_frame(self.field, ft, init, cfg.tracking, cfg.sampling, cfg.loss, cfg.sharpness,
-                              cfg.truncation, self.gen, loss_ref=ref)
+            with record_function("slc2.track"):
+                res = track_frame(self.field, ft, init, cfg.tracking, self._track_sampling, cfg.loss,
+                                  cfg.sharpness, cfg.truncation, self.gen, loss_ref=ref)
             pose = res.c2w
             if not bool(torch.isfinite(pose).all()):
                 # Checked once per frame here, so the kernels need no per-call validation.
@@ -206,10 +211,12 @@ class SLAM:
     def _ba(self, ft, pose, iters, optimize_poses):
         self.map_iters += iters
         cfg = self.cfg
-        return bundle_adjust(
-            self.field, self.map_opt, self.store, self.kf_poses, self.K, ft, pose, iters, cfg.mapping,
-            cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, self.gen, self._next_seed(iters), optimize_poses,
-        )
+        with record_function("slc2.map"):
+            return bundle_adjust(
+                self.field, self.map_opt, self.store, self.kf_poses, self.K, ft, pose, iters, cfg.mapping,
+                cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, self.gen, self._next_seed(iters),
+                optimize_poses,
+            )
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
@@ -256,3 +263,4 @@ class SLAM:
         self.next_frame = int(s["next_frame"])
         self.frame_ids = list(s["frame_ids"])
         self.skipped = [tuple(x) for x in s["skipped"]]
+

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch.profiler import record_function
 
 from ..geometry.lie import se3_exp_matrix
 from ..model.field import SceneField
@@ -76,26 +77,36 @@ def track_frame(
     phi = torch.zeros(3, device=init_c2w.device, requires_grad=True)
     opt = torch.optim.Adam([{"params": [rho], "lr": cfg.lr_trans}, {"params": [phi], "lr": cfg.lr_rot}])
     best_loss, best_pose, first = float("inf"), init_c2w.clone(), None
+    history: list[float] = []  # best loss after each iteration
     # One pixel set for the whole frame (as Co-SLAM): losses of different iterations stay comparable, so the
     # lowest one picks the best pose rather than the luckiest draw.
-    batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
+    with record_function("slc2/pixels"):
+        batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
     it = 0
     with _Frozen(field):
         while True:
             if it >= cfg.iters and (it >= cfg.iters + cfg.extra_iters or loss_ref is None
                                     or best_loss <= cfg.high_loss_factor * loss_ref):
                 break
-            c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
+            w = cfg.converge_window
+            if cfg.converge_tol > 0 and len(history) > w and history[-1] > history[-1 - w] * (1 - cfg.converge_tol):
+                if loss_ref is None or best_loss <= cfg.high_loss_factor * loss_ref:
+                    break  # converged (and not a frame that needs its extra iterations)
+            with record_function("slc2/pose"):
+                c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
             loss, _ = batch_loss(field, batch, frame.K, c2w, sampling, weights, sharpness, truncation, semantics=False)
             value = float(loss.detach())
             if first is None:
                 first = value
             if value < best_loss:
                 best_loss, best_pose = value, c2w.detach().clone()
-            opt.zero_grad(set_to_none=True)
+            with record_function("slc2/optim"):
+                opt.zero_grad(set_to_none=True)
             loss.backward()
-            opt.step()
+            with record_function("slc2/optim"):
+                opt.step()
             it += 1
+            history.append(best_loss)
             if cfg.iters == 0:
                 break
     return TrackResult(best_pose.cpu(), best_loss, first if first is not None else float("nan"), it)
