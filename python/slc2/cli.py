@@ -14,7 +14,7 @@ import warnings
 from ._version import __version__
 
 # Order is the order shown in --help.
-COMMANDS = ["demo", "run", "info", "synth", "eval", "pgo"]
+COMMANDS = ["demo", "run", "report", "info", "synth", "eval", "pgo"]
 
 
 class CLIError(Exception):
@@ -77,6 +77,7 @@ def _one_line_warning(command: str):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = ["slc2", *(sys.argv[1:] if argv is None else argv)]  # recorded by `slc2 run` for its report
     if args.command is None:
         parser.print_help()
         return 0

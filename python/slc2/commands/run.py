@@ -37,6 +37,8 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=0,
                    help="torch CPU threads (0: the preset's: 1 for cpu, torch's default for paper)")
     p.add_argument("--no-mesh", action="store_true", help="skip mesh extraction at the end")
+    p.add_argument("--no-report", action="store_true",
+                   help="do not write report.html (see `slc2 report`) and views.npz (rendered-vs-input keyframes)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -95,7 +97,7 @@ def run(args) -> int:
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
         device=args.device, seed=args.seed, align_first_gt=args.align_first_gt, resume=bool(args.resume),
         skip_bad_frames=args.skip_bad_frames, threads=args.threads, quiet=args.quiet, mesh=not args.no_mesh,
-        overwrite_ok=args.overwrite,
+        overwrite_ok=args.overwrite, command=getattr(args, "argv", None), views=0 if args.no_report else 4,
     )
     try:
         rep = run_slam(opts)
@@ -110,5 +112,10 @@ def run(args) -> int:
         if "mesh" in m:
             mm = m["mesh"]
             line += f", mesh acc {mm['accuracy_cm']:.2f} cm comp {mm['completion_cm']:.2f} cm ({mm['completion_ratio_pct']:.1f} % < 5 cm)"
+    if not args.no_report:
+        from .report import make_report
+
+        make_report(out)
+        line += "; report.html"
     print(f"{line}; results in {out}", file=sys.stderr if args.quiet else sys.stdout)
     return 0

@@ -34,7 +34,7 @@ from .system import SLAM
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
-           "trajectory.png", "run.json", "metrics.json")
+           "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html")
 
 
 class RunError(ValueError):
@@ -62,6 +62,11 @@ class RunOptions:
         quiet: no progress output.
         mesh: extract the mesh at the end.
         overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
+        command: the command line that started the run (recorded in run.json for the report).
+        observer: optional object with ``frame(slam, record)`` (after every frame) and ``finish(slam)``
+            methods, e.g. :class:`slc2.viewer.RerunStream`; its ``report()`` dict goes into run.json
+            ``viewer``. The SLAM does not depend on it.
+        views: keyframes rendered against their input into ``views.npz`` (0: none).
     """
 
     dataset: str
@@ -79,6 +84,9 @@ class RunOptions:
     quiet: bool = False
     mesh: bool = True
     overwrite_ok: bool = False
+    command: list[str] | None = None
+    observer: object | None = None
+    views: int = 4
 
 
 class Progress:
@@ -286,6 +294,8 @@ def run_slam(opts: RunOptions) -> dict:
     while slam.next_frame < n:
         rec = slam.step(skip_bad=opts.skip_bad_frames)
         prog.update(slam.next_frame, None if rec is None else rec["loss"])
+        if opts.observer is not None and rec is not None:
+            opts.observer.frame(slam, rec)
         # A checkpoint right after frame 0 (the long first mapping) and then every `every` frames.
         if (slam.next_frame == 1 or (every and slam.next_frame % every == 0)) and slam.next_frame < n:
             save_checkpoint(out, slam.state_dict(), meta)
@@ -315,6 +325,14 @@ def run_slam(opts: RunOptions) -> dict:
         _plot_plain(out / "trajectory.png", poses)
     else:
         atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    if opts.views:
+        from .views import keyframe_views, save_views
+
+        t = time.perf_counter()
+        save_views(out / "views.npz", keyframe_views(slam, opts.views))
+        phases["views"] = time.perf_counter() - t
+    if opts.observer is not None:
+        opts.observer.finish(slam)
     processed = len(ids) - done_before_ids
     oob = out_of_bounds_fraction(slam)
     if oob > 0.01:
@@ -346,7 +364,13 @@ def run_slam(opts: RunOptions) -> dict:
         "seed": opts.seed,
         "resumed": bool(opts.resume),
         "versions": _versions(),
+        "command": list(opts.command) if opts.command else None,
+        "dataset": meta["dataset"],
+        "kind": opts.kind,
+        "start_frame": int(opts.frames[0]),
     }
+    if opts.observer is not None and hasattr(opts.observer, "report"):
+        report["viewer"] = opts.observer.report(wall)
     if metrics is not None:
         report["metrics"] = metrics
     atomic_write(out / "run.json", json.dumps(report, indent=2) + "\n")

@@ -1,0 +1,59 @@
+"""``slc2 report``: one self-contained HTML page from a run folder."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="write a self-contained HTML report of a run folder",
+        description="Build one HTML page from a folder written by `slc2 run`: the command and config, metrics "
+        "(ATE, mesh, loops, semantics), timings per phase and fps, the trajectory plot, the loop table with "
+        "thumbnails (when loops.json is present), rendered-vs-input colour/depth/semantics at a few keyframes "
+        "(views.npz) and mesh previews. Images are embedded as PNG data URIs; the page loads nothing from "
+        "the network.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by `slc2 run`")
+    p.add_argument("--out", metavar="FILE.html", default=None, help="output file (default RUN_DIR/report.html)")
+    p.add_argument("--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..cli import CLIError
+    from .checks import check_out_dir
+
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise CLIError(f"{run_dir}: run folder not found")
+    out = Path(args.out) if args.out else run_dir / "report.html"
+    if out.is_dir():
+        raise CLIError(f"--out: {out} is a folder, expected a file name such as report.html")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise CLIError(f"--out: folder {parent} does not exist")
+    check_out_dir(str(parent), "--out", reuse=True)
+    t0 = time.perf_counter()
+    path = make_report(run_dir, out)
+    if not args.quiet:
+        print(f"slc2 report: wrote {path} ({path.stat().st_size / 1e6:.2f} MB) in {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr)
+    return 0
+
+
+def make_report(run_dir, out=None):
+    """:func:`slc2.report.build_report` with its errors as one CLI line."""
+    from ..cli import CLIError
+    from ..report import ReportError, build_report
+
+    try:
+        return build_report(run_dir, out)
+    except ReportError as exc:
+        raise CLIError(str(exc)) from None
+    except OSError as exc:
+        raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
