@@ -72,6 +72,12 @@ if [ ! -f "$stamp_file" ] || [ "$(cat "$stamp_file")" != "$stamp_now" ] || ! "$V
   echo "$stamp_now" > "$stamp_file"
 fi
 
+# The test job also installs the optional viewer extra (rerun-sdk), so the .rrd test runs instead of skipping.
+if [ "$job" = test ] && ! "$VPY" -c 'import rerun' >/dev/null 2>&1; then
+  log "installing the viewer extra (rerun-sdk)"
+  pipi "rerun-sdk>=0.46,<0.47"
+fi
+
 case "$job" in
   setup) log "ready: $VENV/bin/slc2" ;;
   demo) exec "$VENV/bin/slc2" demo "$@" ;;
