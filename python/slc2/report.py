@@ -164,13 +164,14 @@ def mesh_preview(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | N
     pts = np.einsum("sk,fkd->fsd", bary, tri).reshape(-1, 3)
     rgb = np.repeat(np.clip(col * shade[:, None], 0, 255), len(bary), axis=0)
     x, y, z = pts @ right, pts @ sup, pts @ fwd
-    lo_x, lo_y = x.min(), y.min()
-    ext = max(x.max() - lo_x, y.max() - lo_y, 1e-9)
-    px = ext / (size - 1)
-    w = int((x.max() - lo_x) / px) + 1
-    h = int((y.max() - lo_y) / px) + 1
+    vx, vy = v[np.unique(f)] @ right, v[np.unique(f)] @ sup  # framed by the vertices, not the samples
+    lo_x, lo_y, hi_y = vx.min(), vy.min(), vy.max()
+    ext = max(vx.max() - lo_x, hi_y - lo_y, 1e-9)
+    px = ext / size
+    w = min(size, int((vx.max() - lo_x) / px) + 1)
+    h = min(size, int((hi_y - lo_y) / px) + 1)
     cx = np.clip(((x - lo_x) / px).astype(np.int64), 0, w - 1)
-    cy = np.clip(((y.max() - y) / px).astype(np.int64), 0, h - 1)
+    cy = np.clip(((hi_y - y) / px).astype(np.int64), 0, h - 1)
     # Splat radius from the typical edge length, so a coarse mesh is drawn closed.
     edge = np.median(np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1)) if len(f) else px
     r = int(min(3, max(0, math.ceil(0.5 * edge / px) - 1)))

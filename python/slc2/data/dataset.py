@@ -431,6 +431,7 @@ class RGBDDataset(Sequence):
 # ------------------------------------------------------------------------------------------ open_dataset
 def _readers() -> dict[str, type]:
     # Imported here: the reader modules import this one for the base class.
+    from .folder import FolderDataset
     from .replica import ReplicaDataset
     from .scannet import ScanNetDataset
     from .sevenscenes import SevenScenesDataset
@@ -441,6 +442,7 @@ def _readers() -> dict[str, type]:
         "scannet": ScanNetDataset,
         "tum": TUMDataset,
         "7scenes": SevenScenesDataset,
+        "folder": FolderDataset,
     }
 
 
@@ -449,6 +451,7 @@ KNOWN_LAYOUTS = {
     "scannet": "color/*.jpg + depth/*.png + pose/*.txt + intrinsic/intrinsic_depth.txt",
     "tum": "rgb.txt + depth.txt (+ groundtruth.txt)",
     "7scenes": "frame-XXXXXX.color.{png,jpg} + frame-XXXXXX.depth.png + frame-XXXXXX.pose.txt",
+    "folder": "color/*.{png,jpg} + depth/*.png + intrinsics.{json,yaml} (slc2's own layout, slc2 convert)",
 }
 
 
@@ -477,7 +480,8 @@ def open_dataset(path: str | Path, kind: str | None = None, **options) -> RGBDDa
 
     Args:
         path: the dataset folder.
-        kind: ``"replica"``, ``"scannet"``, ``"tum"`` or ``"7scenes"``; detected from the layout when None.
+        kind: ``"replica"``, ``"scannet"``, ``"tum"``, ``"7scenes"`` or ``"folder"`` (slc2's own layout,
+            :mod:`slc2.data.folder`); detected from the layout when None.
         **options: the shared options of :class:`RGBDDataset` (scale, stride, start, max_frames,
             on_bad_frame, on_bad_pose, check, semantics) and the reader's own (see each reader).
 
