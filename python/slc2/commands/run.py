@@ -39,6 +39,13 @@ def register(sub) -> None:
     p.add_argument("--no-mesh", action="store_true", help="skip mesh extraction at the end")
     p.add_argument("--no-report", action="store_true",
                    help="do not write report.html (see `slc2 report`) and views.npz (rendered-vs-input keyframes)")
+    p.add_argument("--viewer", action="store_true",
+                   help="stream the run to a spawned rerun viewer (current frame, renders, trajectory, keyframes, "
+                   "mesh at checkpoints); needs the optional extra: pip install 'slc2[viewer]'")
+    p.add_argument("--viewer-connect", metavar="ADDR", default=None,
+                   help="stream to a running rerun viewer at ADDR, e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--record", metavar="FILE.rrd", default=None,
+                   help="save the same stream to a rerun recording (open it with `rerun FILE.rrd`)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -60,6 +67,28 @@ def parse_frames(text: str | None) -> tuple[int, int | None]:
     if a < 0 or (b is not None and b <= a):
         raise CLIError(f"--frames: need 0 <= A < B, got {text!r}")
     return a, b
+
+
+def _open_stream(args):
+    """The rerun stream of --viewer / --viewer-connect / --record (CLIError naming the flag)."""
+    from pathlib import Path
+
+    from ..cli import CLIError
+
+    flag = "--viewer" if args.viewer else "--viewer-connect" if args.viewer_connect else "--record"
+    if args.record is not None:
+        rec = Path(args.record)
+        if rec.suffix != ".rrd":
+            raise CLIError(f"--record: expected a file name ending in .rrd, got {args.record!r}")
+        if not (rec.parent if str(rec.parent) else Path(".")).is_dir():
+            raise CLIError(f"--record: folder {rec.parent} does not exist")
+    from ..viewer import RerunStream, ViewerError
+
+    try:
+        return RerunStream(spawn=args.viewer, connect=args.viewer_connect, record=args.record)
+    except ViewerError as exc:
+        msg = str(exc)
+        raise CLIError(msg if msg.startswith("--") else f"{flag}: {msg}") from None
 
 
 def run(args) -> int:
@@ -91,6 +120,7 @@ def run(args) -> int:
             raise CLIError(f"--out: {out} is not empty (use --overwrite, --resume {out}, or another --out)")
         check_out_dir(args.out, "--out", reuse=True)
 
+    stream = _open_stream(args) if (args.viewer or args.viewer_connect or args.record) else None
     from ..slam.run import USER_ERRORS, RunOptions, run_slam
 
     opts = RunOptions(
@@ -98,13 +128,19 @@ def run(args) -> int:
         device=args.device, seed=args.seed, align_first_gt=args.align_first_gt, resume=bool(args.resume),
         skip_bad_frames=args.skip_bad_frames, threads=args.threads, quiet=args.quiet, mesh=not args.no_mesh,
         overwrite_ok=args.overwrite, command=getattr(args, "argv", None), views=0 if args.no_report else 4,
+        observer=stream,
     )
+    ok = False
     try:
         rep = run_slam(opts)
+        ok = True
     except USER_ERRORS as exc:
         raise CLIError(str(exc)) from None
     except OSError as exc:
         raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
+    finally:
+        if stream is not None:
+            stream.close(ok=ok)  # the .rrd gets its name only after a finished run
     line = f"{rep['frames']} frames in {rep['seconds']:.1f} s ({rep['fps']:.2f} fps)"
     m = rep.get("metrics")
     if m:

@@ -63,7 +63,7 @@ class RunOptions:
         mesh: extract the mesh at the end.
         overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
         command: the command line that started the run (recorded in run.json for the report).
-        observer: optional object with ``frame(slam, record)`` (after every frame) and ``finish(slam)``
+        observer: optional object with ``frame(slam, record)`` (after every frame) and ``finish(slam, out)``
             methods, e.g. :class:`slc2.viewer.RerunStream`; its ``report()`` dict goes into run.json
             ``viewer``. The SLAM does not depend on it.
         views: keyframes rendered against their input into ``views.npz`` (0: none).
@@ -332,7 +332,7 @@ def run_slam(opts: RunOptions) -> dict:
         save_views(out / "views.npz", keyframe_views(slam, opts.views))
         phases["views"] = time.perf_counter() - t
     if opts.observer is not None:
-        opts.observer.finish(slam)
+        opts.observer.finish(slam, out)
     processed = len(ids) - done_before_ids
     oob = out_of_bounds_fraction(slam)
     if oob > 0.01:
