@@ -89,11 +89,15 @@ def run(args) -> int:
             atomic_write(stamp, stamp_text)
         _log(f"2/2 slc2 run {scene} --preset {args.preset} --out {out / 'run'}", args.quiet)
         rep = run_slam(RunOptions(dataset=str(scene), out=str(out / "run"), preset=args.preset, seed=args.seed,
-                                  threads=args.threads, quiet=args.quiet, overwrite_ok=True))
+                                  threads=args.threads, quiet=args.quiet, overwrite_ok=True,
+                                  command=getattr(args, "argv", None)))
     except (*USER_ERRORS, ValueError) as exc:  # ValueError: synthesize's config checks
         raise CLIError(str(exc)) from None
     except OSError as exc:
         raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
+    from .report import make_report
+
+    report = make_report(out / "run")
     m = rep.get("metrics", {})
     summary = {
         "scene": str(scene),
@@ -117,5 +121,5 @@ def run(args) -> int:
         mm = summary["mesh"]
         print(f"mesh: accuracy {mm['accuracy_cm']:.2f} cm, completion {mm['completion_cm']:.2f} cm, "
               f"{mm['completion_ratio_pct']:.1f} % of the scene within 5 cm")
-    print(f"outputs: {out / 'run'}; summary: {out / 'demo.json'} ({summary['seconds']:.0f} s in all)")
+    print(f"outputs: {out / 'run'}; report: {report}; summary: {out / 'demo.json'} ({summary['seconds']:.0f} s in all)")
     return 0
