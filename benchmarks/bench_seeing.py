@@ -1,14 +1,14 @@
 """What seeing a run costs: the rerun stream's share of a run, the keyframe views, and building the report.
 
-One synthetic sequence, two ``slc2 run --preset cpu`` processes with the same seed (the CPU run is
-deterministic, so both do the same work): ``--no-report`` alone, then with ``--record FILE.rrd``. Records
-the stream's own measured seconds and share (``run.json`` ``viewer``), both runs' wall seconds of the frame loop
-(their difference is the stream's cost plus machine noise), then times ``slc2 report`` on the recorded run
-(its ``views.npz`` comes from a third run without ``--no-report``: its ``views`` phase).
+One synthetic sequence, ``--pairs`` pairs of ``slc2 run --preset cpu --no-mesh --no-report`` processes with the
+same seed (the CPU run is deterministic, so both do the same work), without and with ``--record FILE.rrd``.
+Records the stream's own measured seconds and share (``run.json`` ``viewer``), both runs' wall seconds of the
+frame loop and CPU seconds of the process (their differences are the stream's cost plus machine noise), then
+a full run (mesh, ``views.npz``: its ``views`` phase) and the time of ``slc2 report`` on it.
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_seeing.py [--frames 60] [--size 160x120] [--json PATH]
+    PYTHONPATH=python python benchmarks/bench_seeing.py [--frames 60] [--size 160x120] [--pairs 2] [--json PATH]
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import datetime
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -29,18 +30,25 @@ def _load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def _slc2(*args: str) -> float:
-    t = time.perf_counter()
+def _cpu_children() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _slc2(*args: str) -> tuple[float, float]:
+    """Wall and CPU seconds (user + system, all threads: rerun encodes on its own threads) of one command."""
+    t, c = time.perf_counter(), _cpu_children()
     r = subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"bench_seeing: slc2 {' '.join(args)} failed:\n{r.stderr[-2000:]}")
-    return time.perf_counter() - t
+    return time.perf_counter() - t, _cpu_children() - c
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--size", default="160x120")
+    ap.add_argument("--pairs", type=int, default=2, help="plain/recorded run pairs (2)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     res = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -50,17 +58,22 @@ def main() -> int:
         tmp = Path(tmp)
         _slc2("synth", "--out", str(tmp / "seq"), "--frames", str(args.frames), "--size", args.size, "--quiet")
         base = ["run", str(tmp / "seq"), "--preset", "cpu", "--no-loop", "--quiet"]
-        _slc2(*base, "--out", str(tmp / "plain"), "--no-report")
-        _slc2(*base, "--out", str(tmp / "rec"), "--no-report", "--record", str(tmp / "run.rrd"))
+        # Alternating pairs without the mesh (outside the frame loop): CPU seconds are less sensitive to other
+        # jobs on the machine than wall seconds.
+        pairs = []
+        for k in range(args.pairs):
+            a = _slc2(*base, "--out", str(tmp / f"plain{k}"), "--no-report", "--no-mesh")
+            b = _slc2(*base, "--out", str(tmp / f"rec{k}"), "--no-report", "--no-mesh", "--record", str(tmp / f"r{k}.rrd"))
+            plain = json.loads((tmp / f"plain{k}" / "run.json").read_text())
+            rec = json.loads((tmp / f"rec{k}" / "run.json").read_text())
+            pairs.append({"loop_seconds_plain": plain["seconds"], "loop_seconds_record": rec["seconds"],
+                          "cpu_seconds_plain": a[1], "cpu_seconds_record": b[1], "viewer": rec["viewer"],
+                          "rrd_mb": (tmp / f"r{k}.rrd").stat().st_size / 1e6, "load": _load()})
         _slc2(*base, "--out", str(tmp / "full"))
-        plain = json.loads((tmp / "plain" / "run.json").read_text())
-        rec = json.loads((tmp / "rec" / "run.json").read_text())
         full = json.loads((tmp / "full" / "run.json").read_text())
-        t_report = _slc2("report", str(tmp / "full"), "--out", str(tmp / "r.html"), "--quiet")
+        t_report = _slc2("report", str(tmp / "full"), "--out", str(tmp / "r.html"), "--quiet")[0]
         res.update({
-            "loop_seconds_plain": plain["seconds"], "loop_seconds_record": rec["seconds"],
-            "fps_plain": plain["fps"], "fps_record": rec["fps"],
-            "viewer": rec["viewer"], "rrd_mb": (tmp / "run.rrd").stat().st_size / 1e6,
+            "pairs": pairs,
             "views_seconds": full["phases"]["views"]["seconds"],
             "report_seconds_with_process_start": t_report, "report_mb": (tmp / "r.html").stat().st_size / 1e6,
             "mesh_faces": (full.get("mesh") or {}).get("faces"),

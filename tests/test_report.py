@@ -165,15 +165,22 @@ def test_cli_report_and_its_errors(run_dir, tmp_path):
 
 
 def test_run_writes_the_report_unless_no_report(run_dir, tmp_path):
-    seq = json.loads((run_dir / "run.json").read_text())["dataset"]
+    # The README's path for one's own data: a recording in the folder layout (here converted), run, report.
+    src = json.loads((run_dir / "run.json").read_text())["dataset"]
+    seq = str(tmp_path / "own")
+    r = _cli("convert", src, "--out", seq, "--frames", "0:6", "--quiet")
+    assert r.returncode == 0, r.stderr
     cfg = tmp_path / "fast.yaml"
     cfg.write_text(yaml.safe_dump(FAST))
     for flag, want in (([], True), (["--no-report"], False)):
         out = tmp_path / ("a" if want else "b")
-        r = _cli("run", seq, "--out", str(out), "--frames", "0:6", "--config", str(cfg), "--no-mesh", "--quiet", *flag)
+        r = _cli("run", seq, "--out", str(out), "--config", str(cfg), "--no-mesh", "--quiet", *flag)
         assert r.returncode == 0, r.stderr
         assert (out / "report.html").is_file() == want and (out / "views.npz").is_file() == want
-        assert json.loads((out / "run.json").read_text())["command"][:2] == ["slc2", "run"]
+        run = json.loads((out / "run.json").read_text())
+        assert run["command"][:2] == ["slc2", "run"] and run["frames"] == 6
+    page = (tmp_path / "a" / "report.html").read_text()
+    assert "slc2 run: own" in page and "ate_rmse_cm" in page and "Rendered vs input" in page
 
 
 # ------------------------------------------------------------------------------------ a real browser
