@@ -91,7 +91,10 @@ class RerunStream:
         if self.record is not None:
             self._tmp = self.record.with_name(f".{self.record.name}.tmp-{os.getpid()}.rrd")
             sinks.append(rr.FileSink(str(self._tmp)))
-        self.rec.set_sinks(*sinks)
+        try:
+            self.rec.set_sinks(*sinks)
+        except ValueError as exc:  # e.g. --viewer and --viewer-connect naming the same address
+            raise ViewerError(f"cannot stream to these sinks ({exc})") from None
         self.image_every, self.budget = max(1, int(image_every)), float(budget)
         self.render_width, self.mesh_voxel = int(render_width), float(mesh_voxel)
         self.t0 = time.perf_counter()

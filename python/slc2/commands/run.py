@@ -12,8 +12,9 @@ def register(sub) -> None:
         description="Track the camera and reconstruct the scene of an RGB-D sequence (7-Scenes, Replica, "
         "ScanNet, TUM, slc2's synthetic layout or slc2's own folder layout). Writes trajectory.txt (TUM), "
         "keyframes.txt, mesh.ply, mesh_semantic.ply (with semantics), config.yaml, trajectory.png, run.json, "
-        "metrics.json (with ground truth), checkpoint.pt, views.npz and report.html into --out. Ground truth is never read by the SLAM itself (except "
-        "frame 0's pose under --align-first-gt); it is used afterwards for metrics.json.",
+        "metrics.json (with ground truth), checkpoint.pt, views.npz and report.html into --out. Ground truth "
+        "is never read by the SLAM itself (except frame 0's pose under --align-first-gt); it is used afterwards "
+        "for metrics.json.",
     )
     p.add_argument("dataset", help="sequence folder")
     p.add_argument("--kind", default=None, help="dataset reader (7scenes, replica, scannet, tum, folder: slc2's own layout, see slc2 convert; slc2 synth writes the replica layout); default: detected")
