@@ -35,7 +35,7 @@ from .system import SLAM
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
-           "trajectory.png", "run.json", "metrics.json", "profile.json")
+           "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html", "profile.json")
 
 
 class RunError(ValueError):
@@ -64,6 +64,11 @@ class RunOptions:
         mesh: extract the mesh at the end.
         overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
         profile: write ``profile.json`` (per phase and per op; :mod:`slc2.slam.profile`).
+        command: the command line that started the run (recorded in run.json for the report).
+        observer: optional object with ``frame(slam, record)`` (after every frame) and ``finish(slam, out)``
+            methods, e.g. :class:`slc2.viewer.RerunStream`; its ``report()`` dict goes into run.json
+            ``viewer``. The SLAM does not depend on it.
+        views: keyframes rendered against their input into ``views.npz`` (0: none).
     """
 
     dataset: str
@@ -82,6 +87,9 @@ class RunOptions:
     mesh: bool = True
     overwrite_ok: bool = False
     profile: bool = False
+    command: list[str] | None = None
+    observer: object | None = None
+    views: int = 4
 
 
 class Progress:
@@ -303,6 +311,8 @@ def run_slam(opts: RunOptions) -> dict:
             with profiler.frame(slam.next_frame, slam.timer.seconds):
                 rec = slam.step(skip_bad=opts.skip_bad_frames)
         prog.update(slam.next_frame, None if rec is None else rec["loss"])
+        if opts.observer is not None and rec is not None:
+            opts.observer.frame(slam, rec)
         # A checkpoint right after frame 0 (the long first mapping) and then every `every` frames.
         if (slam.next_frame == 1 or (every and slam.next_frame % every == 0)) and slam.next_frame < n:
             save_checkpoint(out, slam.state_dict(), meta)
@@ -332,6 +342,14 @@ def run_slam(opts: RunOptions) -> dict:
         _plot_plain(out / "trajectory.png", poses)
     else:
         atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    if opts.views:
+        from .views import keyframe_views, save_views
+
+        t = time.perf_counter()
+        save_views(out / "views.npz", keyframe_views(slam, opts.views))
+        phases["views"] = time.perf_counter() - t
+    if opts.observer is not None:
+        opts.observer.finish(slam, out)
     processed = len(ids) - done_before_ids
     oob = out_of_bounds_fraction(slam)
     if oob > 0.01:
@@ -363,11 +381,17 @@ def run_slam(opts: RunOptions) -> dict:
         "seed": opts.seed,
         "resumed": bool(opts.resume),
         "versions": _versions(),
+        "command": list(opts.command) if opts.command else None,
+        "dataset": meta["dataset"],
+        "kind": opts.kind,
+        "start_frame": int(opts.frames[0]),
     }
+    if opts.observer is not None and hasattr(opts.observer, "report"):
+        report["viewer"] = opts.observer.report(wall)
     if metrics is not None:
         report["metrics"] = metrics
     if profiler is not None:
-        run_phases = {k: v for k, v in phases.items() if k != "eval"}
+        run_phases = {k: v for k, v in phases.items() if k not in ("eval", "views")}
         prof = profiler.report(run_phases, len(ids), wall + phases.get("mesh", 0.0))
         atomic_write(out / "profile.json", json.dumps(prof, indent=2) + "\n")
         log(_profile_table(prof), opts.quiet)
