@@ -14,7 +14,7 @@ import warnings
 from ._version import __version__
 
 # Order is the order shown in --help.
-COMMANDS = ["demo", "run", "info", "synth", "eval", "pgo"]
+COMMANDS = ["demo", "run", "info", "synth", "eval", "pgo", "sweep"]
 
 
 class CLIError(Exception):
