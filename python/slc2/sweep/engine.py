@@ -159,7 +159,8 @@ def _run_tasks(ray, todo: list[Cell], spec: Spec, opts: SweepOptions, prog: _Pro
             ref = task.remote(c, str(Path(opts.out).resolve()), spec.evals, opts.cpus_per_cell, opts.device)
             in_flight[ref] = c
         prog.show(done, min(len(in_flight), capacity), failed)
-        ready, _ = ray.wait(list(in_flight), num_returns=1)
+        # A timeout keeps the main thread returning to Python, so SIGTERM / Ctrl-C stop the sweep promptly.
+        ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=1.0)
         for ref in ready:
             c = in_flight.pop(ref)
             try:
