@@ -4,7 +4,7 @@
 #
 #   bash scripts/run.sh setup          install only
 #   bash scripts/run.sh demo [ARGS]    install, then `slc2 demo` on the built-in synthetic scene
-#   bash scripts/run.sh test [ARGS]    install, then the test suite (ARGS go to pytest)
+#   bash scripts/run.sh test [ARGS]    install (with the sweep extra, Ray), then the test suite (ARGS go to pytest)
 #
 # Environment: PYTHON (interpreter for the venv, default python3), SLC2_CUDA (AUTO/ON/OFF; OFF by default
 # where no NVIDIA driver is present, since CUDA kernels without a GPU only cost build time; the test suite
@@ -75,6 +75,12 @@ fi
 case "$job" in
   setup) log "ready: $VENV/bin/slc2" ;;
   demo) exec "$VENV/bin/slc2" demo "$@" ;;
-  test) exec "$VPY" -m pytest -q -ra tests "$@" ;;
+  test)
+    # The sweep extra (`slc2[sweep]`: Ray, same requirement as pyproject.toml) is what tests/test_sweep.py runs on.
+    if ! "$VPY" -c 'import ray' >/dev/null 2>&1; then
+      log "installing the sweep extra (ray>=2.9) for the tests"
+      pipi "ray>=2.9"
+    fi
+    exec "$VPY" -m pytest -q -ra tests "$@" ;;
   *) log "unknown job '$job' (setup, demo, test)"; exit 2 ;;
 esac

@@ -245,3 +245,10 @@ def test_resume_after_kill_runs_only_missing_cells(scenes, full_sweep, tmp_path)
             assert resumed["table"][d]["tiny"][m] == pytest.approx(first["table"][d]["tiny"][m], rel=1e-9)
     assert [(c["dataset"], c["seed"], c["status"]) for c in resumed["cells"]] == [
         (c["dataset"], c["seed"], c["status"]) for c in first["cells"] if c["dataset"] != "corrupt"]
+
+
+def test_ci_installs_the_sweep_extra():
+    """scripts/run.sh's test job installs the same Ray requirement as pyproject's `sweep` extra."""
+    req = next(ln for ln in (ROOT / "pyproject.toml").read_text().splitlines() if ln.startswith("sweep = "))
+    spec = req.split('"')[1]
+    assert f'pipi "{spec}"' in (ROOT / "scripts" / "run.sh").read_text()

@@ -22,7 +22,7 @@ from .table import render_markdown, summarize
 
 __all__ = ["SweepOptions", "run_sweep", "write_summary", "collect", "worker_env", "INSTALL_HINT"]
 
-INSTALL_HINT = "Ray is not installed: pip install 'slc2[sweep]' (or pip install 'ray[default]>=2.9')"
+INSTALL_HINT = "Ray is not installed: pip install 'slc2[sweep]' (or pip install 'ray>=2.9')"
 #: Env vars passed to the workers when the driver has them (thread policy and which slc2 to load).
 PASSED_ENV = ("SLC2_NATIVE_DIR", "SLC2_BACKEND", "OMP_WAIT_POLICY", "SLC2_SHARED_DATA")
 
