@@ -3,7 +3,8 @@
 Ray does the scheduling: every cell is one task declaring ``num_cpus`` (its thread count) and, with
 ``device="cuda"``, ``num_gpus``; ``max_parallel`` only caps how many are submitted at once. Workers import
 this same slc2: the driver passes its ``PYTHONPATH`` (made absolute, with the folder slc2 was imported from
-when that is a source tree) and ``SLC2_NATIVE_DIR`` through Ray's ``runtime_env``.
+when that is a source tree) and ``SLC2_NATIVE_DIR`` through Ray's ``runtime_env`` on a cluster, and through
+the environment the local Ray starts with otherwise.
 """
 
 from __future__ import annotations
@@ -106,13 +107,21 @@ class _Progress:
 
 
 def _init_ray(ray, opts: SweepOptions) -> None:
-    kwargs = dict(runtime_env={"env_vars": worker_env()}, include_dashboard=False, log_to_driver=not opts.quiet,
-                  logging_level="ERROR")
+    common = dict(include_dashboard=False, log_to_driver=not opts.quiet, logging_level="ERROR")
     if opts.address:
-        ray.init(address=opts.address, **kwargs)
-    else:
+        ray.init(address=opts.address, runtime_env={"env_vars": worker_env()}, **common)
+        return
+    # A local Ray's workers inherit the driver's environment, so set it for the start instead of passing a
+    # runtime_env: Ray's pre-started workers then run the first cells (a runtime_env costs a fresh worker per
+    # cell slot, 3-4 s each on a loaded 2-core machine).
+    env, saved = worker_env(), dict(os.environ)
+    os.environ.update(env)
+    try:
         ray.init(num_cpus=opts.num_cpus or os.cpu_count() or 1, object_store_memory=opts.object_store_mb * 2**20,
-                 **kwargs)
+                 **common)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def pending_cells(spec: Spec, out: str, resume: bool) -> list[Cell]:
