@@ -252,3 +252,22 @@ def test_ci_installs_the_sweep_extra():
     req = next(ln for ln in (ROOT / "pyproject.toml").read_text().splitlines() if ln.startswith("sweep = "))
     spec = req.split('"')[1]
     assert f'pipi "{spec}"' in (ROOT / "scripts" / "run.sh").read_text()
+
+
+def test_resume_reruns_cells_whose_spec_entry_changed(tmp_path):
+    from slc2.sweep.cell import cell_dir, signature
+    from slc2.sweep.engine import pending_cells
+
+    (tmp_path / "a").mkdir()
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("datasets: [a]\nseeds: [0, 1, 2]\nconfigs: {c: {tracking.iters: 3}}\n")
+    s = load_spec(spec)
+    out = tmp_path / "out"
+    for cell, status in zip(s.cells(), ("ok", "failed")):  # seed 2: no folder
+        cell_dir(out, cell).mkdir(parents=True)
+        (cell_dir(out, cell) / "status.json").write_text(json.dumps({"status": status,
+                                                                      "spec": signature(cell, s.evals)}))
+    assert [c.seed for c in pending_cells(s, str(out), resume=True)] == [1, 2]
+    assert [c.seed for c in pending_cells(s, str(out), resume=False)] == [0, 1, 2]
+    spec.write_text("datasets: [a]\nseeds: [0, 1, 2]\nconfigs: {c: {tracking.iters: 4}}\n")
+    assert [c.seed for c in pending_cells(load_spec(spec), str(out), resume=True)] == [0, 1, 2]

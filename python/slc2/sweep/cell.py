@@ -26,7 +26,7 @@ import yaml
 from .._atomic import atomic_write
 from .spec import Cell
 
-__all__ = ["run_cell", "record_failure", "read_status", "cell_dir", "flatten_metrics", "STATUS"]
+__all__ = ["run_cell", "record_failure", "read_status", "cell_dir", "flatten_metrics", "signature", "STATUS"]
 
 STATUS = "status.json"
 
@@ -46,6 +46,15 @@ def read_status(out: str | Path, cell: Cell) -> dict | None:
         return json.loads((cell_dir(out, cell) / STATUS).read_text())
     except (OSError, ValueError):
         return None
+
+
+def signature(cell: Cell, evals: tuple[str, ...]) -> dict:
+    """What a cell's result depends on (recorded in status.json; ``--resume`` re-runs a cell whose SPEC
+    entry has changed since)."""
+    d, c = cell.dataset, cell.config
+    return {"path": d.path, "frames": d.frames, "kind": d.kind, "seed": cell.seed, "preset": c.preset,
+            "no_loop": c.no_loop, "align_first_gt": c.align_first_gt, "skip_bad_frames": c.skip_bad_frames,
+            "overrides": c.overrides, "evals": list(evals)}
 
 
 def flatten_metrics(data: dict, prefix: str = "") -> dict[str, float]:
@@ -207,7 +216,7 @@ def run_cell(cell: Cell, out: str, evals: tuple[str, ...], threads: int = 1, dev
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     status = {"dataset": cell.dataset.key, "config": cell.config.name, "seed": cell.seed, "status": "failed",
               "metrics": {}, "error": None, "notes": [], "host": socket.gethostname(), "threads": threads,
-              "started": time.time()}
+              "started": time.time(), "spec": signature(cell, evals)}
     t0 = time.perf_counter()
     cmd = _run_command(cell, partial, threads, device)
     status["command"] = " ".join(["slc2", *cmd[3:]])
@@ -226,11 +235,11 @@ def run_cell(cell: Cell, out: str, evals: tuple[str, ...], threads: int = 1, dev
     return _finish(partial, final, status)
 
 
-def record_failure(cell: Cell, out: str, error: str) -> dict:
+def record_failure(cell: Cell, out: str, error: str, evals: tuple[str, ...] = ()) -> dict:
     """A failed cell for a task that died without writing one (worker killed, node lost): keeps whatever
     the partial folder holds (its logs) under ``seed-<n>/``."""
     final, partial = cell_dir(out, cell), _partial_dir(out, cell)
     partial.mkdir(parents=True, exist_ok=True)
     status = {"dataset": cell.dataset.key, "config": cell.config.name, "seed": cell.seed, "status": "failed",
-              "metrics": {}, "error": error, "notes": [], "finished": time.time()}
+              "metrics": {}, "error": error, "notes": [], "finished": time.time(), "spec": signature(cell, evals)}
     return _finish(partial, final, status)

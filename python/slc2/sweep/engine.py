@@ -17,11 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .._atomic import atomic_write
-from .cell import read_status, record_failure, run_cell
+from .cell import read_status, record_failure, run_cell, signature
 from .spec import Cell, Spec
 from .table import render_markdown, summarize
 
-__all__ = ["SweepOptions", "run_sweep", "write_summary", "collect", "worker_env", "INSTALL_HINT"]
+__all__ = ["SweepOptions", "run_sweep", "write_summary", "collect", "pending_cells", "worker_env", "INSTALL_HINT"]
 
 INSTALL_HINT = "Ray is not installed: pip install 'slc2[sweep]' (or pip install 'ray>=2.9')"
 #: Env vars passed to the workers when the driver has them (thread policy and which slc2 to load).
@@ -125,11 +125,17 @@ def _init_ray(ray, opts: SweepOptions) -> None:
 
 
 def pending_cells(spec: Spec, out: str, resume: bool) -> list[Cell]:
-    """Cells to run: all, or under ``resume`` those without an ``ok`` status."""
+    """Cells to run: all, or under ``resume`` those without an ``ok`` status for their current SPEC entry
+    (a cell whose dataset, frames, seed, flags, overrides or evals changed runs again)."""
     cells = spec.cells()
     if not resume:
         return cells
-    return [c for c in cells if (read_status(out, c) or {}).get("status") != "ok"]
+    todo = []
+    for c in cells:
+        st = read_status(out, c) or {}
+        if st.get("status") != "ok" or st.get("spec") != json.loads(json.dumps(signature(c, spec.evals))):
+            todo.append(c)
+    return todo
 
 
 def run_sweep(spec: Spec, opts: SweepOptions) -> dict:
@@ -176,7 +182,8 @@ def _run_tasks(ray, todo: list[Cell], spec: Spec, opts: SweepOptions, prog: _Pro
                 st = ray.get(ref)
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory, node lost)
                 msg = str(exc).strip().splitlines()
-                st = record_failure(c, opts.out, f"Ray task failed: {msg[0] if msg else type(exc).__name__}")
+                st = record_failure(c, opts.out, f"Ray task failed: {msg[0] if msg else type(exc).__name__}",
+                                    spec.evals)
             if st["status"] == "ok":
                 done += 1
             else:
