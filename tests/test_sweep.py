@@ -271,3 +271,21 @@ def test_resume_reruns_cells_whose_spec_entry_changed(tmp_path):
     assert [c.seed for c in pending_cells(s, str(out), resume=False)] == [0, 1, 2]
     spec.write_text("datasets: [a]\nseeds: [0, 1, 2]\nconfigs: {c: {tracking.iters: 4}}\n")
     assert [c.seed for c in pending_cells(load_spec(spec), str(out), resume=True)] == [0, 1, 2]
+
+
+def test_killed_cell_is_recorded_atomically(tmp_path, monkeypatch):
+    """A child killed by a signal (the OOM killer, say) gives a complete 'failed' cell naming the signal."""
+    from slc2.sweep import cell as cellmod
+
+    (tmp_path / "a").mkdir()
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("datasets: [a]\n")
+    c = load_spec(spec).cells()[0]
+    suicide = [sys.executable, "-c", "import os, signal, sys; print('working', file=sys.stderr, flush=True); "
+               "os.kill(os.getpid(), signal.SIGKILL)"]
+    monkeypatch.setattr(cellmod, "_run_command", lambda *a: suicide)
+    st = cellmod.run_cell(c, str(tmp_path / "out"), ("traj",))
+    folder = tmp_path / "out" / "a" / "cpu" / "seed-0"
+    assert st["status"] == "failed" and st["error"] == "killed by SIGKILL (last stderr line: working)"
+    assert json.loads((folder / "status.json").read_text()) == st
+    assert not list((tmp_path / "out").rglob(".*.partial"))

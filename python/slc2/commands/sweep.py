@@ -28,7 +28,8 @@ def register(sub) -> None:
     p.add_argument("--max-parallel", type=int, default=0,
                    help="at most N cells at once (0: as many as the Ray resources allow)")
     p.add_argument("--resume", action="store_true",
-                   help="run only the cells of --out without a complete 'ok' result (failed ones again)")
+                   help="run only the cells of --out without a complete 'ok' result (failed ones again) or whose "
+                   "SPEC entry changed since")
     p.add_argument("--summary", action="store_true",
                    help="only (re)write summary.json and summary.md from the cells in --out (no Ray needed)")
     p.add_argument("--num-cpus", type=int, default=0,
