@@ -9,7 +9,7 @@ each child's interpreter start-up), and the sweep's wall time minus the sum of i
 
 Usage::
 
-    OMP_NUM_THREADS=1 PYTHONPATH=python python benchmarks/bench_sweep.py [--quick] [--long] [--json PATH]
+    OMP_NUM_THREADS=1 PYTHONPATH=python python benchmarks/bench_sweep.py [--quick] [--rounds 2] [--long] [--json PATH]
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def sweep(spec: Path, out: Path, *extra: str) -> dict:
     return {"wall_s": wall, "cells_s_sum": sum(cell_s), "exit": r.returncode, "summary": summary}
 
 
-def overhead(scenes_dir: Path, quick: bool) -> dict:
+def overhead(scenes_dir: Path, quick: bool, rounds: int) -> dict:
     frames, size = ("12", "64x48") if quick else ("40", "160x120")
     scenes = []
     for name, seed in (("scene-a", 0), ("scene-b", 1)):
@@ -89,19 +89,38 @@ def overhead(scenes_dir: Path, quick: bool) -> dict:
     spec.write_text(yaml.safe_dump({"datasets": ["scene-a", "scene-b"], "seeds": [0, 1],
                                     "configs": {"c": {"preset": "cpu", **cfg}}, "evals": ["traj"]}))
     res: dict = {"cells": "2 synthetic scenes x 2 seeds x 1 config", "frames": int(frames), "size": size,
-                 "config": cfg}
-    res["load_before"] = load()
-    res["sequential_s"] = sequential(scenes, [0, 1], override, scenes_dir / "seq")
-    for par in ("1", "2"):
-        res[f"load_before_p{par}"] = load()
-        r = sweep(spec, scenes_dir / f"sweep-p{par}", "--max-parallel", par, "--num-cpus", "2")
-        res[f"max_parallel_{par}"] = {
-            "wall_s": r["wall_s"], "cells_s_sum": r["cells_s_sum"], "exit": r["exit"],
-            "vs_sequential_pct": 100.0 * (r["wall_s"] - res["sequential_s"]) / res["sequential_s"],
-            "ray_overhead_pct": 100.0 * (r["wall_s"] - r["cells_s_sum"]) / r["cells_s_sum"] if par == "1" else None,
-            "speedup_vs_sequential": res["sequential_s"] / r["wall_s"],
-        }
+                 "config": cfg, "rounds": []}
+    for k in range(rounds):
+        # Alternate the order so that a load drift during the round does not favour one side.
+        order = ("seq", "1", "2") if k % 2 == 0 else ("2", "1", "seq")
+        rnd: dict = {"order": list(order)}
+        for what in order:
+            rnd[f"load_before_{what}"] = load()
+            if what == "seq":
+                out = scenes_dir / f"seq-{k}"
+                rnd["sequential_s"] = sequential(scenes, [0, 1], override, out)
+                rnd["sequential_fps"] = [json.loads(p.read_text())["fps"] for p in sorted(out.glob("*/seed-*/run.json"))]
+            else:
+                out = scenes_dir / f"sweep-{k}-p{what}"
+                r = sweep(spec, out, "--max-parallel", what, "--num-cpus", "2")
+                rnd[f"max_parallel_{what}"] = {
+                    "wall_s": r["wall_s"], "cells_s_sum": r["cells_s_sum"], "exit": r["exit"],
+                    "ray_s": r["wall_s"] - r["cells_s_sum"] if what == "1" else None,
+                    "fps": [json.loads(p.read_text())["fps"] for p in sorted(out.glob("*/*/seed-*/run.json"))]}
+        for what in ("1", "2"):
+            m = rnd[f"max_parallel_{what}"]
+            m["vs_sequential_pct"] = 100.0 * (m["wall_s"] - rnd["sequential_s"]) / rnd["sequential_s"]
+            m["speedup_vs_sequential"] = rnd["sequential_s"] / m["wall_s"]
+        m = rnd["max_parallel_1"]
+        m["ray_overhead_pct"] = 100.0 * m["ray_s"] / m["cells_s_sum"]
+        res["rounds"].append(rnd)
     res["load_after"] = load()
+    seq = sum(r["sequential_s"] for r in res["rounds"])
+    p1 = sum(r["max_parallel_1"]["wall_s"] for r in res["rounds"])
+    ray_s = sum(r["max_parallel_1"]["ray_s"] for r in res["rounds"])
+    res["total"] = {"sequential_s": seq, "max_parallel_1_s": p1, "vs_sequential_pct": 100.0 * (p1 - seq) / seq,
+                    "ray_s": ray_s, "ray_overhead_pct": 100.0 * ray_s / (p1 - ray_s),
+                    "max_parallel_2_s": sum(r["max_parallel_2"]["wall_s"] for r in res["rounds"])}
     return res
 
 
@@ -124,6 +143,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny cells (12 frames 64x48): checks the script only")
     ap.add_argument("--long", action="store_true",
                     help="also the default synthetic scene + 7-Scenes 0:300 x 3 seeds (about 15 min at 1 thread)")
+    ap.add_argument("--rounds", type=int, default=2,
+                    help="overhead rounds (2), alternating the order sequential / sweeps to cancel load drift")
     ap.add_argument("--no-overhead", action="store_true", help="skip the overhead measurement")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args()
@@ -133,7 +154,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         if not args.no_overhead:
-            res["overhead"] = overhead(work, args.quick)
+            res["overhead"] = overhead(work, args.quick, args.rounds)
         if args.long:
             res["long"] = long_sweep(work)
     finally:

@@ -289,3 +289,18 @@ def test_killed_cell_is_recorded_atomically(tmp_path, monkeypatch):
     assert st["status"] == "failed" and st["error"] == "killed by SIGKILL (last stderr line: working)"
     assert json.loads((folder / "status.json").read_text()) == st
     assert not list((tmp_path / "out").rglob(".*.partial"))
+
+
+def test_unreachable_address_is_one_line(tmp_path, capsys):
+    import socket
+
+    (tmp_path / "a").mkdir()
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("datasets: [a]\n")
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--address", f"127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--address" in err and "ray start --head" in err, err
+    assert not (tmp_path / "out").exists()

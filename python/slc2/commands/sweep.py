@@ -72,7 +72,7 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out: {out} is a file, not a folder")
-    from ..sweep.engine import INSTALL_HINT, SweepOptions, collect, run_sweep, write_summary
+    from ..sweep.engine import INSTALL_HINT, SweepError, SweepOptions, collect, run_sweep, write_summary
 
     if args.summary:
         if not out.is_dir():
@@ -96,7 +96,10 @@ def run(args) -> int:
     opts = SweepOptions(out=str(out), address=args.address, max_parallel=args.max_parallel, resume=args.resume,
                         quiet=args.quiet, num_cpus=args.num_cpus, cpus_per_cell=args.cpus_per_cell,
                         device=args.device, gpus_per_cell=args.gpus_per_cell)
-    summary = run_sweep(spec, opts)
+    try:
+        summary = run_sweep(spec, opts)
+    except SweepError as exc:
+        raise CLIError(str(exc)) from None
     return _report(summary, out, args.quiet)
 
 

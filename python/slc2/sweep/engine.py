@@ -21,11 +21,15 @@ from .cell import read_status, record_failure, run_cell, signature
 from .spec import Cell, Spec
 from .table import render_markdown, summarize
 
-__all__ = ["SweepOptions", "run_sweep", "write_summary", "collect", "pending_cells", "worker_env", "INSTALL_HINT"]
+__all__ = ["SweepError", "SweepOptions", "run_sweep", "write_summary", "collect", "pending_cells", "worker_env", "INSTALL_HINT"]
 
 INSTALL_HINT = "Ray is not installed: pip install 'slc2[sweep]' (or pip install 'ray>=2.9')"
 #: Env vars passed to the workers when the driver has them (thread policy and which slc2 to load).
 PASSED_ENV = ("SLC2_NATIVE_DIR", "SLC2_BACKEND", "OMP_WAIT_POLICY", "SLC2_SHARED_DATA")
+
+
+class SweepError(RuntimeError):
+    """A sweep that cannot start (the message names the option)."""
 
 
 @dataclass
@@ -106,10 +110,29 @@ class _Progress:
         self.last = key
 
 
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """A ``HOST:PORT`` address must accept a TCP connection (Ray itself retries for minutes before failing)."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto" and the like: Ray resolves them and fails fast when there is nothing
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise SweepError(f"--address: no Ray head at {address} ({exc.strerror or exc}); start one with "
+                         f"`ray start --head --port {port}`") from None
+
+
 def _init_ray(ray, opts: SweepOptions) -> None:
     common = dict(include_dashboard=False, log_to_driver=not opts.quiet, logging_level="ERROR")
     if opts.address:
-        ray.init(address=opts.address, runtime_env={"env_vars": worker_env()}, **common)
+        _check_reachable(opts.address)
+        try:
+            ray.init(address=opts.address, runtime_env={"env_vars": worker_env()}, **common)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise SweepError(f"--address: cannot join the Ray cluster at {opts.address}: {first}") from None
         return
     # A local Ray's workers inherit the driver's environment, so set it for the start instead of passing a
     # runtime_env: Ray's pre-started workers then run the first cells (a runtime_env costs a fresh worker per
@@ -143,18 +166,19 @@ def run_sweep(spec: Spec, opts: SweepOptions) -> dict:
     import ray
 
     out = opts.out
-    Path(out).mkdir(parents=True, exist_ok=True)
     todo = pending_cells(spec, out, opts.resume)
     total = len(spec.cells())
     prog = _Progress(total, total - len(todo), opts.quiet)
     if todo:
-        _init_ray(ray, opts)
+        _init_ray(ray, opts)  # first: a Ray that cannot start leaves no --out behind
         try:
+            Path(out).mkdir(parents=True, exist_ok=True)
             _run_tasks(ray, todo, spec, opts, prog)
         finally:
             ray.shutdown()
     else:
         prog.show(0, 0, 0)
+    Path(out).mkdir(parents=True, exist_ok=True)
     return write_summary(spec, out)
 
 
