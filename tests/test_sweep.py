@@ -44,6 +44,10 @@ def _slc2(*args, **kw) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory) -> Path:
     """Two tiny synthetic scenes (a, b) and a corrupt copy of a (one depth image is not a PNG)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        pytest.fail("Ray is not installed: pip install '.[sweep]' (scripts/run.sh test installs it)")
     root = tmp_path_factory.mktemp("scenes")
     for name, seed in (("a", 0), ("b", 1)):
         r = _slc2("synth", "--out", str(root / name), "--frames", "12", "--size", "64x48", "--seed", str(seed),
