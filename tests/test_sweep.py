@@ -308,3 +308,18 @@ def test_unreachable_address_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--address" in err and "ray start --head" in err, err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--max-parallel", "-1"], "--max-parallel"),
+    (["--cpus-per-cell", "0"], "--cpus-per-cell"),
+    (["--address", "h:1", "--num-cpus", "2"], "--num-cpus"),
+    (["--summary"], "--out"),  # nothing to summarise yet
+])
+def test_bad_options_are_one_line(tmp_path, capsys, args, named):
+    (tmp_path / "a").mkdir()
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("datasets: [a]\n")
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and named in err, err
