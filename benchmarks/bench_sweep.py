@@ -73,7 +73,7 @@ def sweep(spec: Path, out: Path, *extra: str) -> dict:
     return {"wall_s": wall, "cells_s_sum": sum(cell_s), "exit": r.returncode, "summary": summary}
 
 
-def overhead(scenes_dir: Path, quick: bool, rounds: int) -> dict:
+def overhead(scenes_dir: Path, quick: bool, rounds: int, partial: Path | None = None) -> dict:
     frames, size = ("12", "64x48") if quick else ("40", "160x120")
     scenes = []
     for name, seed in (("scene-a", 0), ("scene-b", 1)):
@@ -114,6 +114,8 @@ def overhead(scenes_dir: Path, quick: bool, rounds: int) -> dict:
         m = rnd["max_parallel_1"]
         m["ray_overhead_pct"] = 100.0 * m["ray_s"] / m["cells_s_sum"]
         res["rounds"].append(rnd)
+        if partial is not None:  # a long run stopped early keeps its finished rounds
+            partial.write_text(json.dumps(res, indent=2) + "\n")
     res["load_after"] = load()
     seq = sum(r["sequential_s"] for r in res["rounds"])
     p1 = sum(r["max_parallel_1"]["wall_s"] for r in res["rounds"])
@@ -154,7 +156,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         if not args.no_overhead:
-            res["overhead"] = overhead(work, args.quick, args.rounds)
+            res["overhead"] = overhead(work, args.quick, args.rounds,
+                                       Path(args.json + ".partial") if args.json else None)
         if args.long:
             res["long"] = long_sweep(work)
     finally:
