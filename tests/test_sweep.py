@@ -153,6 +153,21 @@ def test_summary_statistics_by_hand():
     assert "b / c / seed 1: boom" in md and "4 of 6 cells ok" in md
 
 
+def test_report_renders_a_sweep_summary(tmp_path):
+    from slc2.report import ReportError, build_report
+
+    cells = [{"dataset": "a", "config": "c", "seed": k, "status": "ok", "metrics": {"ate_rmse_cm": v}}
+             for k, v in enumerate((1.0, 2.0, 6.0))]
+    cells.append({"dataset": "a", "config": "c", "seed": 3, "status": "failed", "metrics": {}, "error": "boom"})
+    (tmp_path / "summary.json").write_text(json.dumps(summarize(cells)))
+    page = build_report(tmp_path).read_text()
+    assert "<td>3 ± 2.65 (3)</td>" in page and "boom" in page and "<script" not in page
+    assert page.count("<table>") == 1 and "<th>dataset</th>" in page
+    (tmp_path / "summary.json").write_text(json.dumps({"cells": []}))
+    with pytest.raises(ReportError, match="not an slc2 sweep summary"):
+        build_report(tmp_path)
+
+
 # ---- real sweeps on a local Ray ---------------------------------------------------------------------
 
 def _cell_metrics(cell: Path) -> dict:

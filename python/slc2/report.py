@@ -391,6 +391,8 @@ def render_html(run_dir: str | Path) -> str:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ReportError(f"{run_dir}: run folder not found")
+    if not (run_dir / "run.json").is_file() and (run_dir / "summary.json").is_file():
+        return render_sweep_html(run_dir)
     run = _read_json(run_dir / "run.json", required=True)
     metrics = _read_json(run_dir / "metrics.json") or run.get("metrics") or {}
     loops = _read_json(run_dir / "loops.json")
@@ -478,6 +480,43 @@ def render_html(run_dir: str | Path) -> str:
             f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"
             f"<h1>{html.escape(title)}</h1><p class=\"note\">{html.escape(str(run_dir.resolve()))}</p>"
             + "".join(sec) + "</body></html>\n")
+
+
+def render_sweep_html(sweep_dir: str | Path) -> str:
+    """The page of an ``slc2 sweep`` output folder: its ``summary.json`` as the table of ``summary.md`` (mean
+    +- sample std (n) per dataset and config, the average rows, the failed cells).
+
+    Raises:
+        ReportError: ``summary.json`` is missing, unreadable or not a sweep summary.
+    """
+    from .sweep.table import render_markdown
+
+    sweep_dir = Path(sweep_dir)
+    summary = _read_json(sweep_dir / "summary.json", required=True)
+    if not isinstance(summary, dict) or not {"cells", "table", "average"} <= set(summary):
+        raise ReportError(f"{sweep_dir / 'summary.json'}: not an slc2 sweep summary (needs cells, table, average)")
+    parts, rows = [], []
+    for line in render_markdown(summary).splitlines()[1:]:  # the "# Sweep summary" title becomes the h1
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if not all(set(c) <= set("-") for c in cells):
+                rows.append(cells)
+            continue
+        if rows:
+            head, body = rows[0], rows[1:]
+            parts.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>"
+                         + "".join("<tr>" + "".join(f"<td>{html.escape(c.replace('**', ''))}</td>" for c in r)
+                                   + "</tr>" for r in body) + "</table>")
+            rows = []
+        if line.strip():
+            parts.append(f"<p>{html.escape(line.lstrip('- '))}</p>")
+    if rows:
+        parts.append(_table([tuple(r) for r in rows[1:]], tuple(rows[0])))
+    title = f"slc2 sweep: {sweep_dir.resolve().name}"
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><p class=\"note\">{html.escape(str(sweep_dir.resolve()))}</p>"
+            + "".join(parts) + "</body></html>\n")
 
 
 def build_report(run_dir: str | Path, out: str | Path | None = None) -> Path:

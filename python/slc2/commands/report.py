@@ -16,7 +16,8 @@ def register(sub) -> None:
         "(views.npz) and mesh previews. Images are embedded as PNG data URIs; the page loads nothing from "
         "the network.",
     )
-    p.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by `slc2 run`")
+    p.add_argument("run_dir", metavar="RUN_DIR",
+                   help="a folder written by `slc2 run`, or the --out folder of `slc2 sweep` (its summary table)")
     p.add_argument("--out", metavar="FILE.html", default=None, help="output file (default RUN_DIR/report.html)")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=run)
