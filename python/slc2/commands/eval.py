@@ -64,6 +64,51 @@ def register(sub) -> None:
     lp.add_argument("--json", action="store_true", help="print one JSON object")
     lp.set_defaults(func=run_loops)
 
+    sm = esub.add_parser("semantics", help="mIoU of the map's rendered labels at a run's keyframes",
+                         description="SemNet's labels rendered at the keyframes' estimated poses of a finished "
+                         "`slc2 run`, against the dataset's semantic masks: mIoU, per-class IoU and pixel "
+                         "accuracy (unknown labels ignored; a class counts when the masks contain it).")
+    sm.add_argument("run_dir", metavar="RUN_DIR", help="a finished `slc2 run` output folder")
+    sm.add_argument("dataset", metavar="DATASET", nargs="?", default=None,
+                    help="the run's dataset folder (default: the path the run recorded)")
+    sm.add_argument("--every", type=int, default=1, help="score every N-th keyframe (1: all)")
+    sm.add_argument("--max-width", type=int, default=160,
+                    help="render every ceil(W / N)-th pixel of a keyframe (160: all pixels of the cpu preset)")
+    sm.add_argument("--json", action="store_true", help='print {"miou", "pixel_acc", "classes": {name: iou}, ...}')
+    sm.set_defaults(func=run_semantics)
+
+
+def run_semantics(args) -> int:
+    import json
+
+    from ..cli import CLIError
+
+    if args.every < 1 or args.max_width < 1:
+        raise CLIError(f"--every and --max-width: must be >= 1, got {args.every} and {args.max_width}")
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise CLIError(f"{run_dir}: run folder not found")
+    if args.dataset is not None and not Path(args.dataset).is_dir():
+        raise CLIError(f"{args.dataset}: dataset folder not found")
+    from ..eval.semantics import evaluate_run_semantics
+    from ..slam.run import USER_ERRORS, load_run
+
+    try:
+        slam, ds = load_run(run_dir, args.dataset)
+        scores = evaluate_run_semantics(slam, ds, every=args.every, max_width=args.max_width)
+    except USER_ERRORS as exc:
+        raise CLIError(str(exc)) from None
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    if args.json:
+        print(json.dumps(scores.to_json()))
+    else:
+        print(f"mIoU {100 * scores.miou:.1f} %, pixel accuracy {100 * scores.pixel_acc:.1f} % over {scores.views} "
+              f"keyframes ({scores.pixels} labelled pixels)")
+        for name, iou in scores.classes.items():
+            print(f"  {name:<20s} IoU {100 * iou:5.1f} %")
+    return 0
+
 
 def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)

@@ -32,7 +32,7 @@ from .frames import FrameError, SLAMView
 from .profile import OpProfiler
 from .system import SLAM
 
-__all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "RunError"]
+__all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "load_run", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
            "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html", "profile.json")
@@ -133,6 +133,38 @@ def _open(opts: RunOptions, cfg: SLAMConfig):
         opts.dataset, kind=opts.kind, scale=scale, start=start, max_frames=max_frames,
         on_bad_frame="skip" if opts.skip_bad_frames else "error",
     )
+
+
+def load_run(run_dir: str | Path, dataset: str | None = None, device: str = "cpu"):
+    """The SLAM of a finished ``slc2 run`` folder, restored from its final checkpoint (map, keyframe poses),
+    over the same frames of its dataset (``dataset`` overrides the path recorded in the run, e.g. after a move).
+
+    Returns:
+        ``(slam, ds)``: the :class:`SLAM` (which sees the frames through its GT-free view) and the opened
+        dataset itself, for evaluation.
+
+    Raises:
+        RunError: the folder holds no finished run. CheckpointError, DatasetError: as for ``--resume``.
+    """
+    run_dir = Path(run_dir)
+    ck = load_checkpoint(run_dir)
+    meta = ck["meta"]
+    if not meta.get("finished"):
+        raise RunError(f"{run_dir}: the run is not finished (resume it first)")
+    kind = None
+    info = run_dir / "run.json"
+    if info.is_file():
+        try:
+            kind = json.loads(info.read_text()).get("kind")
+        except ValueError:
+            raise RunError(f"{info}: not readable JSON") from None
+    cfg = load_config(meta["preset"], overrides=meta["config"])
+    opts = RunOptions(dataset=dataset or meta["dataset"], kind=kind, frames=tuple(meta["frames"]),
+                      skip_bad_frames=bool(meta["skip_bad_frames"]))
+    ds = _open(opts, cfg)
+    slam = SLAM(SLAMView(ds, align_first_gt=bool(meta["align_first_gt"])), cfg, seed=int(meta["seed"]), device=device)
+    slam.load_state_dict(ck["state"])
+    return slam, ds
 
 
 def _write_keyframes(path: Path, frames: list[int], sources: list[int], stamps: np.ndarray, poses: np.ndarray) -> None:

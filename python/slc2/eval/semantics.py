@@ -1,0 +1,103 @@
+"""Semantic accuracy of the map: SemNet's rendered labels at the keyframes' estimated poses against the
+dataset's masks (mIoU, per-class IoU, pixel accuracy), as SLC2-SLAM reports it (Ming et al., RA-L 2025).
+
+Unknown labels (-1) in the masks are ignored. A class counts in the mean when the masks contain it (a class
+the masks never show has no defined IoU); ``classes`` lists exactly those.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["SemanticScores", "confusion_matrix", "scores_from_confusion", "evaluate_run_semantics"]
+
+
+def confusion_matrix(pred: np.ndarray, gt: np.ndarray, n_classes: int) -> np.ndarray:
+    """``int64 [C, C + 1]``: rows ground-truth class, columns predicted class, over the pixels with
+    ``0 <= gt < C``; the last column counts pixels predicted as no class (outside ``[0, C)``), which lower
+    their ground-truth class's IoU without adding a false positive to another class.
+
+    Args:
+        pred, gt: integer label images of one shape.
+    """
+    gt = np.asarray(gt).ravel().astype(np.int64)
+    pred = np.asarray(pred).ravel().astype(np.int64)
+    if gt.shape != pred.shape:
+        raise ValueError(f"labels: prediction has {pred.size} pixels, ground truth {gt.size}")
+    keep = (gt >= 0) & (gt < n_classes)
+    gt, pred = gt[keep], np.where((pred[keep] >= 0) & (pred[keep] < n_classes), pred[keep], n_classes)
+    cm = np.bincount(gt * (n_classes + 1) + pred, minlength=n_classes * (n_classes + 1))
+    return cm.reshape(n_classes, n_classes + 1)
+
+
+@dataclass
+class SemanticScores:
+    """``miou`` and ``pixel_acc`` in [0, 1]; ``classes``: name -> IoU of every class present in the masks;
+    ``pixels``: the labelled pixels compared; ``views``: how many keyframes."""
+
+    miou: float
+    pixel_acc: float
+    classes: dict[str, float]
+    pixels: int
+    views: int
+
+    def to_json(self) -> dict:
+        return {"miou": self.miou, "pixel_acc": self.pixel_acc, "classes": dict(self.classes),
+                "pixels": self.pixels, "views": self.views}
+
+
+def scores_from_confusion(cm: np.ndarray, class_names: list[str], views: int = 0) -> SemanticScores:
+    """IoU per class ``TP / (TP + FP + FN)`` from a ``[C, C + 1]`` matrix of :func:`confusion_matrix`."""
+    n = cm.shape[0]
+    tp = np.diag(cm[:, :n]).astype(np.float64)
+    gt_count = cm.sum(axis=1).astype(np.float64)  # every labelled pixel of the class, missed ones included
+    pred_count = cm[:, :n].sum(axis=0).astype(np.float64)
+    union = gt_count + pred_count - tp
+    present = gt_count > 0
+    names = [class_names[c] if c < len(class_names) else f"class_{c}" for c in range(n)]
+    ious = {names[c]: float(tp[c] / union[c]) for c in range(n) if present[c]}
+    total = float(gt_count.sum())
+    return SemanticScores(
+        miou=float(np.mean(list(ious.values()))) if ious else float("nan"),
+        pixel_acc=float(tp.sum() / total) if total else float("nan"),
+        classes=ious, pixels=int(total), views=views,
+    )
+
+
+def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) -> SemanticScores:
+    """Render SemNet's labels at every ``every``-th keyframe of a finished run and score them.
+
+    Args:
+        slam: the run's SLAM restored from its checkpoint (:func:`slc2.slam.run.load_run`).
+        dataset: the run's frames with their masks (``slam.view`` hides GT poses, not masks; this is the
+            dataset itself, read here only for its labels).
+        every: keyframe stride.
+        max_width: render every ``ceil(W / max_width)``-th pixel (the masks are sampled on the same grid).
+
+    Raises:
+        ValueError: the dataset has no masks, or the run's map has no SemNet.
+    """
+    from ..slam.views import render_view
+
+    names = list(dataset.info.class_names)
+    if not names:
+        raise ValueError(f"{dataset.info.root}: the dataset has no semantic masks")
+    if slam.field.sem is None:
+        raise ValueError("the run's map has no SemNet (it was made without semantic masks)")
+    n = max(len(names), slam.field.cfg.n_classes)
+    cm = np.zeros((n, n + 1), np.int64)
+    cfg = slam.cfg
+    keys = list(range(0, len(slam.kf_frames), max(1, int(every))))
+    for k in keys:
+        frame = dataset[slam.kf_frames[k]]
+        if frame.semantics is None:
+            continue
+        depth = np.asarray(frame.depth, np.float32)
+        depth = np.where(depth > cfg.sampling.far, np.float32(0), depth)
+        r = render_view(slam.field, slam.K, slam.kf_poses[k], depth, cfg.sampling, cfg.sharpness, cfg.truncation,
+                        max_width=max_width)
+        gt = np.asarray(frame.semantics)[np.ix_(r["rows"], r["cols"])]
+        cm += confusion_matrix(r["labels"], gt, n)
+    return scores_from_confusion(cm, names, views=len(keys))
