@@ -10,7 +10,10 @@ field: {n_levels: 16, features_per_level: 2, log2_hashmap_size: 16, voxel_size: 
         hidden: 32, geo_feature: 15}
 sampling: {n_uniform: 12, n_surface: 11, near: 0.0, far: 5.0, surface_range: 0.1}
 loss: {rgb: 5.0, depth: 0.1, sdf: 1000.0, fs: 10.0, sem: 10.0, smooth: 1.0e-6}
-tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3}
+# Tracking stops once the best loss fell by less than 1 % over 3 iterations (7.7 instead of 15 iterations a
+# frame: 0:300 of 7-Scenes 2.49 cm vs 2.63 cm, synthetic 1.55 cm vs 1.42 cm; benchmarks/RESULTS.md, issue 13).
+tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3,
+           converge_tol: 0.01, converge_window: 3}
 mapping: {first_iters: 150, iters: 10, map_every: 5, keyframe_every: 5, rays: 1024, current_rays: 256,
           store_fraction: 0.1, store_max_rays: 200000, optimize_poses: true, lr_grid: 1.0e-2,
           lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0}
