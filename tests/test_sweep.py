@@ -82,7 +82,7 @@ def _sweep(spec: Path, out: Path, *extra) -> subprocess.CompletedProcess:
     ("datasets: [a]\nconfigs: {x: {tracking: {iterz: 3}}}\n", "configs.x.tracking.iterz"),
     ("datasets: [a]\nconfigs: {x: {tracking.iters: -3}}\n", "configs.x.tracking.iters"),
     ("datasets: [a]\nconfigs: {x: {no_loop: 1}}\n", "configs.x.no_loop"),
-    ("datasets: [a]\nevals: [traj, semantics]\n", "evals"),
+    ("datasets: [a]\nevals: [traj, psnr]\n", "evals"),
     ("datasets: [a\n", "not valid YAML"),
 ])
 def test_spec_errors_name_the_key(tmp_path, capsys, body, named):

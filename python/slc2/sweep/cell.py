@@ -200,6 +200,12 @@ def _evaluate(cell: Cell, evals: tuple[str, ...], folder: Path, env: dict) -> tu
         else:
             metrics["loops"] = {name: {"f1": m["f1"], "recall_at_1": m["recall_at"][0], "precision": m["precision"],
                                        "recall": m["recall"]} for name, m in res["methods"].items()}
+    if "semantics" in evals:
+        res, err = _slc2_json(["eval", "semantics", str(folder), cell.dataset.path], folder, env)
+        if res is None:
+            notes.append(f"semantics: {err}")
+        else:
+            metrics["miou"], metrics["pixel_acc"] = res["miou"], res["pixel_acc"]
     return metrics, notes
 
 

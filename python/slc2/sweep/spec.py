@@ -16,7 +16,7 @@ import yaml
 __all__ = ["SpecError", "Cell", "Dataset", "RunConfig", "Spec", "load_spec", "parse_spec", "EVALS"]
 
 #: Evaluations a cell can run after the SLAM (``slc2 eval <name>``; mesh metrics come from the run itself).
-EVALS = ("traj", "mesh", "loops")
+EVALS = ("traj", "mesh", "loops", "semantics")
 TOP_KEYS = ("datasets", "seeds", "configs", "evals")
 DATASET_KEYS = ("path", "name", "frames", "kind", "seeds")
 #: Config keys that are ``slc2 run`` flags; every other key is a SLAM configuration override.
