@@ -74,3 +74,47 @@ class KeyframeStore:
     @property
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in (self.pixels, self.rgb, self.depth, self.labels, self.kf))
+
+
+class KeyframeHierarchy:
+    """Covisible and place frames among the keyframes, and each keyframe's anchor (SLC2-SLAM's hierarchy).
+
+    Chosen by depth overlap under the *estimated* poses (``slc2.geometry.overlap.frame_overlap``): a keyframe
+    is covisible when its overlap with the last covisible frame is below ``tau_covis``, a place frame when its
+    overlap with every place frame is below ``tau_place`` (a place frame is always covisible too; the first
+    keyframe is both). Each keyframe's anchor is itself when covisible, else the last covisible frame; a loop
+    correction moves a keyframe rigidly with its anchor (``slc2.loop.closer.propagate``).
+    """
+
+    def __init__(self, tau_covis: float, tau_place: float, depth_tol: float, step: int) -> None:
+        self.tau_covis, self.tau_place, self.depth_tol, self.step = tau_covis, tau_place, depth_tol, step
+        self.covisible: list[int] = []
+        self.places: list[int] = []
+        self.anchors: list[int] = []
+
+    def classify(self, kf: int, view, view_of) -> tuple[bool, bool, float]:
+        """Decide keyframe ``kf`` (the next one, ``len(anchors)``) from its ``DepthView`` and ``view_of(k)``
+        (the view of keyframe ``k``); returns ``(covisible, place, overlap with the last covisible frame)``.
+        Records nothing: :meth:`add` does."""
+        from ..geometry.overlap import frame_overlap
+
+        if kf != len(self.anchors):
+            raise ValueError(f"KeyframeHierarchy: keyframe {kf} out of order (expected {len(self.anchors)})")
+        if not self.covisible:
+            return True, True, 0.0
+        ov = frame_overlap(view, view_of(self.covisible[-1]), self.depth_tol)
+        place = all(frame_overlap(view, view_of(p), self.depth_tol) < self.tau_place for p in self.places)
+        return (ov < self.tau_covis) or place, place, ov
+
+    def add(self, kf: int, covisible: bool, place: bool) -> None:
+        if covisible:
+            self.covisible.append(kf)
+        if place:
+            self.places.append(kf)
+        self.anchors.append(kf if covisible else self.covisible[-1])
+
+    def state_dict(self) -> dict:
+        return {"covisible": list(self.covisible), "places": list(self.places), "anchors": list(self.anchors)}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.covisible, self.places, self.anchors = list(s["covisible"]), list(s["places"]), list(s["anchors"])

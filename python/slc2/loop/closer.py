@@ -1,0 +1,156 @@
+"""Loop closing: an ICP loop edge, a pose graph over the covisible frames, corrected poses.
+
+* :func:`icp_edge`: point-to-plane ICP (Open3D), coarse to fine over ``icp_voxels``, from the current estimate
+  of the query relative to the place frame; rejected on low fitness, high inlier RMSE, no correspondences,
+  or a correction larger than ``max_correction_*``.
+* :func:`close_loop`: nodes = the place frame (fixed), the covisible frames after it and the query; odometry
+  edges between consecutive nodes from their current relative poses, the loop edge with the ICP information
+  and a robust loss; solved by :func:`slc2.ops.posegraph.optimize`.
+* :func:`propagate`: every keyframe follows its anchor covisible frame rigidly (its pose relative to the
+  anchor is the current one, so bundle adjustment's refinements survive the correction).
+
+The module returns poses; the SLAM applies them (``slc2.slam`` imports this, never the reverse).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.se3 import invert_pose, rotation_angle_deg
+from .config import LoopConfig
+
+__all__ = ["IcpResult", "icp_edge", "close_loop", "propagate", "LoopSolve"]
+
+
+@dataclass
+class IcpResult:
+    """``transform [4, 4]`` maps query camera points into the place camera frame (``T_place^-1 T_query``);
+    ``information [6, 6]`` (translation block first) per unit point noise; ``rejected`` None or the reason."""
+
+    transform: np.ndarray
+    fitness: float
+    rmse: float
+    correspondences: int
+    information: np.ndarray
+    rejected: str | None
+
+
+def _cloud(points: np.ndarray, voxel: float):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    pc = pc.voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    return pc
+
+
+def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig) -> IcpResult:
+    """Align query points ``src [N, 3]`` (query camera frame) to place points ``tgt [M, 3]`` (place camera
+    frame) starting from ``init [4, 4]``."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = np.asarray(init, np.float64).copy()
+    res = None
+    for voxel in cfg.icp_voxels:
+        s, t = _cloud(src, voxel), _cloud(tgt, voxel)
+        if len(s.points) < 10 or len(t.points) < 10:
+            return IcpResult(T, 0.0, float("inf"), 0, np.zeros((6, 6)), "too few points for ICP")
+        res = reg.registration_icp(s, t, 2.0 * voxel, T, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iters))
+        T = np.asarray(res.transformation).copy()
+    n = len(np.asarray(res.correspondence_set))
+    fine = cfg.icp_voxels[-1]
+    info_o3d = np.asarray(reg.get_information_matrix_from_point_clouds(
+        _cloud(src, fine), _cloud(tgt, fine), 2.0 * fine, T))
+    # Open3D orders (rotation, translation); the pose graph wants translation first.
+    perm = [3, 4, 5, 0, 1, 2]
+    info = info_o3d[np.ix_(perm, perm)]
+    delta = invert_pose(np.asarray(init, np.float64)) @ T
+    dt, dr = float(np.linalg.norm(delta[:3, 3])), float(rotation_angle_deg(delta[:3, :3]))
+    reason = None
+    if n == 0:
+        reason = "ICP found no correspondences"
+    elif res.fitness < cfg.min_fitness:
+        reason = f"ICP fitness {res.fitness:.3f} < {cfg.min_fitness}"
+    elif res.inlier_rmse > cfg.max_rmse:
+        reason = f"ICP RMSE {res.inlier_rmse:.4f} > {cfg.max_rmse}"
+    elif dt > cfg.max_correction_m or dr > cfg.max_correction_deg:
+        reason = f"ICP correction {dt:.3f} m / {dr:.1f} deg beyond {cfg.max_correction_m} m / {cfg.max_correction_deg} deg"
+    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason)
+
+
+def _orthonormal(poses: np.ndarray) -> np.ndarray:
+    """``[N, 4, 4]`` float64 with each rotation projected onto SO(3) (float32 poses drift off it by ~1e-5,
+    beyond the pose graph's tolerance)."""
+    p = np.array(poses, np.float64, copy=True)
+    u, _, vt = np.linalg.svd(p[:, :3, :3])
+    d = np.sign(np.linalg.det(u @ vt))
+    u[:, :, 2] *= d[:, None]
+    p[:, :3, :3] = u @ vt
+    return p
+
+
+@dataclass
+class LoopSolve:
+    """Corrected node poses ``[N, 4, 4]`` (same order as given), costs before / after, solve seconds."""
+
+    poses: np.ndarray
+    cost_before: float
+    cost_after: float
+    seconds: float
+    iterations: int
+
+
+def close_loop(nodes: np.ndarray, loop: IcpResult, cfg: LoopConfig) -> LoopSolve:
+    """Pose graph over ``nodes [N, 4, 4]`` (current c2w: place frame first, query last, covisible frames in
+    between in order), odometry edges between consecutive nodes, the loop edge ``0 -> N-1``.
+
+    The place frame is held fixed. Odometry information ``diag(1/odom_sigma_t^2 x3, 1/odom_sigma_r^2 x3)``;
+    loop information the ICP's (per correspondence) over ``loop_sigma^2`` and the correspondence count, i.e.
+    the loop's translation is known to about ``loop_sigma`` whatever the cloud size.
+    """
+    from ..ops.posegraph import PoseGraph, optimize
+
+    nodes = _orthonormal(nodes)
+    n = len(nodes)
+    if n < 2:
+        raise ValueError("close_loop: need the place frame and the query")
+    edges = [(i, i + 1) for i in range(n - 1)] + [(0, n - 1)]
+    meas = [invert_pose(nodes[i]) @ nodes[i + 1] for i in range(n - 1)] + [loop.transform]
+    odo = np.diag([1 / cfg.odom_sigma_t ** 2] * 3 + [1 / cfg.odom_sigma_r ** 2] * 3)
+    li = loop.information / max(loop.correspondences, 1) / cfg.loop_sigma ** 2
+    li = 0.5 * (li + li.T) + 1e-6 * np.eye(6)  # symmetric, strictly positive definite
+    info = np.stack([odo] * (n - 1) + [li])
+    kinds = ["odometry"] * (n - 1) + ["loop"]
+    g = PoseGraph.from_edges(nodes, edges, _orthonormal(np.stack(meas)), info, kinds, fixed=(0,))
+    backend = None if cfg.backend == "auto" else cfg.backend
+    t0 = time.perf_counter()
+    r = optimize(g, backend=backend, robust=cfg.robust, robust_scale=cfg.robust_scale)
+    return LoopSolve(r.c2w(), float(r.initial_cost), float(r.final_cost), time.perf_counter() - t0,
+                     int(r.iterations))
+
+
+def propagate(kf_poses: np.ndarray, anchors: np.ndarray, corrected: dict[int, np.ndarray]) -> np.ndarray:
+    """Keyframe poses ``[K, 4, 4]`` after moving some covisible frames.
+
+    Args:
+        kf_poses: current c2w of every keyframe.
+        anchors: ``int [K]`` anchor covisible keyframe of each keyframe (a covisible frame is its own).
+        corrected: new c2w of some keyframes (the pose-graph nodes: covisible frames and the query).
+
+    Returns:
+        ``[K, 4, 4]``: a corrected keyframe takes its new pose; another keyframe anchored to a corrected frame
+        ``a`` becomes ``new_a @ old_a^-1 @ old_k``; the others are unchanged.
+    """
+    kf_poses = np.asarray(kf_poses, np.float64)
+    out = kf_poses.copy()
+    for k, a in enumerate(np.asarray(anchors, np.int64)):
+        if k in corrected:
+            out[k] = corrected[k]
+        elif int(a) in corrected:
+            out[k] = corrected[int(a)] @ invert_pose(kf_poses[a]) @ kf_poses[k]
+    return out

@@ -1,0 +1,81 @@
+"""Settings of loop closure (the ``loop`` section of the SLAM configuration, ``slc2.slam.config``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["LoopConfig"]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Hierarchical keyframes, loop detection and loop closing.
+
+    Attributes:
+        enabled: loop closure on (``slc2 run --no-loop`` turns it off).
+        tau_covis: a keyframe becomes covisible when its overlap with the last covisible frame is below this.
+        tau_place: a keyframe becomes a place frame when its overlap with every place frame is below this.
+        depth_tol: metres of depth agreement in the keyframe-hierarchy overlap (``slc2.geometry.overlap``).
+        overlap_step: pixel subsampling of the overlap's source points.
+        semantics_source: labels guiding the sampling: ``auto`` (``rendered`` when SemNet exists, else
+            ``geometric``), ``rendered``, ``input``, ``geometric`` or ``random``.
+        samples: pixels sampled per frame (M).
+        min_per_region: samples every semantic region gets at least (when it has that many pixels).
+        codebook_size: VLAD centres (K).
+        kmeans_iters: Lloyd iterations cap per codebook update (warm-started; stops earlier on convergence).
+        levels: hash-grid levels whose codes are the local features (empty: all levels).
+        top_k: candidates retrieved per query.
+        exclude_recent: place frames within this many frames of the query are not candidates.
+        max_distance: candidates farther in descriptor space (L2 of unit VLADs, in [0, 2]) are dropped.
+        min_overlap: validation: overlap between query and candidate under the estimated poses.
+        validate_depth_tol: depth tolerance (m) of that overlap (looser than ``depth_tol``: it has to see
+            through the drift the loop is about to correct).
+        semantic_radius: metres within which a query sample and a candidate sample count as the same surface.
+        min_semantic: validation: share of such overlapping samples whose labels agree.
+        icp_voxels: voxel sizes (m) of the coarse-to-fine point-to-plane ICP; correspondences within 2 voxels.
+        icp_iters: ICP iterations per level.
+        min_fitness: ICP acceptance: share of query points with a correspondence at the finest level.
+        max_rmse: ICP acceptance: inlier RMSE (m) at the finest level.
+        max_correction_m, max_correction_deg: ICP acceptance: how far the edge may move the query from its
+            current estimate relative to the place frame.
+        odom_sigma_t, odom_sigma_r: odometry-edge standard deviations (m, rad) of the pose graph. Their ratio
+            (4 m) is the lever arm beyond which the graph explains drift by turning rather than shifting.
+        loop_sigma: per-point standard deviation (m) turning the ICP information into the loop edge's.
+        robust: robust loss on the loop edge (``huber`` or ``cauchy``), scale ``robust_scale`` (whitened units).
+        backend: pose-graph backend (``auto``: ceres where built, ``ceres``, ``torch``, ``pypose``).
+        ba_iters: bundle-adjustment iterations after an accepted loop (the issue's ``loop_ba_iters``).
+        cooldown: frames after an accepted loop during which no new loop is searched.
+    """
+
+    enabled: bool = True
+    tau_covis: float = 0.45
+    tau_place: float = 0.3
+    depth_tol: float = 0.05
+    overlap_step: int = 2
+    semantics_source: str = "auto"
+    samples: int = 1024
+    min_per_region: int = 16
+    codebook_size: int = 64
+    kmeans_iters: int = 10
+    levels: tuple = ()
+    top_k: int = 3
+    exclude_recent: int = 30
+    max_distance: float = 2.0
+    min_overlap: float = 0.2
+    validate_depth_tol: float = 0.15
+    semantic_radius: float = 0.1
+    min_semantic: float = 0.6
+    icp_voxels: tuple = (0.08, 0.04, 0.02)
+    icp_iters: int = 30
+    min_fitness: float = 0.3
+    max_rmse: float = 0.025
+    max_correction_m: float = 0.5
+    max_correction_deg: float = 15.0
+    odom_sigma_t: float = 0.02
+    odom_sigma_r: float = 0.005
+    loop_sigma: float = 0.01
+    robust: str = "huber"
+    robust_scale: float = 5.0
+    backend: str = "auto"
+    ba_iters: int = 10
+    cooldown: int = 15

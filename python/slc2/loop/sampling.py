@@ -1,0 +1,159 @@
+"""Semantic-guided stratified sampling of a frame's pixels (SLC2-SLAM, Ming et al., RA-L 2025, Sec. III-C).
+
+The same sampler serves database (place) and query frames: ``M`` pixels with valid depth, allocated to the
+frame's semantic regions in proportion to their area with a minimum per region (small objects are what tells
+two similar rooms apart), uniform inside a region, deterministic given a seed.
+
+Label sources (``semantics_source``):
+
+* ``rendered``: SemNet's argmax at the back-projected depth points under the estimated pose (the map's own
+  semantics; the caller evaluates the field and passes the labels in).
+* ``input``: the dataset's semantic masks.
+* ``geometric``: :func:`geometric_labels`, a built-in segmentation for data without labels (7-Scenes).
+* ``random``: one region, i.e. plain uniform sampling (the paper's ablation).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry.camera import backproject_depth
+
+__all__ = ["SOURCES", "allocate", "stratified_sample", "geometric_labels", "PALETTE"]
+
+SOURCES = ("auto", "rendered", "input", "geometric", "random")
+
+#: Fixed colour centres of the geometric segmentation (RGB in [0, 1]): a fixed palette rather than per-frame
+#: k-means, so the same surface gets the same colour class in every frame.
+PALETTE = np.array([[0.1, 0.1, 0.1], [0.9, 0.9, 0.9], [0.5, 0.5, 0.5], [0.6, 0.35, 0.2], [0.3, 0.5, 0.25],
+                    [0.25, 0.35, 0.6]], np.float64)
+
+
+def allocate(counts: np.ndarray, m: int, min_per_region: int) -> np.ndarray:
+    """Samples per region: every region first gets ``min(count, min_per_region)`` (the minimum shrinks to
+    ``m // R`` when ``R`` regions cannot all have it), the rest goes in proportion to area by largest
+    remainder, never above a region's pixel count.
+
+    Args:
+        counts: ``int [R]`` valid pixels of each region.
+        m: total samples wanted (fewer come back when the frame has fewer valid pixels).
+        min_per_region: the floor per region.
+
+    Returns:
+        ``int64 [R]`` samples per region, summing to ``min(m, counts.sum())``.
+    """
+    counts = np.asarray(counts, np.int64)
+    total = int(min(m, counts.sum()))
+    if total <= 0 or counts.size == 0:
+        return np.zeros(counts.shape, np.int64)
+    floor = min(int(min_per_region), total // max(int((counts > 0).sum()), 1))
+    out = np.minimum(counts, floor)
+    # Proportional shares of what is left, capped by each region's remaining pixels; repeat until placed
+    # (capped regions hand their excess to the others).
+    for _ in range(counts.size + 1):
+        left = total - int(out.sum())
+        room = counts - out
+        if left <= 0 or room.sum() == 0:
+            break
+        share = left * counts * (room > 0) / max(int((counts * (room > 0)).sum()), 1)
+        add = np.minimum(np.floor(share).astype(np.int64), room)
+        if add.sum() == 0:  # largest remainder: one each to the regions with the biggest fractional parts
+            order = np.lexsort((np.arange(counts.size), -(share - np.floor(share))))
+            order = [r for r in order if room[r] > 0][:left]
+            add = np.zeros_like(out)
+            add[order] = 1
+        out = out + add
+    return out
+
+
+def stratified_sample(labels: np.ndarray, valid: np.ndarray, m: int, min_per_region: int,
+                      seed: int) -> np.ndarray:
+    """``m`` pixels with valid depth, stratified by ``labels`` (see :func:`allocate`), uniform in a region.
+
+    Args:
+        labels: ``int [H, W]`` region ids (any integers; negative ids are a region too: "unknown").
+        valid: ``bool [H, W]`` pixels that may be drawn (valid depth).
+        m: samples wanted. min_per_region: floor per region. seed: the draw is a function of it.
+
+    Returns:
+        ``int64 [M', 2]`` pixel coordinates ``(u, v)`` (column, row), ``M' = min(m, valid.sum())``, sorted by
+        flat index (so the order does not depend on the region ids).
+    """
+    labels = np.asarray(labels)
+    valid = np.asarray(valid, bool)
+    if labels.shape != valid.shape or labels.ndim != 2:
+        raise ValueError(f"stratified_sample: labels {labels.shape} and valid {valid.shape} must be the same [H, W]")
+    flat = np.flatnonzero(valid.reshape(-1))
+    lab = labels.reshape(-1)[flat]
+    ids, inverse, counts = np.unique(lab, return_inverse=True, return_counts=True)
+    n = allocate(counts, m, min_per_region)
+    rng = np.random.default_rng(int(seed))
+    order = np.argsort(inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    picks = [flat[order[starts[r]:starts[r + 1]]][rng.choice(counts[r], n[r], replace=False)]
+             for r in range(ids.size) if n[r]]
+    pick = np.sort(np.concatenate(picks)) if picks else np.zeros(0, np.int64)
+    w = labels.shape[1]
+    return np.stack([pick % w, pick // w], axis=1).astype(np.int64)
+
+
+def _normals(cam: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame unit normals ``[H, W, 3]`` from central differences of the back-projected points, facing
+    the camera, and their validity ``[H, W]`` (all four neighbours valid)."""
+    n = np.zeros_like(cam)
+    good = np.zeros(ok.shape, bool)
+    dx = cam[1:-1, 2:] - cam[1:-1, :-2]
+    dy = cam[2:, 1:-1] - cam[:-2, 1:-1]
+    c = np.cross(dx, dy)
+    norm = np.linalg.norm(c, axis=-1, keepdims=True)
+    inner = ok[1:-1, 1:-1] & ok[1:-1, 2:] & ok[1:-1, :-2] & ok[2:, 1:-1] & ok[:-2, 1:-1] & (norm[..., 0] > 0)
+    c = c / np.maximum(norm, 1e-12)
+    flip = np.sum(c * cam[1:-1, 1:-1], axis=-1) > 0  # face the camera: normal against the viewing ray
+    c[flip] *= -1
+    n[1:-1, 1:-1] = c
+    good[1:-1, 1:-1] = inner
+    return n, good
+
+
+def geometric_labels(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, c2w: np.ndarray, up: np.ndarray,
+                     height_step: float = 1.0, vertical_cos: float = 0.8) -> np.ndarray:
+    """A label-free segmentation: surface orientation x height band x colour class, per pixel.
+
+    Orientation (6): facing up (floor, table tops: ``n . up > vertical_cos``), facing down (ceiling), or one of
+    4 azimuth quadrants of a vertical-ish surface about ``up``. Height band (4): ``floor(h / height_step)`` of
+    the point's height along ``up`` relative to the world origin (the first camera), clipped to [-2, 1]. Colour
+    (6): nearest :data:`PALETTE` entry. Everything is in the world frame of the estimated poses, so a surface
+    seen again gets the same label while the pose is roughly right.
+
+    Args:
+        depth: ``[H, W]`` metres (0 invalid). rgb: ``[H, W, 3]`` in [0, 1]. K: ``[3, 3]``.
+        c2w: ``[4, 4]`` estimated pose. up: ``[3]`` world up direction (unit).
+
+    Returns:
+        ``int64 [H, W]`` labels in ``[0, 144)``, -1 where the depth is invalid. Pixels without a normal
+        (depth edges) count as the first vertical quadrant.
+    """
+    depth = np.asarray(depth, np.float64)
+    ok = np.isfinite(depth) & (depth > 0)
+    cam = backproject_depth(np.where(ok, depth, 0.0), np.asarray(K, np.float64))
+    n_cam, n_ok = _normals(cam, ok)
+    R, t = np.asarray(c2w, np.float64)[:3, :3], np.asarray(c2w, np.float64)[:3, 3]
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    n_w = n_cam @ R.T
+    x_w = cam @ R.T + t
+    # A horizontal reference axis: world x (or y where x is nearly vertical) projected onto the ground plane.
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - up * (ref @ up)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    nu = n_w @ up
+    az = np.arctan2(n_w @ e2, n_w @ e1)
+    quad = np.mod(np.floor((az + np.pi / 4) / (np.pi / 2)).astype(np.int64), 4)
+    orient = np.where(nu > vertical_cos, 0, np.where(nu < -vertical_cos, 1, 2 + quad))
+    orient = np.where(n_ok, orient, 2)
+    band = np.clip(np.floor((x_w @ up) / height_step).astype(np.int64), -2, 1) + 2
+    col = np.asarray(rgb, np.float64).reshape(-1, 3)
+    d2 = ((col[:, None, :] - PALETTE[None]) ** 2).sum(-1)
+    colour = d2.argmin(1).reshape(depth.shape)
+    lab = (orient * 4 + band) * len(PALETTE) + colour
+    return np.where(ok, lab, -1).astype(np.int64)
