@@ -24,7 +24,9 @@ def register(sub) -> None:
     p.add_argument("--frames", metavar="A:B", default=None,
                    help="process frames A (inclusive) to B (exclusive) of the sequence; A: or :B allowed (all)")
     p.add_argument("--no-loop", action="store_true",
-                   help="disable loop closure (loop closure is not part of this release yet: runs are loop-free)")
+                   help="disable loop closure (on by default: semantic-guided place recognition from the map's "
+                   "latent codes, ICP loop edges, pose-graph correction; writes loops.json, place_frames.txt, "
+                   "loops.png). Same as the config key loop.enabled: false")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (cpu)")
     p.add_argument("--align-first-gt", action="store_true",
                    help="start at frame 0's ground-truth pose (the only GT the SLAM may read) instead of identity")
@@ -80,7 +82,7 @@ def run(args) -> int:
     out = Path(args.resume) if args.resume else Path(args.out)
     if args.resume:
         given = [f for f, v in (("--config", args.config), ("--frames", args.frames), ("--overwrite", args.overwrite),
-                                ("--align-first-gt", args.align_first_gt)) if v]
+                                ("--align-first-gt", args.align_first_gt), ("--no-loop", args.no_loop)) if v]
         if given:
             raise CLIError(f"{given[0]}: not allowed with --resume (the run continues with its own settings)")
         check_out_dir(args.resume, "--resume", reuse=True)
@@ -95,7 +97,7 @@ def run(args) -> int:
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
         device=args.device, seed=args.seed, align_first_gt=args.align_first_gt, resume=bool(args.resume),
         skip_bad_frames=args.skip_bad_frames, threads=args.threads, quiet=args.quiet, mesh=not args.no_mesh,
-        overwrite_ok=args.overwrite,
+        overwrite_ok=args.overwrite, loop=not args.no_loop,
     )
     try:
         rep = run_slam(opts)

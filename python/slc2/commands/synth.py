@@ -21,6 +21,10 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes; default 0)")
     p.add_argument("--rooms", type=int, default=2, help="number of rooms joined by doorways (default 2)")
     p.add_argument("--frames", type=int, default=300, help="number of frames (default 300)")
+    p.add_argument("--layout", default="default", choices=["default", "twin"],
+                   help="default: rooms furnished differently; twin: every room an identical copy of the first "
+                   "(furniture, materials, textures) and the camera walks the whole row, room after room, at the "
+                   "speed that fits --frames (the hardest case for false loop closures; needs --rooms >= 2)")
     p.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
     p.add_argument("--noise", default="none",
                    help="sensor noise: a preset (none, light, kinect) or key=value pairs among depth_sigma, "
@@ -111,7 +115,11 @@ def run(args) -> int:
     check_range("--rooms", args.rooms, 1)
     check_range("--frames", args.frames, 2)
     check_range("--ssaa", args.ssaa, 1)
-    cfg = SynthConfig(seed=args.seed, rooms=args.rooms, frames=args.frames, width=width,
+    if args.layout == "twin" and args.rooms < 2:
+        raise CLIError(f"--layout twin: needs --rooms >= 2, got {args.rooms}")
+    from ..data.synth import SceneLayout
+
+    cfg = SynthConfig(layout=SceneLayout(twin=args.layout == "twin"), seed=args.seed, rooms=args.rooms, frames=args.frames, width=width,
                       height=height, noise=parse_noise(args.noise), second_pass=args.second_pass,
                       ssaa=args.ssaa, **motion)
     try:

@@ -2,7 +2,7 @@
 
 * :func:`icp_edge`: point-to-plane ICP (Open3D), coarse to fine over ``icp_voxels``, from the current estimate
   of the query relative to the place frame; rejected on low fitness, high inlier RMSE, no correspondences,
-  or a correction larger than ``max_correction_*``.
+  a correction larger than ``max_correction_*``, or one smaller than ``min_correction_*`` (nothing to close).
 * :func:`close_loop`: nodes = the place frame (fixed), the covisible frames after it and the query; odometry
   edges between consecutive nodes from their current relative poses, the loop edge with the ICP information
   and a robust loss; solved by :func:`slc2.ops.posegraph.optimize`.
@@ -36,6 +36,8 @@ class IcpResult:
     correspondences: int
     information: np.ndarray
     rejected: str | None
+    correction_m: float = 0.0
+    correction_deg: float = 0.0
 
 
 def _cloud(points: np.ndarray, voxel: float):
@@ -80,7 +82,10 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
         reason = f"ICP RMSE {res.inlier_rmse:.4f} > {cfg.max_rmse}"
     elif dt > cfg.max_correction_m or dr > cfg.max_correction_deg:
         reason = f"ICP correction {dt:.3f} m / {dr:.1f} deg beyond {cfg.max_correction_m} m / {cfg.max_correction_deg} deg"
-    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason)
+    elif dt < cfg.min_correction_m and dr < cfg.min_correction_deg:
+        reason = (f"ICP correction {dt:.3f} m / {dr:.2f} deg below {cfg.min_correction_m} m / "
+                  f"{cfg.min_correction_deg} deg: already consistent")
+    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason, dt, dr)
 
 
 def _orthonormal(poses: np.ndarray) -> np.ndarray:

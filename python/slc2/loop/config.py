@@ -38,12 +38,18 @@ class LoopConfig:
         max_rmse: ICP acceptance: inlier RMSE (m) at the finest level.
         max_correction_m, max_correction_deg: ICP acceptance: how far the edge may move the query from its
             current estimate relative to the place frame.
+        min_correction_m, min_correction_deg: an edge that moves the query less than both (its estimate is
+            already consistent with the place frame) is not closed: the map was built at the current poses,
+            and moving keyframes by less than the tracking noise only makes the map disagree with them
+            (measured: repeated centimetre corrections on the synthetic room broke tracking later).
         odom_sigma_t, odom_sigma_r: odometry-edge standard deviations (m, rad) of the pose graph. Their ratio
             (4 m) is the lever arm beyond which the graph explains drift by turning rather than shifting.
         loop_sigma: per-point standard deviation (m) turning the ICP information into the loop edge's.
         robust: robust loss on the loop edge (``huber`` or ``cauchy``), scale ``robust_scale`` (whitened units).
         backend: pose-graph backend (``auto``: ceres where built, ``ceres``, ``torch``, ``pypose``).
         ba_iters: bundle-adjustment iterations after an accepted loop (the issue's ``loop_ba_iters``).
+        ba_poses: let that bundle adjustment move the keyframe poses too (false: the map is refitted to the
+            corrected poses, which the pose graph has just made consistent).
         cooldown: frames after an accepted loop during which no new loop is searched.
     """
 
@@ -71,6 +77,8 @@ class LoopConfig:
     max_rmse: float = 0.025
     max_correction_m: float = 0.5
     max_correction_deg: float = 15.0
+    min_correction_m: float = 0.03
+    min_correction_deg: float = 1.5
     odom_sigma_t: float = 0.02
     odom_sigma_r: float = 0.005
     loop_sigma: float = 0.01
@@ -78,4 +86,5 @@ class LoopConfig:
     robust_scale: float = 5.0
     backend: str = "auto"
     ba_iters: int = 10
+    ba_poses: bool = False
     cooldown: int = 15

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import yaml
 
+from ..loop.config import LoopConfig
 from ..model.field import FieldConfig
 from ..model.losses import LossWeights
 from ..ops.raysample import DepthSampling
@@ -147,6 +148,7 @@ class SLAMConfig:
     mapping: MappingConfig = _field(default_factory=MappingConfig)
     bounds: BoundsConfig = _field(default_factory=BoundsConfig)
     mesh: MeshConfig = _field(default_factory=MeshConfig)
+    loop: LoopConfig = _field(default_factory=LoopConfig)
 
 
 # Keys whose range is checked beyond their type: (predicate, description).
@@ -200,6 +202,25 @@ _RANGES = {
     "mapping.lr_decoder": (lambda v: v > 0, "> 0"),
     "mapping.lr_pose": (lambda v: v > 0, "> 0"),
     **{f"loss.{k}": (lambda v: v >= 0, ">= 0") for k in ("rgb", "depth", "sdf", "fs", "sem", "smooth", "rgb_missing")},
+    # loop closure (slc2.loop.config.LoopConfig)
+    **{f"loop.{k}": (lambda v: 0 <= v <= 1, "in [0, 1]")
+       for k in ("tau_covis", "tau_place", "min_overlap", "min_semantic", "min_fitness")},
+    **{f"loop.{k}": (lambda v: v >= 0, ">= 0") for k in ("min_correction_m", "min_correction_deg")},
+    **{f"loop.{k}": (lambda v: v > 0, "> 0")
+       for k in ("depth_tol", "validate_depth_tol", "semantic_radius", "max_rmse", "max_correction_m",
+                 "odom_sigma_t", "odom_sigma_r", "loop_sigma", "robust_scale")},
+    **{f"loop.{k}": (lambda v: v >= 1, ">= 1")
+       for k in ("overlap_step", "samples", "codebook_size", "kmeans_iters", "top_k", "icp_iters")},
+    **{f"loop.{k}": (lambda v: v >= 0, ">= 0") for k in ("min_per_region", "exclude_recent", "ba_iters", "cooldown")},
+    "loop.max_correction_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
+    "loop.max_distance": (lambda v: 0 < v <= 2, "in (0, 2] (unit descriptors)"),
+    "loop.semantics_source": (lambda v: v in ("auto", "rendered", "input", "geometric", "random"),
+                              "auto, rendered, input, geometric or random"),
+    "loop.robust": (lambda v: v in ("huber", "cauchy"), "huber or cauchy"),
+    "loop.backend": (lambda v: v in ("auto", "ceres", "torch", "pypose"), "auto, ceres, torch or pypose"),
+    "loop.icp_voxels": (lambda v: len(v) >= 1 and all(x > 0 for x in v), "a non-empty list of sizes > 0"),
+    "loop.levels": (lambda v: all(x >= 0 and x == int(x) for x in v) and len(set(v)) == len(v),
+                    "distinct level indices >= 0 (empty: all)"),
 }
 
 
@@ -290,6 +311,9 @@ def load_config(preset: str = "cpu", path: str | Path | None = None, overrides: 
         if not all(a < b for a, b in zip(cfg.bounds.min, cfg.bounds.max)):
             raise ConfigError(f"bounds.max: must exceed bounds.min on every axis, got {list(cfg.bounds.min)} "
                               f"and {list(cfg.bounds.max)}")
+    if cfg.loop.levels and max(cfg.loop.levels) >= cfg.field.n_levels:
+        raise ConfigError(f"loop.levels: indices must be below field.n_levels ({cfg.field.n_levels}), "
+                          f"got {list(cfg.loop.levels)}")
     return cfg
 
 

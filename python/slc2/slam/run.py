@@ -3,8 +3,8 @@
 Folder contents (every file written under a temp name, then renamed, so an interrupted run leaves complete
 files only): ``config.yaml`` (resolved configuration), ``checkpoint.pt`` (every ``checkpoint_every`` frames
 and at the end; ``--resume`` continues from it), and at the end ``trajectory.txt`` (TUM), ``keyframes.txt``,
-``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json`` and, with ground truth,
-``metrics.json``.
+``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json``, with loop closure ``loops.json``,
+``place_frames.txt`` and ``loops.png`` (``slam/loop_outputs.py``) and, with ground truth, ``metrics.json``.
 
 Ground truth is read only here, after the SLAM has finished, for ``metrics.json`` and the plot.
 """
@@ -29,12 +29,13 @@ from ..eval.trajectory import Trajectory, write_tum
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ConfigError, SLAMConfig, config_to_dict, load_config
 from .frames import FrameError, SLAMView
+from .loop_outputs import LOOP_OUTPUTS, write_loop_outputs
 from .system import SLAM
 
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
-           "trajectory.png", "run.json", "metrics.json")
+           "trajectory.png", "run.json", "metrics.json") + LOOP_OUTPUTS
 
 
 class RunError(ValueError):
@@ -62,6 +63,7 @@ class RunOptions:
         quiet: no progress output.
         mesh: extract the mesh at the end.
         overwrite_ok: replace the files of an earlier run in ``out`` (else ``out`` must be empty or absent).
+        loop: loop closure (False: ``--no-loop``, i.e. ``loop.enabled: false``).
     """
 
     dataset: str
@@ -79,6 +81,7 @@ class RunOptions:
     quiet: bool = False
     mesh: bool = True
     overwrite_ok: bool = False
+    loop: bool = True
 
 
 class Progress:
@@ -252,6 +255,10 @@ def run_slam(opts: RunOptions) -> dict:
         opts.skip_bad_frames, opts.preset = bool(meta["skip_bad_frames"]), meta["preset"]
     else:
         cfg = load_config(opts.preset, opts.config)
+        if not opts.loop:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, enabled=False))
     threads = opts.threads or cfg.threads
     if threads:
         torch.set_num_threads(int(threads))
@@ -315,6 +322,9 @@ def run_slam(opts: RunOptions) -> dict:
         _plot_plain(out / "trajectory.png", poses)
     else:
         atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    t = time.perf_counter()
+    loops = write_loop_outputs(out, slam, ds, ids, poses)  # loops.json, place_frames.txt, loops.png
+    phases["loop_outputs"] = time.perf_counter() - t
     processed = len(ids) - done_before_ids
     oob = out_of_bounds_fraction(slam)
     if oob > 0.01:
@@ -347,6 +357,9 @@ def run_slam(opts: RunOptions) -> dict:
         "resumed": bool(opts.resume),
         "versions": _versions(),
     }
+    if loops is not None:
+        report.update({"loops_detected": loops["loops_detected"], "loops_accepted": loops["loops_accepted"],
+                       "loops": loops})
     if metrics is not None:
         report["metrics"] = metrics
     atomic_write(out / "run.json", json.dumps(report, indent=2) + "\n")

@@ -18,6 +18,7 @@ from ..model.field import FieldConfig, SceneField
 from .config import ConfigError, SLAMConfig
 from .frames import FrameError, FrameTensors, SLAMView, to_tensors
 from .keyframes import KeyframeStore
+from .loops import LoopClosure
 from .mapper import bundle_adjust, make_map_optimizer
 from .tracker import track_frame
 
@@ -71,6 +72,8 @@ class SLAM:
         self.map_iters = 0
         self.frame_ids: list[int] = []  # dataset index of each processed frame
         self.skipped: list[tuple[int, str]] = []
+        self.loops = LoopClosure(cfg.loop, seed) if cfg.loop.enabled else None  # slam/loops.py
+        self.loop_velocity: torch.Tensor | None = None  # the last frame-to-frame motion before a loop correction
 
     # ------------------------------------------------------------------ poses
     def pose(self, i: int) -> torch.Tensor:
@@ -158,11 +161,15 @@ class SLAM:
             t1 = time.perf_counter()
             self.kf_poses, loss = self._ba(ft, pose, cfg.mapping.first_iters, optimize_poses=False)
             self.timer.add("map", time.perf_counter() - t1)
+            self._loop(ft, d)
             rec = {"frame": d, "loss": loss, "iters": 0}
         else:
             t1 = time.perf_counter()
             prev = self.pose(i - 1)
-            if i >= 2:
+            if self.loop_velocity is not None:  # a loop just moved the last frames unequally: their motion before it
+                init = prev @ self.loop_velocity
+                self.loop_velocity = None
+            elif i >= 2:
                 init = prev @ (torch.linalg.inv(self.pose(i - 2)) @ prev)
             else:
                 init = prev
@@ -187,6 +194,8 @@ class SLAM:
             else:
                 self._anchor(pose)
             self.timer.add("keyframe", time.perf_counter() - t2)
+            if d % cfg.mapping.keyframe_every == 0:
+                rec["loop"] = self._loop(ft, d)
         self.track_log.append(rec)
         return rec
 
@@ -197,6 +206,17 @@ class SLAM:
         self.kf_frames.append(i)
         self.frame_kf.append(len(self.kf_frames) - 1)
         self.rel_poses.append(torch.eye(4))
+
+    def _loop(self, ft: FrameTensors, d: int) -> bool:
+        """Loop closure on the keyframe just added (``slam/loops.py``); True when a loop was accepted."""
+        if self.loops is None:
+            return False
+        i = len(self.frame_ids) - 1
+        before = torch.linalg.inv(self.pose(i - 1)) @ self.pose(i) if i >= 1 else None
+        closed = self.loops.on_keyframe(self, ft, len(self.kf_frames) - 1, d) is not None
+        if closed:
+            self.loop_velocity = before
+        return closed
 
     def _anchor(self, pose: torch.Tensor) -> None:
         k = len(self.kf_frames) - 1
@@ -234,6 +254,8 @@ class SLAM:
             "map_iters": self.map_iters,
             "track_log": self.track_log,
             "phases": dict(self.timer.seconds),
+            "loops": self.loops.state_dict() if self.loops is not None else None,
+            "loop_velocity": self.loop_velocity if self.loop_velocity is not None else torch.empty(0),
         }
 
     def load_state_dict(self, s: dict) -> None:
@@ -256,3 +278,7 @@ class SLAM:
         self.next_frame = int(s["next_frame"])
         self.frame_ids = list(s["frame_ids"])
         self.skipped = [tuple(x) for x in s["skipped"]]
+        if self.loops is not None and s.get("loops") is not None:
+            self.loops.load_state_dict(s["loops"])
+        lv = s.get("loop_velocity")
+        self.loop_velocity = lv if lv is not None and lv.numel() else None

@@ -185,6 +185,9 @@ def camera_path(
         height: mean camera height (m).
         sway_deg: amplitude of the look-around yaw sway (one cycle per metre walked).
         pitch_deg: mean pitch (negative looks down).
+
+    With ``layout.twin`` the loop is always the whole row of rooms, walked at the speed (and turn rate) that
+    fits ``frames`` (``speed`` and ``turn_rate_deg`` then set only the relative timing).
     """
     if frames < 2:
         raise ValueError("need at least 2 frames")
@@ -199,6 +202,10 @@ def camera_path(
 
     laps = 1.0 if second_pass else 1.0 + OVERLAP
     p_max = Loop.max_perimeter(layout)
+    if layout.twin:
+        # Twin rooms: always the whole row (room after room), at the speed that fits the frames.
+        d, t = walk(p_max, laps)
+        return _poses(d, t, np.arange(frames, dtype=np.float64) * t[-1] / budget)
     if walk(p_max, laps)[1][-1] <= budget:
         # The longest loop fits with time to spare: walk more laps of it (lap time is additive).
         t_lap = _timing(_script(Loop(layout, p_max), 1.0, None, height, sway_deg, pitch_deg), speed, cap)[-1]
@@ -216,7 +223,12 @@ def camera_path(
             lo, hi = (mid, hi) if walk(mid, laps)[1][-1] < budget else (lo, mid)
         perimeter = hi
     d, t = walk(perimeter, laps)
-    tf = np.arange(frames, dtype=np.float64) * min(1.0, t[-1] / budget)
+    return _poses(d, t, np.arange(frames, dtype=np.float64) * min(1.0, t[-1] / budget))
+
+
+def _poses(d: dict, t: np.ndarray, tf: np.ndarray) -> np.ndarray:
+    """Poses ``[F, 4, 4]`` of the dense walk ``d`` (timed ``t``) resampled at the frame times ``tf``."""
+    frames = len(tf)
     ch = {k: np.interp(tf, t, v) for k, v in d.items()}
     p = np.zeros((frames, 4, 4))
     p[:, :3, :3] = _rotations(ch["yaw"], ch["pitch"], ch["roll"])

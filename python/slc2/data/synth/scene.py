@@ -38,7 +38,12 @@ _BASES = {
 
 @dataclass
 class SceneLayout:
-    """Sizes of the world (metres)."""
+    """Sizes of the world (metres).
+
+    ``twin``: every room is a copy of the first (same furniture, placement, materials and textures), and the
+    camera walks the whole row (:mod:`.path`): the hardest case for false loop closures. Only the walls
+    between rooms (doorways) and the end walls tell the rooms apart; the end-wall cabinets are left out.
+    """
 
     rooms: int = 2
     length: float = 4.0
@@ -47,6 +52,7 @@ class SceneLayout:
     wall_thickness: float = 0.12
     door_width: float = 1.2
     door_height: float = 2.1
+    twin: bool = False
 
 
 @dataclass
@@ -355,8 +361,12 @@ def build_scene(seed: int, layout: SceneLayout | None = None, texels: int = 256)
     b.box([-th, -th, -th], [X + th, W + th, 0.0], "floor", floor_m)
     b.box([-th, -th, H], [X + th, W + th, H + th], "ceiling", ceil_m)
     cy, dw = W / 2, lay.door_width
+    twin_mats = _room_materials(b) if lay.twin else None
     for r in range(lay.rooms):
-        mats = _room_materials(b)
+        if lay.twin:  # the same draws in every room: same furniture order, gaps, texture offsets
+            rng = np.random.default_rng([seed, 1])
+            b.rng = rng
+        mats = twin_mats if lay.twin else _room_materials(b)
         x0 = r * L
         # south (y=0) and north (y=W) walls, and the west wall of the first room
         b.box([x0, -th, 0.0], [x0 + L, 0.0, H], "wall", mats["wall"])
@@ -375,8 +385,11 @@ def build_scene(seed: int, layout: SceneLayout | None = None, texels: int = 256)
             b.box([xa, cy - dw / 2, 0.0], [xb, cy - dw / 2 + j, dh], "door", mats["door"])
             b.box([xa, cy + dw / 2 - j, 0.0], [xb, cy + dw / 2, dh], "door", mats["door"])
             b.box([xa, cy - dw / 2, dh - j], [xb, cy + dw / 2, dh], "door", mats["door"])
+        if lay.twin:  # the walls above draw differently per room (end wall, doorway): start over
+            rng = np.random.default_rng([seed, 2])
+            b.rng = rng
         # furniture along the long walls (template alternates by room; order and gaps are random)
-        south, north = _TEMPLATES[r % len(_TEMPLATES)]
+        south, north = _TEMPLATES[0 if lay.twin else r % len(_TEMPLATES)]
         south, north = list(rng.permutation(south)), list(rng.permutation(north))
         _place_along(b, _WallFrame([x0, 0.0, 0.0], [1, 0, 0], [0, 1, 0]), L, south, mats, r)
         _place_along(b, _WallFrame([x0 + L, W, 0.0], [-1, 0, 0], [0, -1, 0]), L, north, mats, r)
@@ -392,7 +405,7 @@ def build_scene(seed: int, layout: SceneLayout | None = None, texels: int = 256)
         b.box([px, min(py, py - s * 0.02), 1.35], [px + 0.9, max(py, py - s * 0.02), 2.0], "picture", mats["canvas"])
         b.box([x0 + 0.8, cy - 0.7, 0.0], [x0 + L - 0.8, cy + 0.7, 0.008], "rug", mats["rug"])
         # end-wall pieces where no doorway is: a cabinet or shelf in the middle, plant beside it
-        if r == 0 or r == lay.rooms - 1:
+        if (r == 0 or r == lay.rooms - 1) and not lay.twin:
             if r == 0:
                 fr = _WallFrame([0.0, cy - 0.8, 0.0], [0, 1, 0], [1, 0, 0])
             else:

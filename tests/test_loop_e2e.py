@@ -1,0 +1,129 @@
+"""Loop closure end to end: the twin layout, the GT-leak guard with loops on, resume, and a small synthetic
+loop sequence where a loop is found and accepted and the trajectory error drops against ``--no-loop``."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from slc2.data import open_dataset
+from slc2.data.synth import SceneLayout, SynthConfig, build_scene, camera_path, synthesize
+from slc2.slam.config import ConfigError, load_config
+from slc2.slam.frames import SLAMView
+from slc2.slam.run import RunOptions, run_slam
+from slc2.slam.system import SLAM
+
+
+def test_twin_layout_repeats_the_first_room():
+    s = build_scene(0, SceneLayout(twin=True))
+    L = s.layout.length
+    furniture = ~np.isin(s.tri_class, [0, 1, 2, 3])  # not wall, floor, ceiling, door
+    c = s.vertices[s.triangles].mean(1)
+    a = c[furniture & (c[:, 0] < L)]
+    b = c[furniture & (c[:, 0] > L)] - [L, 0, 0]
+    assert len(a) == len(b) > 100
+    assert np.allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-9)
+    m0 = s.tri_material[furniture & (c[:, 0] < L)]
+    m1 = s.tri_material[furniture & (c[:, 0] > L)]
+    assert np.array_equal(np.sort(m0), np.sort(m1))  # the same materials, hence the same textures
+    p = camera_path(SceneLayout(twin=True), 200)
+    assert p[:, 0, 3].min() < L - 1 and p[:, 0, 3].max() > L + 1  # the camera visits both rooms
+    plain = build_scene(0, SceneLayout())
+    assert len(plain.triangles) != len(s.triangles) or not np.array_equal(plain.tri_material, s.tri_material)
+
+
+FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
+        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
+        "field": {"voxel_size": 0.04}}
+
+
+class _NoGT:
+    """A dataset whose every ground-truth access raises."""
+
+    def __init__(self, ds):
+        self._ds = ds
+        self.K, self.size, self.info = ds.K, ds.size, ds.info
+
+    def __len__(self):
+        return len(self._ds)
+
+    def poses(self):
+        raise AssertionError("the SLAM read ground-truth poses")
+
+    def timestamps(self):
+        return self._ds.timestamps()
+
+    def source_index(self, i):
+        return self._ds.source_index(i)
+
+    def __getitem__(self, i):
+        f = self._ds[i]
+
+        class Guarded:
+            def __getattr__(self, name):
+                if name == "pose":
+                    raise AssertionError(f"the SLAM read the ground-truth pose of frame {f.index}")
+                return getattr(f, name)
+
+        return Guarded()
+
+
+@pytest.fixture(scope="module")
+def loopseq(tmp_path_factory):
+    # 90 frames at 80x60: a 1.3 m loop that closes at frame ~78 and walks on past the start.
+    return synthesize(tmp_path_factory.mktemp("loop") / "seq",
+                      SynthConfig(seed=2, frames=90, width=80, height=60, speed=0.02))
+
+
+def _cfg(tmp_path, extra=None):
+    data = {**FAST, "loop": {"exclude_recent": 30, **(extra or {})}}
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def test_slam_with_loops_never_reads_ground_truth(loopseq):
+    ds = open_dataset(loopseq)
+    slam = SLAM(SLAMView(_NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": {"semantics_source": "geometric"}}),
+                seed=0)
+    while slam.next_frame < len(ds):
+        slam.step()
+    s = slam.loops.summary()
+    assert s["queries"] > 0 and s["place_frames"] >= 1  # the loop layer ran on the guarded dataset
+    assert slam.loops.log and s["loops_detected"] >= 1
+
+
+def test_loop_config_keys_are_checked():
+    with pytest.raises(ConfigError, match=r"loop\.tau_covis"):
+        load_config("cpu", overrides={"loop": {"tau_covis": 1.5}})
+    with pytest.raises(ConfigError, match=r"loop\.semantics_source"):
+        load_config("cpu", overrides={"loop": {"semantics_source": "magic"}})
+    with pytest.raises(ConfigError, match=r"loop\.levels"):
+        load_config("cpu", overrides={"loop": {"levels": [40]}})
+    assert load_config("paper").loop.samples == 1024 and load_config("cpu").loop.ba_iters == 10
+
+
+def test_loop_closure_end_to_end(loopseq, tmp_path):
+    common = dict(dataset=str(loopseq), config=_cfg(tmp_path), quiet=True, mesh=False)
+    off = run_slam(RunOptions(out=str(tmp_path / "off"), loop=False, **common))
+    on = run_slam(RunOptions(out=str(tmp_path / "on"), **common))
+    assert "loops_accepted" not in off and not (tmp_path / "off" / "loops.json").exists()
+    out = tmp_path / "on"
+    for name in ("loops.json", "place_frames.txt", "loops.png"):
+        assert (out / name).is_file(), name
+    loops = json.loads((out / "loops.json").read_text())["loops"]
+    acc = [r for r in loops if r["accepted"]]
+    assert on["loops_accepted"] == len(acc) >= 1 and on["loops_detected"] >= on["loops_accepted"]
+    gt = open_dataset(loopseq).poses()
+    for r in acc:  # accepted loops are true loops (GT distance < 1 m, angle < 35 degrees)
+        rel = np.linalg.inv(gt[r["place_frame"]]) @ gt[r["query_frame"]]
+        ang = np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1)))
+        assert np.linalg.norm(rel[:3, 3]) < 1.0 and ang < 35.0
+        assert r["query_frame"] - r["place_frame"] >= 30
+        assert r["pgo_cost_after"] <= r["pgo_cost_before"]
+    for key in ("loop_keyframes", "loop_detect", "loop_pgo"):
+        assert key in on["phases"]
+    assert on["metrics"]["ate_rmse_cm"] < off["metrics"]["ate_rmse_cm"], (on["metrics"], off["metrics"])
+    places = [l for l in (out / "place_frames.txt").read_text().splitlines() if not l.startswith("#")]
+    assert len(places) == on["loops"]["place_frames"] >= 1
