@@ -23,8 +23,11 @@ class LoopConfig:
         min_per_region: samples every semantic region gets at least (when it has that many pixels).
         codebook_size: VLAD centres (K).
         kmeans_iters: Lloyd iterations cap per codebook update (warm-started; stops earlier on convergence).
+        kmeans_points: codes the k-means runs on (a fixed-seed subset of the place samples beyond this).
         levels: hash-grid levels whose codes are the local features (empty: all levels).
         top_k: candidates retrieved per query.
+        shortlist: places ranked by the descriptors cached at the last codebook update, whose descriptors are
+            recomputed from the current map at the query and re-ranked (>= top_k).
         exclude_recent: place frames within this many frames of the query are not candidates.
         max_distance: candidates farther in descriptor space (L2 of unit VLADs, in [0, 2]) are dropped.
         min_overlap: validation: overlap between query and candidate under the estimated poses.
@@ -63,8 +66,10 @@ class LoopConfig:
     min_per_region: int = 16
     codebook_size: int = 64
     kmeans_iters: int = 10
+    kmeans_points: int = 20000
     levels: tuple = ()
     top_k: int = 3
+    shortlist: int = 10
     exclude_recent: int = 30
     max_distance: float = 2.0
     min_overlap: float = 0.2

@@ -1,10 +1,11 @@
 """Loop detection from the map's shared latent codes: a place database, VLAD retrieval, validation.
 
 Each place frame keeps only its sampled pixels as camera-frame points (and their labels). The map keeps
-learning, so at every query the place descriptors are recomputed from those points, moved by the places'
-*current* estimated poses and read from the hash grid's no-grad path (``grid.read``; points outside the map's
-bounds are dropped): lookups only, no rendering. Retrieval ranks the place frames by VLAD distance, leaving
-out those within ``exclude_recent`` frames of the query; a candidate is then validated under the estimated
+learning, so place descriptors are recomputed from those points, moved by the places' *current* estimated
+poses and read from the hash grid's no-grad path (``grid.read``; points outside the map's bounds are dropped):
+lookups only, no rendering. All of them when the codebook is updated (a new place frame), and at every query
+the ``shortlist`` places nearest by those cached descriptors, which are then re-ranked by their fresh ones
+(:func:`shortlist_and_retrieve`). Retrieval leaves out places within ``exclude_recent`` frames of the query; a candidate is then validated under the estimated
 poses: depth overlap (``slc2.geometry.overlap``) and per-point semantic agreement (the share of query samples
 with a candidate sample within ``semantic_radius`` whose labels agree; the paper's code compares the *sets*
 of class ids instead, which any two rooms with a wall and a floor pass).
@@ -85,6 +86,7 @@ class PlaceDatabase:
         self.labels = torch.empty(0, dtype=torch.int64)
         self.group = torch.empty(0, dtype=torch.int64)
         self.centres: torch.Tensor | None = None
+        self.cached: torch.Tensor | None = None  # [P, K*D] every place's VLAD at the last codebook update
         self.kmeans_iters_run: list[int] = []
 
     def __len__(self) -> int:
@@ -107,24 +109,36 @@ class PlaceDatabase:
         codes, ok = read_codes(field, self.world(kf_poses), cfg.levels)
         if not bool(ok.any()):
             return 0
-        self.centres, it = codebook(codes[ok], cfg.codebook_size, cfg.kmeans_iters, self.centres, seed)
+        train = codes[ok]
+        if len(train) > cfg.kmeans_points:  # a fixed-seed subset: k-means cost stays bounded as places grow
+            g = torch.Generator().manual_seed(int(seed))
+            train = train[torch.randperm(len(train), generator=g)[: cfg.kmeans_points]]
+        self.centres, it = codebook(train, cfg.codebook_size, cfg.kmeans_iters, self.centres, seed)
         self.kmeans_iters_run.append(it)
+        self.cached = vlad_batch(codes[ok], self.group[ok], self.centres, len(self))
         return it
 
-    def descriptors(self, field, kf_poses: torch.Tensor, cfg: LoopConfig) -> torch.Tensor:
-        """``[P, K*D]`` VLAD of every place frame from the current map."""
-        codes, ok = read_codes(field, self.world(kf_poses), cfg.levels)
-        return vlad_batch(codes[ok], self.group[ok], self.centres, len(self))
+    def descriptors(self, field, kf_poses: torch.Tensor, cfg: LoopConfig, places=None) -> torch.Tensor:
+        """``[P', K*D]`` VLAD of the place frames ``places`` (indices; None: all) from the current map."""
+        idx = torch.arange(len(self)) if places is None else torch.as_tensor(places, dtype=torch.int64)
+        sel = torch.isin(self.group, idx)
+        kf = torch.as_tensor(self.kf, dtype=torch.int64)[self.group[sel]]
+        codes, ok = read_codes(field, transform(self.points[sel], kf_poses.float()[kf]), cfg.levels)
+        remap = torch.full((len(self),), -1, dtype=torch.int64)
+        remap[idx] = torch.arange(len(idx))
+        return vlad_batch(codes[ok], remap[self.group[sel][ok]], self.centres, len(idx))
 
     def state_dict(self) -> dict:
         return {"kf": list(self.kf), "frames": list(self.frames), "points": self.points, "labels": self.labels,
                 "group": self.group, "centres": self.centres if self.centres is not None else torch.empty(0),
+                "cached": self.cached if self.cached is not None else torch.empty(0),
                 "kmeans_iters_run": list(self.kmeans_iters_run)}
 
     def load_state_dict(self, s: dict) -> None:
         self.kf, self.frames = list(s["kf"]), list(s["frames"])
         self.points, self.labels, self.group = s["points"], s["labels"], s["group"]
         self.centres = s["centres"] if s["centres"].numel() else None
+        self.cached = s["cached"] if s["cached"].numel() else None
         self.kmeans_iters_run = list(s["kmeans_iters_run"])
 
 
@@ -135,16 +149,34 @@ def query_descriptor(field, samples: FrameSamples, pose: torch.Tensor, centres: 
     return vlad_batch(codes[ok], torch.zeros(int(ok.sum()), dtype=torch.int64), centres, 1)[0]
 
 
+def shortlist_and_retrieve(field, db: "PlaceDatabase", query: torch.Tensor, kf_poses: torch.Tensor,
+                           query_frame: int, cfg: LoopConfig) -> list[tuple[int, float]]:
+    """Top-k places for a query descriptor: a shortlist of ``shortlist`` places by the descriptors cached at
+    the last codebook update, whose descriptors are then recomputed from the current map and re-ranked
+    (:func:`retrieve`). Recomputing every place at every query costs ~P x M grid reads and VLAD assignments
+    (measured 320 ms for 100 places under load, benchmarks/RESULTS.md); the shortlist bounds it."""
+    if db.cached is None or len(db) == 0:
+        return []
+    first = retrieve(query, db.cached, db.frames, query_frame, cfg, k=cfg.shortlist)
+    if not first:
+        return []
+    idx = [i for i, _ in first]
+    fresh = db.descriptors(field, kf_poses, cfg, idx)
+    second = retrieve(query, fresh, [db.frames[i] for i in idx], query_frame, cfg)
+    return [(idx[j], d) for j, d in second]
+
+
 def retrieve(query: torch.Tensor, places: torch.Tensor, place_frames: list[int], query_frame: int,
-             cfg: LoopConfig) -> list[tuple[int, float]]:
-    """The ``top_k`` nearest places ``(index, distance)`` by descriptor distance, nearest first, leaving out
-    places within ``exclude_recent`` frames of ``query_frame`` and those farther than ``max_distance``."""
+             cfg: LoopConfig, k: int | None = None) -> list[tuple[int, float]]:
+    """The ``k`` (default ``top_k``) nearest places ``(index, distance)`` by descriptor distance, nearest
+    first, leaving out places within ``exclude_recent`` frames of ``query_frame`` and those farther than
+    ``max_distance``."""
     if places.shape[0] == 0:
         return []
     d = torch.linalg.vector_norm(places - query[None], dim=1)
     old = torch.as_tensor(place_frames) <= query_frame - cfg.exclude_recent
     d = torch.where(old & (d <= cfg.max_distance), d, torch.full_like(d, float("inf")))
-    k = min(cfg.top_k, int(torch.isfinite(d).sum()))
+    k = min(cfg.top_k if k is None else k, int(torch.isfinite(d).sum()))
     if k == 0:
         return []
     val, idx = torch.topk(d, k, largest=False)

@@ -210,7 +210,8 @@ _RANGES = {
        for k in ("depth_tol", "validate_depth_tol", "semantic_radius", "max_rmse", "max_correction_m",
                  "odom_sigma_t", "odom_sigma_r", "loop_sigma", "robust_scale")},
     **{f"loop.{k}": (lambda v: v >= 1, ">= 1")
-       for k in ("overlap_step", "samples", "codebook_size", "kmeans_iters", "top_k", "icp_iters")},
+       for k in ("overlap_step", "samples", "codebook_size", "kmeans_iters", "kmeans_points", "top_k",
+                 "shortlist", "icp_iters")},
     **{f"loop.{k}": (lambda v: v >= 0, ">= 0") for k in ("min_per_region", "exclude_recent", "ba_iters", "cooldown")},
     "loop.max_correction_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
     "loop.max_distance": (lambda v: 0 < v <= 2, "in (0, 2] (unit descriptors)"),
@@ -311,6 +312,8 @@ def load_config(preset: str = "cpu", path: str | Path | None = None, overrides: 
         if not all(a < b for a, b in zip(cfg.bounds.min, cfg.bounds.max)):
             raise ConfigError(f"bounds.max: must exceed bounds.min on every axis, got {list(cfg.bounds.min)} "
                               f"and {list(cfg.bounds.max)}")
+    if cfg.loop.shortlist < cfg.loop.top_k:
+        raise ConfigError(f"loop.shortlist: must be >= loop.top_k ({cfg.loop.top_k}), got {cfg.loop.shortlist}")
     if cfg.loop.levels and max(cfg.loop.levels) >= cfg.field.n_levels:
         raise ConfigError(f"loop.levels: indices must be below field.n_levels ({cfg.field.n_levels}), "
                           f"got {list(cfg.loop.levels)}")

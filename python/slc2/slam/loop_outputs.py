@@ -49,7 +49,10 @@ def write_loop_outputs(out: Path, slam, ds, ids: list[int], poses: np.ndarray) -
     if lc is None:
         return None
     summary = lc.summary()
-    atomic_write(out / "loops.json", json.dumps({"summary": summary, "loops": lc.log}, indent=2) + "\n")
+    # frame indices are the run's (0 = its first frame); the source indices are the dataset's own
+    log = [{**r, "query_source_index": int(ds.source_index(r["query_frame"])),
+            "place_source_index": int(ds.source_index(r["place_frame"]))} for r in lc.log]
+    atomic_write(out / "loops.json", json.dumps({"summary": summary, "loops": log}, indent=2) + "\n")
     rows = [f"{slam.kf_frames[k]} {ds.source_index(slam.kf_frames[k])} {k}" for k in lc.hier.places]
     atomic_write(out / "place_frames.txt", "# frame source_index keyframe\n" + "\n".join(rows) + "\n")
     pos = poses[:, :3, 3]

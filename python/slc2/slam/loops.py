@@ -23,7 +23,7 @@ from ..geometry.overlap import make_view
 from ..loop.closer import close_loop, icp_edge, propagate
 from ..loop.config import LoopConfig
 from ..loop.detector import (
-    PlaceDatabase, query_descriptor, render_labels, retrieve, sample_frame, transform, validate,
+    PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
 )
 from ..loop.sampling import geometric_labels
 from .keyframes import KeyframeHierarchy
@@ -112,16 +112,14 @@ class LoopClosure:
         q_world = transform(samples.points, q_pose.float())
         q_labels = render_labels(slam.field, q_world) if source == "rendered" else samples.labels
         qd = query_descriptor(slam.field, samples, q_pose, self.db.centres, cfg)
-        pd = self.db.descriptors(slam.field, kfp, cfg)
-        cands = retrieve(qd, pd, self.db.frames, frame, cfg)
+        cands = shortlist_and_retrieve(slam.field, self.db, qd, kfp, frame, cfg)
         poses = kfp.double().numpy()
         q_depth = ft.depth.cpu().numpy()
-        p_world_all = self.db.world(kfp)
         checked = []
         for p, dist in cands:
             pk = self.db.kf[p]
             sel = self.db.group == p
-            p_world = p_world_all[sel]
+            p_world = transform(self.db.points[sel], kfp[pk].float())
             p_labels = self._place_labels(slam, p_world, self.db.labels[sel], source)
             v = validate(q_depth, slam.kf_depths[pk].numpy(), K, poses[kf], poses[pk], q_world, q_labels,
                          p_world, p_labels, cfg)
