@@ -84,7 +84,7 @@ def _cfg(tmp_path, extra=None):
 
 
 def test_slam_with_loops_never_reads_ground_truth(loopseq):
-    ds = open_dataset(loopseq)
+    ds = open_dataset(loopseq, max_frames=40)  # queries at frames 30 and 35 find place frame 0
     slam = SLAM(SLAMView(_NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": {"semantics_source": "geometric"}}),
                 seed=0)
     while slam.next_frame < len(ds):
@@ -127,3 +127,60 @@ def test_loop_closure_end_to_end(loopseq, tmp_path):
     assert on["metrics"]["ate_rmse_cm"] < off["metrics"]["ate_rmse_cm"], (on["metrics"], off["metrics"])
     places = [l for l in (out / "place_frames.txt").read_text().splitlines() if not l.startswith("#")]
     assert len(places) == on["loops"]["place_frames"] >= 1
+
+
+def test_resume_through_loops_gives_the_same_trajectory(loopseq, tmp_path, monkeypatch):
+    """A run cut after a loop was closed, resumed from its checkpoint, ends bit for bit like the uncut run
+    (the loop state, hierarchy and place database are in the checkpoint)."""
+    common = dict(dataset=str(loopseq), config=_cfg(tmp_path, None), quiet=True, mesh=False, frames=(0, 50))
+    cfg = yaml.safe_load(open(common["config"]))
+    cfg["checkpoint_every"] = 40
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    full = run_slam(RunOptions(out=str(tmp_path / "full"), **common))
+    assert full["loops_accepted"] >= 1
+    real_step = SLAM.step
+
+    def crashing(self, *a, **k):
+        if self.next_frame == 45:
+            raise KeyboardInterrupt
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(SLAM, "step", crashing)
+    with pytest.raises(KeyboardInterrupt):
+        run_slam(RunOptions(out=str(tmp_path / "cut"), **common))
+    monkeypatch.setattr(SLAM, "step", real_step)
+    rep = run_slam(RunOptions(out=str(tmp_path / "cut"), resume=True, **common))
+    assert rep["resumed"] and rep["loops_accepted"] == full["loops_accepted"]
+    assert (tmp_path / "cut" / "trajectory.txt").read_bytes() == (tmp_path / "full" / "trajectory.txt").read_bytes()
+    a = json.loads((tmp_path / "cut" / "loops.json").read_text())["loops"]
+    b = json.loads((tmp_path / "full" / "loops.json").read_text())["loops"]
+    assert len(a) == len(b) >= 1
+    for x, y in zip(a, b):  # timings aside; Open3D's ICP sums in a thread-dependent order (last-ulp changes)
+        assert x.keys() == y.keys()
+        for k in x:
+            if not k.endswith("_ms"):
+                assert x[k] == (pytest.approx(y[k], rel=1e-9) if isinstance(y[k], float) else y[k]), k
+
+
+def _cli(*args):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {"PYTHONPATH": str(root / "python"), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"}
+    env.update({k: v for k, v in os.environ.items() if k.startswith("SLC2_")})
+    return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=env)
+
+
+def test_cli_loop_flags(tmp_path):
+    r = _cli("synth", "--out", str(tmp_path / "s"), "--layout", "twin", "--rooms", "1")
+    assert r.returncode == 2 and "--layout twin" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    (tmp_path / "run").mkdir()
+    r = _cli("run", str(tmp_path), "--resume", str(tmp_path / "run"), "--no-loop")
+    assert r.returncode == 2 and "--no-loop" in r.stderr
+    r = _cli("run", "--help")
+    assert "--no-loop" in r.stdout and "loops.json" in r.stdout
+    r = _cli("synth", "--help")
+    assert "twin" in r.stdout
