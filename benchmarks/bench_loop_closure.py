@@ -46,15 +46,19 @@ def _false_loops(loops: list[dict], gt: np.ndarray, max_m: float = 1.0, max_deg:
     return bad
 
 
-def run_pair(name: str, dataset: Path, work: Path, frames=(0, None)) -> dict:
+def run_pair(name: str, dataset: Path, work: Path, frames=(0, None), reuse: bool = False) -> dict:
     from slc2.data import open_dataset
     from slc2.slam.run import RunOptions, run_slam
 
     res = {"scene": name, "dataset": str(dataset), "frames": list(frames)}
     for mode in ("no_loop", "loop"):
         t = time.perf_counter()
-        rep = run_slam(RunOptions(dataset=str(dataset), out=str(work / f"{name}_{mode}"), preset="cpu", quiet=True,
-                                  mesh=False, frames=frames, loop=mode == "loop", overwrite_ok=True))
+        done = work / f"{name}_{mode}" / "run.json"
+        if reuse and done.is_file():  # a finished run of an earlier invocation (same scene, same code)
+            rep = json.loads(done.read_text())
+        else:
+            rep = run_slam(RunOptions(dataset=str(dataset), out=str(work / f"{name}_{mode}"), preset="cpu",
+                                      quiet=True, mesh=False, frames=frames, loop=mode == "loop", overwrite_ok=True))
         res[mode] = {"ate_cm": rep["metrics"]["ate_rmse_cm"], "fps": rep["fps"], "seconds": time.perf_counter() - t,
                      "frames": rep["frames"]}
         if mode == "loop":
@@ -141,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="+", default=["synth", "twin", "7scenes"], choices=["synth", "twin", "7scenes"])
     ap.add_argument("--quick", action="store_true", help="short sequences (synth 150 frames, twin 300, 7-Scenes 200:1000)")
     ap.add_argument("--work", default=None, help="folder for the scenes and runs (default: a temp folder)")
+    ap.add_argument("--reuse", action="store_true", help="read finished runs in --work instead of running them again")
+    ap.add_argument("--no-micro", action="store_true", help="skip the 100-place detection / pose-graph timing")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     from slc2.data.synth import SceneLayout, SynthConfig, synthesize
@@ -148,7 +154,7 @@ def main(argv=None) -> int:
     work = Path(args.work or tempfile.mkdtemp(prefix="bench_loops_"))
     work.mkdir(parents=True, exist_ok=True)
     out = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "load": os.getloadavg(),
-           "command": " ".join(sys.argv), "micro": micro(), "scenes": {}}
+           "command": " ".join(sys.argv), "micro": None if args.no_micro else micro(), "scenes": {}}
     print(f"[bench] micro: {out['micro']}", file=sys.stderr)
     for name in args.scenes:
         if name == "synth":
@@ -156,15 +162,15 @@ def main(argv=None) -> int:
             seq = work / f"synth{n}"
             if not seq.is_dir():
                 synthesize(seq, SynthConfig(frames=n), quiet=True)
-            out["scenes"][name] = run_pair(name, seq, work)
+            out["scenes"][name] = run_pair(name, seq, work, reuse=args.reuse)
         elif name == "twin":
             n = 300 if args.quick else 600
             seq = work / f"twin{n}"
             if not seq.is_dir():
                 synthesize(seq, SynthConfig(frames=n, layout=SceneLayout(twin=True)), quiet=True)
-            out["scenes"][name] = run_pair(name, seq, work)
+            out["scenes"][name] = run_pair(name + str(n), seq, work, reuse=args.reuse)
         elif SEVEN.is_dir():
-            out["scenes"][name] = run_pair(name, SEVEN, work, (200, 1000) if args.quick else (0, None))
+            out["scenes"][name] = run_pair(name, SEVEN, work, (200, 1000) if args.quick else (0, None), args.reuse)
         else:
             print(f"[bench] {SEVEN} not found: 7-Scenes skipped", file=sys.stderr)
     summ = {k: {"ate_no_loop_cm": v["no_loop"]["ate_cm"], "ate_loop_cm": v["loop"]["ate_cm"],
@@ -172,8 +178,9 @@ def main(argv=None) -> int:
                 "false_loops_accepted": v["loop"]["false_loops_accepted"],
                 "detect_ms_per_query": v["loop"]["detect_ms_per_query"],
                 "pgo_update_ms_per_loop": v["loop"]["pgo_update_ms_per_loop"]} for k, v in out["scenes"].items()}
-    summ["detect_ms_100_places"] = out["micro"]["detect_ms_median"]
-    summ["pgo_update_ms_40_nodes"] = out["micro"]["pgo_update_ms_median"]
+    if out["micro"]:
+        summ["detect_ms_100_places"] = out["micro"]["detect_ms_median"]
+        summ["pgo_update_ms_40_nodes"] = out["micro"]["pgo_update_ms_median"]
     out["summary"] = summ
     out["load_after"] = os.getloadavg()
     text = json.dumps(out, indent=2)
