@@ -16,3 +16,6 @@ mapping: {first_iters: 150, iters: 10, map_every: 5, keyframe_every: 5, rays: 10
           lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0}
 bounds: {source: auto, margin: 2.5}
 mesh: {voxel_size: 0.02}
+# Loop closure (slc2/loop/config.py documents every key; unlisted keys take its defaults).
+loop: {enabled: true, tau_covis: 0.45, tau_place: 0.3, semantics_source: auto, samples: 1024, codebook_size: 64,
+       kmeans_iters: 10, top_k: 3, exclude_recent: 30, min_overlap: 0.2, min_semantic: 0.6, ba_iters: 10}

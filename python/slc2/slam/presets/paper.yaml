@@ -16,3 +16,6 @@ mapping: {first_iters: 500, iters: 10, map_every: 5, keyframe_every: 5, rays: 20
           smooth_points: 256}
 bounds: {source: auto, margin: 2.5}
 mesh: {voxel_size: 0.02}
+# Loop closure (slc2/loop/config.py documents every key; unlisted keys take its defaults).
+loop: {enabled: true, tau_covis: 0.45, tau_place: 0.3, semantics_source: auto, samples: 1024, codebook_size: 64,
+       kmeans_iters: 10, top_k: 3, exclude_recent: 30, min_overlap: 0.2, min_semantic: 0.6, ba_iters: 10}
