@@ -225,6 +225,9 @@ def test_icp_recovers_a_known_transform():
     assert rotation_angle_deg(r.transform[:3, :3].T @ true[:3, :3]) < 0.5
     assert r.fitness > 0.8 and r.correspondences > 100
     assert np.allclose(r.information, r.information.T) and np.linalg.eigvalsh(r.information).min() > 0
+    # the same alignment, but a pair farther apart than a revisit (max_loop_m): rejected
+    far = icp_edge(src, tgt, np.eye(4), LoopConfig(max_loop_m=0.05))
+    assert far.rejected and "not a revisit" in far.rejected
     # a far-off cloud: no correspondences, rejected
     bad = icp_edge(src + 10.0, tgt, np.eye(4), cfg)
     assert bad.rejected is not None

@@ -80,6 +80,9 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
         reason = f"ICP fitness {res.fitness:.3f} < {cfg.min_fitness}"
     elif res.inlier_rmse > cfg.max_rmse:
         reason = f"ICP RMSE {res.inlier_rmse:.4f} > {cfg.max_rmse}"
+    elif np.linalg.norm(T[:3, 3]) > cfg.max_loop_m or float(rotation_angle_deg(T[:3, :3])) > cfg.max_loop_deg:
+        reason = (f"aligned pair {np.linalg.norm(T[:3, 3]):.2f} m / {float(rotation_angle_deg(T[:3, :3])):.1f} deg "
+                  f"apart, beyond {cfg.max_loop_m} m / {cfg.max_loop_deg} deg: not a revisit")
     elif dt > cfg.max_correction_m or dr > cfg.max_correction_deg:
         reason = f"ICP correction {dt:.3f} m / {dr:.1f} deg beyond {cfg.max_correction_m} m / {cfg.max_correction_deg} deg"
     elif dt < cfg.min_correction_m and dr < cfg.min_correction_deg:

@@ -45,6 +45,9 @@ class LoopConfig:
             already consistent with the place frame) is not closed: the map was built at the current poses,
             and moving keyframes by less than the tracking noise only makes the map disagree with them
             (measured: repeated centimetre corrections on the synthetic room broke tracking later).
+        max_loop_m, max_loop_deg: ICP acceptance: the aligned query must lie within this distance and angle
+            of the place frame (the loop definition of the SLC2-SLAM protocol, 1 m / 35 deg, applied to the
+            *estimated* relative pose; farther pairs can overlap, but are not revisits).
         odom_sigma_t, odom_sigma_r: odometry-edge standard deviations (m, rad) of the pose graph. Their ratio
             (4 m) is the lever arm beyond which the graph explains drift by turning rather than shifting.
         loop_sigma: per-point standard deviation (m) turning the ICP information into the loop edge's.
@@ -83,6 +86,8 @@ class LoopConfig:
     max_correction_m: float = 0.5
     max_correction_deg: float = 15.0
     min_correction_m: float = 0.03
+    max_loop_m: float = 1.0
+    max_loop_deg: float = 35.0
     min_correction_deg: float = 1.5
     odom_sigma_t: float = 0.02
     odom_sigma_r: float = 0.005

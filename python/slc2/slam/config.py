@@ -214,6 +214,8 @@ _RANGES = {
                  "shortlist", "icp_iters")},
     **{f"loop.{k}": (lambda v: v >= 0, ">= 0") for k in ("min_per_region", "exclude_recent", "ba_iters", "cooldown")},
     "loop.max_correction_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
+    "loop.max_loop_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
+    "loop.max_loop_m": (lambda v: v > 0, "> 0"),
     "loop.max_distance": (lambda v: 0 < v <= 2, "in (0, 2] (unit descriptors)"),
     "loop.semantics_source": (lambda v: v in ("auto", "rendered", "input", "geometric", "random"),
                               "auto, rendered, input, geometric or random"),
