@@ -84,6 +84,18 @@ def _cfg(tmp_path, extra=None):
 
 
 def test_slam_with_loops_never_reads_ground_truth(loopseq):
+    import torch
+
+    # The SLAM class does not apply the preset's `threads` (run_slam does): one thread, as the cpu preset.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _run_guarded(loopseq)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_guarded(loopseq):
     ds = open_dataset(loopseq, max_frames=40)  # queries at frames 30 and 35 find place frame 0
     slam = SLAM(SLAMView(_NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": {"semantics_source": "geometric"}}),
                 seed=0)
