@@ -3,8 +3,9 @@
 Folder contents (every file written under a temp name, then renamed, so an interrupted run leaves complete
 files only): ``config.yaml`` (resolved configuration), ``checkpoint.pt`` (every ``checkpoint_every`` frames
 and at the end; ``--resume`` continues from it), and at the end ``trajectory.txt`` (TUM), ``keyframes.txt``,
-``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json``, with ground truth
-``metrics.json``, and with ``--profile`` ``profile.json`` (:mod:`slc2.slam.profile`).
+``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json``, with loop closure ``loops.json``,
+``place_frames.txt`` and ``loops.png`` (``slam/loop_outputs.py``), with ground truth ``metrics.json``, and with
+``--profile`` ``profile.json`` (:mod:`slc2.slam.profile`).
 
 Ground truth is read only here, after the SLAM has finished, for ``metrics.json`` and the plot.
 """
@@ -29,13 +30,14 @@ from ..eval.trajectory import Trajectory, write_tum
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ConfigError, SLAMConfig, config_to_dict, load_config
 from .frames import FrameError, SLAMView
+from .loop_outputs import LOOP_OUTPUTS, write_loop_outputs
 from .profile import OpProfiler
 from .system import SLAM
 
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "load_run", "RunError"]
 
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
-           "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html", "profile.json")
+           "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html", "profile.json") + LOOP_OUTPUTS
 
 
 class RunError(ValueError):
@@ -69,6 +71,7 @@ class RunOptions:
             methods, e.g. :class:`slc2.viewer.RerunStream`; its ``report()`` dict goes into run.json
             ``viewer``. The SLAM does not depend on it.
         views: keyframes rendered against their input into ``views.npz`` (0: none).
+        loop: loop closure (False: ``--no-loop``, i.e. ``loop.enabled: false``).
     """
 
     dataset: str
@@ -90,6 +93,7 @@ class RunOptions:
     command: list[str] | None = None
     observer: object | None = None
     views: int = 4
+    loop: bool = True
 
 
 class Progress:
@@ -304,6 +308,10 @@ def run_slam(opts: RunOptions) -> dict:
         opts.skip_bad_frames, opts.preset = bool(meta["skip_bad_frames"]), meta["preset"]
     else:
         cfg = load_config(opts.preset, opts.config)
+        if not opts.loop:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, enabled=False))
     threads = opts.threads or cfg.threads
     if threads:
         torch.set_num_threads(int(threads))
@@ -374,6 +382,9 @@ def run_slam(opts: RunOptions) -> dict:
         _plot_plain(out / "trajectory.png", poses)
     else:
         atomic_write(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    t = time.perf_counter()
+    loops = write_loop_outputs(out, slam, ds, ids, poses)  # loops.json, place_frames.txt, loops.png
+    phases["loop_outputs"] = time.perf_counter() - t
     if opts.views:
         from .views import keyframe_views, save_views
 
@@ -418,12 +429,15 @@ def run_slam(opts: RunOptions) -> dict:
         "kind": opts.kind,
         "start_frame": int(opts.frames[0]),
     }
+    if loops is not None:
+        report.update({"loops_detected": loops["loops_detected"], "loops_accepted": loops["loops_accepted"],
+                       "loops": loops})
     if opts.observer is not None and hasattr(opts.observer, "report"):
         report["viewer"] = opts.observer.report(wall)
     if metrics is not None:
         report["metrics"] = metrics
     if profiler is not None:
-        run_phases = {k: v for k, v in phases.items() if k not in ("eval", "views")}
+        run_phases = {k: v for k, v in phases.items() if k not in ("eval", "views", "loop_outputs")}
         prof = profiler.report(run_phases, len(ids), wall + phases.get("mesh", 0.0))
         atomic_write(out / "profile.json", json.dumps(prof, indent=2) + "\n")
         log(_profile_table(prof), opts.quiet)
