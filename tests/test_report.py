@@ -38,8 +38,9 @@ def run_dir(tmp_path_factory):
     cfg = base / "fast.yaml"
     cfg.write_text(yaml.safe_dump(FAST))
     out = base / "run"
+    # Without loop closure: the page's loop section is tested on its own below (with a loops.json written).
     run_slam(RunOptions(dataset=str(seq), out=str(out), config=str(cfg), quiet=True, align_first_gt=True,
-                        command=["slc2", "run", str(seq), "--out", str(out)]))
+                        loop=False, command=["slc2", "run", str(seq), "--out", str(out), "--no-loop"]))
     return out
 
 

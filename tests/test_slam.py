@@ -64,7 +64,8 @@ def test_tracking_recovers_a_perturbed_pose(seq):
     assert t0 > 0.025 and r0 > 1.0
     for p in slam.field.parameters():
         p.grad = None
-    tcfg = load_config("cpu", overrides={"tracking": {"iters": 60, "extra_iters": 0, "rays": 512}}).tracking
+    tcfg = load_config("cpu", overrides={"tracking": {"iters": 60, "extra_iters": 0, "rays": 512,
+                                                      "converge_tol": 0.0}}).tracking
     res = track_frame(slam.field, ft, start, tcfg, cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, slam.gen)
     t1, r1 = _pose_error(true.double().numpy(), res.c2w.double().numpy())
     assert t1 < 0.01 and r1 < 0.5, (t1, r1)

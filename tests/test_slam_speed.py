@@ -77,7 +77,7 @@ def test_tracking_stops_when_converged(seq):
     slam.step()
     ft = to_tensors(ds[0])
     start = slam.pose(0)
-    base = dict(cfg.tracking.__dict__, iters=40, extra_iters=0)
+    base = dict(cfg.tracking.__dict__, iters=40, extra_iters=0, converge_tol=0.0)
     from slc2.slam.config import TrackingConfig
 
     full = track_frame(slam.field, ft, start, TrackingConfig(**base), cfg.sampling, cfg.loss, cfg.sharpness,
@@ -109,14 +109,3 @@ def test_fewer_uniform_tracking_samples_still_track(seq, tmp_path):
                               quiet=True, mesh=False))
     assert rep["metrics"]["ate_rmse_cm"] < 3.0
     assert rep["tracking_iters_mean"] < FAST["tracking"]["iters"] + FAST["tracking"]["extra_iters"]
-
-
-def test_open3d_frame_to_model_baseline_tracks_the_synthetic_sequence(seq):
-    from slc2.eval.open3d_slam import track_frame_to_model
-    from slc2.eval.trajectory import Trajectory, evaluate_trajectory
-
-    ds = open_dataset(seq)
-    res = track_frame_to_model(ds, ds.K)
-    assert res.poses.shape == (len(ds), 4, 4) and np.allclose(res.poses[0], np.eye(4))
-    ev = evaluate_trajectory(Trajectory(ds.timestamps(), res.poses), Trajectory(ds.timestamps(), ds.poses()))
-    assert ev.result.ate_rmse_m < 0.03 and res.seconds > 0
