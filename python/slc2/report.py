@@ -258,11 +258,13 @@ def semantic_miou(views: dict[str, np.ndarray]) -> float | None:
     """Mean IoU (%) over the classes in the input labels of all views, or None without labels."""
     if "labels_input" not in views:
         return None
-    li, lo = views["labels_input"].ravel(), views["labels_render"].ravel()
-    known = li >= 0
-    li, lo = li[known], lo[known]
-    ious = [float(((li == c) & (lo == c)).sum() / max(((li == c) | (lo == c)).sum(), 1)) for c in np.unique(li)]
-    return 100 * float(np.mean(ious)) if ious else None
+    from .eval.semantics import confusion_matrix, scores_from_confusion
+
+    li, lo = views["labels_input"], views["labels_render"]
+    n = int(max(li.max(initial=-1), lo.max(initial=-1))) + 1
+    if n <= 0 or not (li >= 0).any():
+        return None
+    return 100 * scores_from_confusion(confusion_matrix(lo, li, n), []).miou
 
 
 def _views_html(views: dict[str, np.ndarray]) -> str:

@@ -79,7 +79,7 @@ def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) 
     Raises:
         ValueError: the dataset has no masks, or the run's map has no SemNet.
     """
-    from ..slam.views import render_view
+    from ..slam.views import render_keyframe
 
     names = list(dataset.info.class_names)
     if not names:
@@ -88,16 +88,12 @@ def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) 
         raise ValueError("the run's map has no SemNet (it was made without semantic masks)")
     n = max(len(names), slam.field.cfg.n_classes)
     cm = np.zeros((n, n + 1), np.int64)
-    cfg = slam.cfg
     keys = list(range(0, len(slam.kf_frames), max(1, int(every))))
     for k in keys:
         frame = dataset[slam.kf_frames[k]]
         if frame.semantics is None:
             continue
-        depth = np.asarray(frame.depth, np.float32)
-        depth = np.where(depth > cfg.sampling.far, np.float32(0), depth)
-        r = render_view(slam.field, slam.K, slam.kf_poses[k], depth, cfg.sampling, cfg.sharpness, cfg.truncation,
-                        max_width=max_width)
+        _, r = render_keyframe(slam, k, frame, max_width)
         gt = np.asarray(frame.semantics)[np.ix_(r["rows"], r["cols"])]
         cm += confusion_matrix(r["labels"], gt, n)
     return scores_from_confusion(cm, names, views=len(keys))

@@ -72,6 +72,16 @@ def pick_keyframes(n_keyframes: int, count: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_keyframes - 1, min(count, n_keyframes))})
 
 
+def render_keyframe(slam, k: int, frame, max_width: int = 160) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Keyframe ``k`` of a run rendered at its estimated pose, guided by ``frame``'s depth (depth beyond
+    ``sampling.far`` counts as invalid, as the SLAM saw it); returns ``(that depth, render_view's dict)``."""
+    cfg = slam.cfg
+    depth = np.asarray(frame.depth, np.float32)
+    depth = np.where(depth > cfg.sampling.far, np.float32(0), depth)
+    return depth, render_view(slam.field, slam.K, slam.kf_poses[k], depth, cfg.sampling, cfg.sharpness,
+                              cfg.truncation, max_width=max_width)
+
+
 def keyframe_views(slam, count: int = 4, max_width: int = 160) -> dict[str, np.ndarray]:
     """Input and rendered colour, depth and (with masks) semantics at ``count`` keyframes of a finished run.
 
@@ -79,16 +89,12 @@ def keyframe_views(slam, count: int = 4, max_width: int = 160) -> dict[str, np.n
     ``rgb_input``/``rgb_render`` uint8, ``depth_input``/``depth_render`` float32 metres (input 0 = invalid)
     and, where both exist, ``labels_input``/``labels_render`` int16 (-1 unknown).
     """
-    cfg = slam.cfg
     keys = pick_keyframes(len(slam.kf_frames), count)
     rows: dict[str, list] = {}
     for k in keys:
         d = slam.kf_frames[k]
         frame = slam.view[d]
-        depth = np.asarray(frame.depth, np.float32)
-        depth = np.where(depth > cfg.sampling.far, np.float32(0), depth)
-        r = render_view(slam.field, slam.K, slam.kf_poses[k], depth, cfg.sampling, cfg.sharpness, cfg.truncation,
-                        max_width=max_width)
+        depth, r = render_keyframe(slam, k, frame, max_width)
         sel = np.ix_(r["rows"], r["cols"])
         got = {"frames": np.int64(d), "rgb_input": np.asarray(frame.rgb)[sel], "rgb_render": r["rgb"],
                "depth_input": depth[sel], "depth_render": r["depth"]}
