@@ -24,7 +24,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args):
-    env = {"PYTHONPATH": str(ROOT / "python"), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"}
+    import slc2
+
+    # The slc2 this process imports (the installed package in CI, with its native module; a source tree with
+    # SLC2_NATIVE_DIR when developing), so the child prints no "native module unavailable" warning.
+    pkg_parent = os.path.dirname(os.path.dirname(os.path.abspath(slc2.__file__)))
+    env = {"PYTHONPATH": pkg_parent, "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"}
     env.update({k: v for k, v in os.environ.items() if k.startswith("SLC2_")})
     return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=env)
 
