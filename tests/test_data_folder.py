@@ -20,7 +20,6 @@ from slc2.data.folder import write_folder
 from slc2.data.synth import SynthConfig, synthesize
 from test_data_tum import make_tum
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args):
