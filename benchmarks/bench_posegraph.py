@@ -12,7 +12,9 @@ Levenberg-Marquardt (default parameters, at most 100 iterations, the factors of 
 fixed by a prior of sigma 1e-6) against the default backend on the same graphs, the two run alternately
 (back to back, so both see the same machine load), median of the repeats. GTSAM's time is that of building
 its optimiser and ``optimize()``; slc2's that of ``optimize`` (validation included). Both solutions are scored
-under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's own.
+under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's own. slc2 uses its default
+(chordal) start; ``slc2_no_init`` is the same solve from the file's poses, in the same alternation. Both GTSAM
+and slc2 receive the file's poses.
 
     python benchmarks/bench_posegraph.py [--quick] [--json PATH] [--data DIR] [--no-gtsam | --only-gtsam]
                                          [--gtsam-graphs A,B] [--initial-radius R]
@@ -31,12 +33,14 @@ under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's ow
                  "vs_gtsam": {graph: {"slc2_s", "gtsam_s", "slc2_cost", "gtsam_cost", "speedup",
                                       "slc2_iterations", "gtsam_iterations", "slc2_termination",
                                       "gtsam_error", "slc2_s_all", "gtsam_s_all", "slc2_cpu_s",
-                                      "gtsam_cpu_s"}}}}
+                                      "gtsam_cpu_s", "slc2_initialization",
+                                      "slc2_no_init": {"seconds", "cost", "iterations"}}}}}
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import os
@@ -137,7 +141,10 @@ def vs_gtsam(data: Path, reps: int, opts: SolverOptions, graphs=GTSAM_GRAPHS) ->
     for gname in graphs:
         graph = PoseGraph.from_g2o(data / f"{gname}.g2o")
         factors, values = gtsam_problem(gtsam, data / f"{gname}.g2o", graph)
-        gt_s, sl_s, gt_cpu, sl_cpu = [], [], [], []
+        gt_s, sl_s, gt_cpu, sl_cpu, raw_s = [], [], [], [], []
+        # The same solve started from the file's poses (initialization "none"): the chordal start's lever,
+        # measured in the same alternation.
+        raw_opts = dataclasses.replace(opts, initialization="none")
         for _ in range(reps):
             c0 = time.process_time()
             t, result, gt_iters = run_gtsam(gtsam, factors, values)
@@ -147,6 +154,8 @@ def vs_gtsam(data: Path, reps: int, opts: SolverOptions, graphs=GTSAM_GRAPHS) ->
             res = optimize(graph, options=opts)
             sl_cpu.append(time.process_time() - c0)
             sl_s.append(res.seconds)
+            raw = optimize(graph, options=raw_opts)
+            raw_s.append(raw.seconds)
         gt_cost = graph.cost(gtsam_poses(graph, result))
         entry = {
             "slc2_s": statistics.median(sl_s), "gtsam_s": statistics.median(gt_s),
@@ -157,10 +166,14 @@ def vs_gtsam(data: Path, reps: int, opts: SolverOptions, graphs=GTSAM_GRAPHS) ->
             "slc2_s_all": sl_s, "gtsam_s_all": gt_s,
             # CPU time of the process: less disturbed than wall time when other jobs share the cores.
             "slc2_cpu_s": statistics.median(sl_cpu), "gtsam_cpu_s": statistics.median(gt_cpu),
+            "slc2_initialization": res.initialization,
+            "slc2_no_init": {"seconds": statistics.median(raw_s), "cost": raw.final_cost,
+                             "iterations": raw.iterations, "initialization": raw.initialization},
         }
         log(f"vs gtsam {gname:15s} slc2 {entry['slc2_s']:7.3f} s (cpu {entry['slc2_cpu_s']:.3f}) {res.iterations:3d} it "
             f"cost {res.final_cost:.10g} | gtsam {entry['gtsam_s']:7.3f} s (cpu {entry['gtsam_cpu_s']:.3f}) "
-            f"{gt_iters:3d} it cost {gt_cost:.10g}")
+            f"{gt_iters:3d} it cost {gt_cost:.10g} | slc2 from the file's poses {entry['slc2_no_init']['seconds']:.3f} s "
+            f"{raw.iterations} it cost {raw.final_cost:.10g}")
         out[gname] = entry
     return out
 

@@ -47,7 +47,8 @@ posegraph::SolveOptions make_options(int max_iterations, int num_threads, const 
                                      const std::string& sparse_library, double function_tolerance,
                                      double gradient_tolerance, double parameter_tolerance,
                                      const std::string& strategy, double initial_trust_region_radius,
-                                     bool use_postordering, bool extrapolated_stop, bool verbose) {
+                                     bool use_postordering, bool extrapolated_stop, bool verbose,
+                                     const std::string& initialization) {
   posegraph::SolveOptions o;
   o.max_iterations = max_iterations;
   o.num_threads = num_threads;
@@ -63,6 +64,7 @@ posegraph::SolveOptions make_options(int max_iterations, int num_threads, const 
   o.use_postordering = use_postordering;
   o.extrapolated_stop = extrapolated_stop;
   o.verbose = verbose;
+  o.initialization = initialization;
   return o;
 }
 
@@ -79,14 +81,14 @@ void bind_posegraph(py::module_& m) {
          double robust_scale, const std::string& jacobian, const std::string& sparse_library,
          double function_tolerance, double gradient_tolerance, double parameter_tolerance,
          const std::string& strategy, double initial_trust_region_radius, bool use_postordering,
-         bool extrapolated_stop, bool verbose) {
+         bool extrapolated_stop, bool verbose, const std::string& initialization) {
         check_shape(fixed, "fixed", {-1});
         GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
         const posegraph::GraphView g = ga.view(poses);
         const auto opt = make_options(max_iterations, num_threads, robust, robust_scale, jacobian, sparse_library,
                                       function_tolerance, gradient_tolerance, parameter_tolerance, strategy,
                                       initial_trust_region_radius, use_postordering, extrapolated_stop,
-                                      verbose);
+                                      verbose, initialization);
         carray<double> out({poses.shape(0), poses.shape(1)});
         std::copy(poses.data(), poses.data() + poses.size(), out.mutable_data());
         posegraph::SolveSummary s;
@@ -103,6 +105,7 @@ void bind_posegraph(py::module_& m) {
         d["linear_solver_seconds"] = s.linear_solver_seconds;
         d["jacobian_seconds"] = s.jacobian_seconds;
         d["preprocessor_seconds"] = s.preprocessor_seconds;
+        d["initialization_seconds"] = s.initialization_seconds;
         d["termination"] = s.termination;
         d["message"] = s.message;
         d["usable"] = s.usable;
@@ -116,11 +119,33 @@ void bind_posegraph(py::module_& m) {
       py::arg("gradient_tolerance") = 1e-10, py::arg("parameter_tolerance") = 1e-8,
       py::arg("strategy") = "levenberg_marquardt", py::arg("initial_trust_region_radius") = 1e4,
       py::arg("use_postordering") = true, py::arg("extrapolated_stop") = true, py::arg("verbose") = false,
+      py::arg("initialization") = "none",
       "Trust-region solve of an SE(3) or SE(2) pose graph with Ceres (sparse normal Cholesky).\n\n"
       "poses [N,7] (t, quat xyzw) or [N,3] (x, y, theta), edge_i/edge_j [M] int64, measurements [M,7] / [M,3],\n"
       "information [M,6,6] / [M,3,3],\n"
       "kinds [M] int8 (0 odometry, 1 loop; the robust loss applies to loops), fixed [F] int64.\n"
       "Returns (optimised poses [N,7], summary dict). Cost = 0.5 * sum rho(|U e|^2), Omega = U^T U.");
+
+  m.def(
+      "posegraph_chordal_init",
+      [](const carray<double>& poses, const carray<int64_t>& edge_i, const carray<int64_t>& edge_j,
+         const carray<double>& measurements, const carray<double>& information, const carray<int8_t>& kinds,
+         const carray<int64_t>& fixed) {
+        check_shape(fixed, "fixed", {-1});
+        GraphArrays ga{edge_i, edge_j, measurements, information, kinds};
+        const posegraph::GraphView g = ga.view(poses);
+        carray<double> out({poses.shape(0), poses.shape(1)});
+        std::copy(poses.data(), poses.data() + poses.size(), out.mutable_data());
+        {
+          py::gil_scoped_release nogil;
+          posegraph::chordal_initialize(g, out.mutable_data(), fixed.data(), fixed.shape(0));
+        }
+        return out;
+      },
+      py::arg("poses"), py::arg("edge_i"), py::arg("edge_j"), py::arg("measurements"), py::arg("information"),
+      py::arg("kinds"), py::arg("fixed"),
+      "Chordal initialisation (rotations, then translations, by sparse linear least squares) of the free\n"
+      "nodes; the fixed ones keep their poses. Arrays as posegraph_solve; returns poses [N,7] / [N,3].");
 
   m.def(
       "posegraph_evaluate",

@@ -44,6 +44,9 @@ struct SolveOptions {
   // stops earlier than the tolerance asks; it saves that confirming solve.
   bool extrapolated_stop = true;
   bool verbose = false;  // Ceres' per-iteration log and glog messages on stderr (silent otherwise)
+  // "chordal": replace the free nodes' poses by chordal_initialize() before the trust-region solve;
+  // "none": start from the given poses.
+  std::string initialization = "none";
 };
 
 struct SolveSummary {
@@ -55,6 +58,7 @@ struct SolveSummary {
   double linear_solver_seconds = 0.0;  // of which: sparse Cholesky (incl. forming J^T J)
   double jacobian_seconds = 0.0;       // of which: residual + Jacobian evaluation
   double preprocessor_seconds = 0.0;   // of which: ordering, symbolic analysis
+  double initialization_seconds = 0.0; // chordal initialisation (before, and not part of, Ceres' total)
   std::string termination;     // CONVERGENCE | NO_CONVERGENCE | FAILURE | ...
   std::string message;
   bool usable = false;         // Ceres' IsSolutionUsable()
@@ -81,6 +85,11 @@ inline int residual_size(const GraphView& g) { return g.planar ? 3 : 6; }
 // Throws std::invalid_argument on bad indices / non-SPD information / unknown options.
 SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int64_t num_fixed,
                    const SolveOptions& opt);
+
+// Chordal initialisation (posegraph_init.cpp): the free nodes' poses ([N, 7] / [N, 3], in place) from two
+// sparse linear least-squares solves, rotations then translations; the fixed nodes' poses are read, kept.
+// The graph must be connected to the fixed nodes (the Python wrapper checks it).
+void chordal_initialize(const GraphView& g, double* poses, const int64_t* fixed, int64_t num_fixed);
 
 // Cost (0.5 * sum rho(|r|^2)) at `poses` and the whitened residuals r ([M, 6] / [M, 3], may be null).
 double evaluate(const GraphView& g, const double* poses, const SolveOptions& opt, double* residuals);

@@ -8,6 +8,7 @@
 #include <Eigen/Core>
 #include <Eigen/Geometry>
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <memory>
 #include <mutex>
@@ -318,6 +319,16 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   }
 
   configure_logging(opt.verbose);
+  double input_cost = 0.0, init_seconds = 0.0;
+  if (opt.initialization == "chordal") {
+    // Ceres reads the parameter blocks when Solve starts: initialising them in place now is enough.
+    b.problem->Evaluate(ceres::Problem::EvaluateOptions(), &input_cost, nullptr, nullptr, nullptr);
+    const auto t0 = std::chrono::steady_clock::now();
+    chordal_initialize(g, poses, fixed, num_fixed);
+    init_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  } else if (opt.initialization != "none") {
+    throw std::invalid_argument(bad("unknown initialization '" + opt.initialization + "' (none, chordal)"));
+  }
   ceres::Solver::Options so;
   so.minimizer_type = ceres::TRUST_REGION;
   if (opt.strategy == "levenberg_marquardt") {
@@ -362,7 +373,8 @@ SolveSummary solve(const GraphView& g, double* poses, const int64_t* fixed, int6
   ceres::Solve(so, b.problem.get(), &sum);
 
   SolveSummary out;
-  out.initial_cost = sum.initial_cost;
+  out.initial_cost = opt.initialization == "chordal" ? input_cost : sum.initial_cost;
+  out.initialization_seconds = init_seconds;
   out.final_cost = sum.final_cost;
   // Ceres reports -1 steps when it has nothing to optimise (no edges, or every node fixed).
   out.successful_steps = std::max(0, sum.num_successful_steps);

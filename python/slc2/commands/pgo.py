@@ -26,6 +26,11 @@ def register(sub) -> None:
     p.add_argument("--initial-radius", type=float, default=None, metavar="R",
                    help="initial trust-region radius (default 1e11, near Gauss-Newton; 1e4, Ceres' own default, "
                         "is safer from a poor initial guess)")
+    p.add_argument("--init", choices=["auto", "chordal", "none"], default="auto",
+                   help="start of the solve: chordal (rotations, then translations, by linear least squares; "
+                        "fewer iterations and often a lower minimum from a drifted odometry start), none (the "
+                        "file's poses), auto (default: chordal unless --robust is set and the graph has loop "
+                        "edges)")
     p.add_argument("--pypose-max-memory-mb", type=float, default=None, metavar="MB",
                    help="refuse --backend pypose when its dense Jacobian needs more (default 2048)")
     p.add_argument("--verbose", action="store_true",
@@ -36,7 +41,7 @@ def register(sub) -> None:
 def _options(args):
     from ..ops.posegraph import SolverOptions
 
-    opts = SolverOptions(verbose=args.verbose)
+    opts = SolverOptions(verbose=args.verbose, initialization=args.init)
     if args.initial_radius is not None:
         if not (math.isfinite(args.initial_radius) and args.initial_radius > 0):
             raise ValueError(f"--initial-radius must be finite and > 0, got {args.initial_radius}")
@@ -91,6 +96,7 @@ def run(args) -> int:
         "initial_cost": result.initial_cost,
         "final_cost": result.final_cost,
         "iterations": result.iterations,
+        "initialization": result.initialization,
         "seconds": result.seconds,
         "termination": result.termination,
         "message": result.message,
@@ -102,7 +108,8 @@ def run(args) -> int:
     else:
         print(
             f"{args.input}: {out['nodes']} nodes, {out['edges']} edges ({out['dimension']}-D); {out['backend']}: "
-            f"cost {out['initial_cost']:.6g} -> {out['final_cost']:.6g} in {out['iterations']} iterations, "
+            f"cost {out['initial_cost']:.6g} -> {out['final_cost']:.6g} in {out['iterations']} iterations "
+            f"({out['initialization']} start), "
             f"{out['seconds']:.3f} s ({out['termination']}: {out['message']})"
         )
         if repaired:

@@ -87,7 +87,11 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
-    """Angle (degrees) of rotations ``[..., 3, 3]``, from the trace, clipped for round-off."""
+    """Angle (degrees) of rotations ``[..., 3, 3]``: ``atan2(sin, cos)`` with ``cos = (tr R - 1) / 2`` and
+    ``sin = |vee(R - R^T)| / 2``. Unlike ``arccos`` of the trace alone it stays accurate for small angles and
+    for matrices slightly off SO(3) (float32 poses, 7-Scenes' printed ground truth), where a trace above 3
+    would be clipped and a 1-degree rotation read as 0."""
     r = np.asarray(r, dtype=np.float64)
     c = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    v = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    return np.degrees(np.arctan2(np.linalg.norm(v, axis=-1) / 2.0, c))

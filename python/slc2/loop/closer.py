@@ -121,7 +121,7 @@ def close_loop(nodes: np.ndarray, loop: IcpResult, cfg: LoopConfig) -> LoopSolve
     loop information the ICP's (per correspondence) over ``loop_sigma^2`` and the correspondence count, i.e.
     the loop's translation is known to about ``loop_sigma`` whatever the cloud size.
     """
-    from ..ops.posegraph import PoseGraph, optimize
+    from ..ops.posegraph import PoseGraph, SolverOptions, optimize
 
     nodes = _orthonormal(nodes)
     n = len(nodes)
@@ -137,7 +137,10 @@ def close_loop(nodes: np.ndarray, loop: IcpResult, cfg: LoopConfig) -> LoopSolve
     g = PoseGraph.from_edges(nodes, edges, _orthonormal(np.stack(meas)), info, kinds, fixed=(0,))
     backend = None if cfg.backend == "auto" else cfg.backend
     t0 = time.perf_counter()
-    r = optimize(g, backend=backend, robust=cfg.robust, robust_scale=cfg.robust_scale)
+    # From the tracked estimate, not a chordal start: the chain is short and already consistent, and a linear
+    # solve could not down-weight the one edge that may be wrong (the loop).
+    r = optimize(g, backend=backend, robust=cfg.robust, robust_scale=cfg.robust_scale,
+                 options=SolverOptions(initialization="none"))
     return LoopSolve(r.c2w(), float(r.initial_cost), float(r.final_cost), time.perf_counter() - t0,
                      int(r.iterations))
 

@@ -437,6 +437,13 @@ class SolverOptions:
             the last two (``d_k^2 / d_(k-1)``), is below ``function_tolerance * cost``. Ceres' own test needs a
             candidate step it then discards, one linear solve per run (sphere2500: 7 solves instead of 6, at
             the same final cost; see ``csrc/posegraph/posegraph.h``). The torch backend tests accepted steps.
+        initialization: start of the solve. ``"chordal"``: the free nodes' poses are replaced by the chordal
+            estimate (rotations, then translations, by sparse linear least squares; ``slc2.ops.posegraph_init``)
+            before Levenberg-Marquardt, which then needs fewer iterations and often reaches a lower minimum
+            (sphere2500 6 -> 3 iterations; MIT and torus3D far lower costs; benchmarks/RESULTS.md).
+            ``"none"``: start from the graph's poses. ``"auto"`` (default): chordal, except when a robust loss is
+            set and the graph has loop edges: a linear solve cannot down-weight a wrong loop edge, so such graphs
+            (the SLAM's loop closing) start from their current estimate.
         pypose_max_memory_mb: refuse the pypose backend when its dense Jacobian would need more.
         verbose: per-iteration progress and solver messages on stderr.
     """
@@ -450,6 +457,7 @@ class SolverOptions:
     strategy: str = "levenberg_marquardt"
     initial_trust_region_radius: float = 1e11
     extrapolated_stop: bool = True
+    initialization: str = "auto"
     pypose_max_memory_mb: float = 2048.0
     verbose: bool = False
 
@@ -460,7 +468,9 @@ class PoseGraphResult:
     ``iterations`` the trust-region steps taken (accepted or rejected), ``termination`` Ceres' kind of stop
     (``CONVERGENCE``, ``NO_CONVERGENCE`` at ``max_iters``, ``FAILURE``) and ``message`` its reason; ``seconds`` is
     the wall-clock time of :func:`optimize` (validation and set-up included), ``solver_seconds`` the
-    backend's own time (Ceres' ``total_time_in_seconds``; the LM loop for torch / pypose)."""
+    backend's own time (Ceres' ``total_time_in_seconds``; the LM loop for torch / pypose); ``initialization``
+    the start used (``"chordal"`` or ``"none"``, :attr:`SolverOptions.initialization`); ``initial_cost`` is
+    always the cost of the poses given."""
 
     poses: np.ndarray
     initial_cost: float
@@ -471,6 +481,7 @@ class PoseGraphResult:
     backend: str
     message: str = ""
     solver_seconds: float = 0.0
+    initialization: str = "none"
 
     @property
     def converged(self) -> bool:
@@ -489,6 +500,7 @@ class PoseGraphResult:
             "seconds": self.seconds,
             "termination": self.termination,
             "message": self.message,
+            "initialization": self.initialization,
         }
 
 
@@ -522,29 +534,57 @@ def optimize(
     if not (np.isfinite(opts.initial_trust_region_radius) and opts.initial_trust_region_radius > 0):
         raise ValueError(f"initial_trust_region_radius must be finite and > 0, got {opts.initial_trust_region_radius}")
     _check_robust(robust, robust_scale)
+    init = resolve_initialization(opts.initialization, graph, robust)
     fixed_t = graph.default_fixed() if fixed is None else tuple(int(f) for f in fixed)
     graph.validate(fixed_t)
     t0 = time.perf_counter()
     if name == "ceres":
-        res = _solve_ceres(graph, fixed_t, int(max_iters), robust, robust_scale, opts)
-    elif name == "torch":
-        res = _solve_torch(graph, fixed_t, int(max_iters), robust, robust_scale, opts)
+        res = _solve_ceres(graph, fixed_t, int(max_iters), robust, robust_scale, opts, init)
     else:
-        res = _solve_pypose(graph, fixed_t, int(max_iters), robust, robust_scale, opts)
+        start, cost0 = graph, None
+        if init == "chordal" and graph.num_edges:
+            from .posegraph_init import chordal_initialization
+
+            cost0 = graph.cost(robust=robust, robust_scale=robust_scale)
+            _check_finite_cost(name, "initial cost", cost0)
+            start = graph.with_poses(chordal_initialization(graph.poses, graph.edge_i, graph.edge_j,
+                                                            graph.measurements, graph.information,
+                                                            np.asarray(fixed_t, np.int64)))
+        solve = _solve_torch if name == "torch" else _solve_pypose
+        res = solve(start, fixed_t, int(max_iters), robust, robust_scale, opts)
+        if cost0 is not None:  # initial_cost is the cost of the poses given, in every backend
+            res.initial_cost = cost0
+    res.initialization = init
     res.solver_seconds = res.seconds
     res.seconds = time.perf_counter() - t0
     # An overflowing cost (huge information times a large error) leaves no usable solution: fail loudly
     # rather than hand back poses and a cost that is not valid JSON.
     for label, value in (("initial cost", res.initial_cost), ("final cost", res.final_cost)):
-        if not np.isfinite(value):
-            raise RuntimeError(f"{name} pose-graph solve failed: the {label} is {value} (overflow: information "
-                               f"entries or errors too large for float64)")
+        _check_finite_cost(name, label, value)
     if not np.all(np.isfinite(res.poses)):
         raise RuntimeError(f"{name} pose-graph solve failed: non-finite poses")
     return res
 
 
-def _solve_ceres(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGraphResult:
+def _check_finite_cost(backend: str, label: str, value: float) -> None:
+    if not np.isfinite(value):
+        raise RuntimeError(f"{backend} pose-graph solve failed: the {label} is {value} (overflow: information "
+                           f"entries or errors too large for float64)")
+
+
+INITIALIZATIONS = ("auto", "chordal", "none")
+
+
+def resolve_initialization(kind: str, graph: PoseGraph, robust: str | None) -> str:
+    """``"chordal"`` or ``"none"`` for :attr:`SolverOptions.initialization` ``kind`` on ``graph``."""
+    if kind not in INITIALIZATIONS:
+        raise ValueError(f"initialization must be one of {', '.join(INITIALIZATIONS)}, got {kind!r}")
+    if kind != "auto":
+        return kind
+    return "none" if robust and bool(np.any(graph.kinds == 1)) else "chordal"
+
+
+def _solve_ceres(graph, fixed, max_iters, robust, robust_scale, opts, init="none") -> PoseGraphResult:
     nat = _backend.native_module()
     threads = opts.threads or os.cpu_count() or 1
     poses, s = nat.posegraph_solve(
@@ -556,7 +596,7 @@ def _solve_ceres(graph, fixed, max_iters, robust, robust_scale, opts) -> PoseGra
         function_tolerance=opts.function_tolerance, gradient_tolerance=opts.gradient_tolerance,
         parameter_tolerance=opts.parameter_tolerance, strategy=opts.strategy,
         initial_trust_region_radius=float(opts.initial_trust_region_radius),
-        extrapolated_stop=bool(opts.extrapolated_stop), verbose=opts.verbose,
+        extrapolated_stop=bool(opts.extrapolated_stop), verbose=opts.verbose, initialization=init,
     )
     if not s["usable"]:
         # Ceres hands back its last iterate even on FAILURE; those poses must not reach a map or a file.

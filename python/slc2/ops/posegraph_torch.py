@@ -234,14 +234,16 @@ class _Normal:
         return np.bincount(self.dest, weights=data, minlength=self.nnz)
 
     def solve(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
-        """``H^-1 rhs`` for H given by ``values``; None where the factorisation fails (damp harder)."""
+        """``H^-1 rhs`` (``rhs [S]`` or ``[S, K]``) for H given by ``values``; None where the factorisation fails."""
         if self.dense:
             # torch, not numpy: numpy's OpenBLAS threads spin on a loaded machine (0.7 s for smallGrid3D);
             # torch's follow LMOptions.threads.
             lower, info = torch.linalg.cholesky_ex(torch.from_numpy(values.reshape(self.size, self.size)))
             if int(info) != 0:
                 return None
-            return torch.cholesky_solve(torch.from_numpy(rhs)[:, None], lower)[:, 0].numpy()
+            b = torch.from_numpy(rhs)
+            x = torch.cholesky_solve(b[:, None] if b.ndim == 1 else b, lower)
+            return (x[:, 0] if b.ndim == 1 else x).numpy()
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
 

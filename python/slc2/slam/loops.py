@@ -25,7 +25,7 @@ from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
 )
-from ..loop.sampling import geometric_labels
+from ..loop.sampling import dominant_azimuth, geometric_labels
 from .keyframes import KeyframeHierarchy
 
 __all__ = ["LoopClosure", "resolve_source"]
@@ -51,6 +51,7 @@ class LoopClosure:
         self.detect_ms: list[float] = []  # per query
         self.last_accept = -(10 ** 9)
         self.up: np.ndarray | None = None  # world "up" for the geometric labels: frame 0's camera -y
+        self.azimuth0 = 0.0  # the first keyframe's wall direction (geometric labels' quadrants)
 
     # ------------------------------------------------------------------ labels
     def _labels(self, slam, ft, pose: np.ndarray, source: str) -> np.ndarray:
@@ -60,7 +61,7 @@ class LoopClosure:
         if source == "input":
             return ft.labels.cpu().numpy()
         if source == "geometric":
-            return geometric_labels(depth, ft.rgb.cpu().numpy(), slam.view.K, pose, self.up)
+            return geometric_labels(depth, ft.rgb.cpu().numpy(), slam.view.K, pose, self.up, azimuth0=self.azimuth0)
         # rendered: SemNet at the back-projected depth under the estimated pose
         v = make_view(depth, slam.view.K, pose)
         lab = np.full(depth.shape, -1, np.int64)
@@ -82,6 +83,7 @@ class LoopClosure:
         pose = poses[kf]
         if self.up is None:
             self.up = -pose[:3, 1]
+            self.azimuth0 = dominant_azimuth(ft.depth.cpu().numpy(), K, pose, self.up)
         source = resolve_source(cfg, slam.field.sem is not None)
         depth = ft.depth.cpu().numpy()
         labels = self._labels(slam, ft, pose, source)
@@ -196,7 +198,7 @@ class LoopClosure:
     def state_dict(self) -> dict:
         return {"hier": self.hier.state_dict(), "db": self.db.state_dict(), "log": list(self.log),
                 "queries": self.queries, "detect_ms": list(self.detect_ms), "last_accept": self.last_accept,
-                "up": torch.as_tensor(self.up if self.up is not None else np.zeros(0))}
+                "up": torch.as_tensor(self.up if self.up is not None else np.zeros(0)), "azimuth0": self.azimuth0}
 
     def load_state_dict(self, s: dict) -> None:
         self.hier.load_state_dict(s["hier"])
@@ -204,3 +206,4 @@ class LoopClosure:
         self.log, self.queries, self.last_accept = list(s["log"]), int(s["queries"]), int(s["last_accept"])
         self.detect_ms = list(s["detect_ms"])
         self.up = s["up"].numpy() if s["up"].numel() else None
+        self.azimuth0 = float(s.get("azimuth0", 0.0))
