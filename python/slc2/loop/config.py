@@ -44,7 +44,11 @@ class LoopConfig:
         min_correction_m, min_correction_deg: an edge that moves the query less than both (its estimate is
             already consistent with the place frame) is not closed: the map was built at the current poses,
             and moving keyframes by less than the tracking noise only makes the map disagree with them
-            (measured: repeated centimetre corrections on the synthetic room broke tracking later).
+            (measured: repeated centimetre corrections on the synthetic room broke tracking later). The
+            gate also has to exceed the ICP edge's own error: on 7-Scenes (Kinect depth at 160x120) pairwise
+            ICP disagrees with the ground truth by 1-5 cm, as much as the tracking drift it would correct; at
+            3 cm / 1.5 deg 22 loops were closed and ATE rose 4.00 -> 4.90 cm, at 5 cm / 2.5 deg 5 loops and
+            4.08 cm (benchmarks/RESULTS.md, "Loop closure").
         max_loop_m, max_loop_deg: ICP acceptance: the aligned query must lie within this distance and angle
             of the place frame (the loop definition of the SLC2-SLAM protocol, 1 m / 35 deg, applied to the
             *estimated* relative pose; farther pairs can overlap, but are not revisits).
@@ -85,10 +89,10 @@ class LoopConfig:
     max_rmse: float = 0.025
     max_correction_m: float = 0.5
     max_correction_deg: float = 15.0
-    min_correction_m: float = 0.03
+    min_correction_m: float = 0.05
     max_loop_m: float = 1.0
     max_loop_deg: float = 35.0
-    min_correction_deg: float = 1.5
+    min_correction_deg: float = 2.5
     odom_sigma_t: float = 0.02
     odom_sigma_r: float = 0.005
     loop_sigma: float = 0.01
