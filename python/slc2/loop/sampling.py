@@ -137,7 +137,7 @@ def _normals(cam: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _world_geometry(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, smooth: int):
     """Valid mask, world normals (and their validity) and world points of a depth image; normals are taken
     on the depth averaged over ``smooth x smooth`` windows (Kinect depth is too noisy for 1-pixel differences:
-    on 7-Scenes the orientation class of true correspondences agreed 0.63-0.69 raw, 0.76-0.84 at 5 x 5)."""
+    on 7-Scenes the orientation class of true correspondences agreed 0.63-0.69 raw, 0.75-0.84 at 5 x 5)."""
     depth = np.asarray(depth, np.float64)
     ok = np.isfinite(depth) & (depth > 0)
     d0 = np.where(ok, depth, 0.0)
@@ -196,8 +196,9 @@ def geometric_labels(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, c2w: np.
     while the pose is roughly right.
 
     Colour is off by default: on 7-Scenes (Kinect auto-exposure) the palette class of true pixel
-    correspondences agreed only 0.49-0.79 between a frame and its revisit, and the combined label 0.34-0.59,
-    against 0.76-0.84 for orientation x height (benchmarks/RESULTS.md, "Loop closure on 7-Scenes").
+    correspondences agreed only 0.49-0.79 between a frame and its revisit, and the combined label 0.34-0.56,
+    against 0.74-0.83 for orientation x height (benchmarks/RESULTS.md, "7-Scenes RedKitchen with loop closure";
+    ``benchmarks/loop_diagnostics.py labels``).
 
     Args:
         depth: ``[H, W]`` metres (0 invalid). rgb: ``[H, W, 3]`` in [0, 1]. K: ``[3, 3]``.

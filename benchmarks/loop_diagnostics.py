@@ -1,0 +1,190 @@
+"""Why loop closure does or does not pay on a real sequence: the diagnostics behind benchmarks/RESULTS.md,
+"7-Scenes RedKitchen with loop closure" (issue 14). Ground truth is read here, after the runs, never by the SLAM.
+
+Three reports, each from finished ``slc2 run`` folders and the dataset:
+
+``labels``  agreement of the geometric loop labels (``slc2.loop.sampling.geometric_labels``) between a frame and
+            a revisit, on dense pixel correspondences under the run's estimated poses (per factor: the full label,
+            orientation) and on sampled points as the loop validation measures it.
+``icp``     accuracy of the pairwise point-to-plane ICP loop edge (``slc2.loop.closer.icp_edge``) against the
+            ground truth: relative-pose error of the run's estimate before, and of the ICP result after.
+``runs``    ATE, its aligned error per 100 frames, loops accepted and false loops (GT > 1 m or > 35 deg) of runs.
+
+Usage::
+
+    PYTHONPATH=python python benchmarks/loop_diagnostics.py labels DATASET RUN_DIR [--pairs 30-0,915-270]
+    PYTHONPATH=python python benchmarks/loop_diagnostics.py icp DATASET RUN_DIR [--pairs ...] [--scale 0.25]
+        [--voxels 0.08,0.04,0.02]
+    PYTHONPATH=python python benchmarks/loop_diagnostics.py runs DATASET RUN_DIR [RUN_DIR ...]
+
+``RUN_DIR`` for ``labels`` / ``icp`` should be a ``--no-loop`` run (its poses are the estimate a loop would
+correct). Frame indices are positions in the sequence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+PAIRS = "30-0,100-0,915-270,930-270"
+ICP_PAIRS = "40-0,55-0,75-0,95-0,110-0,125-0,140-0,165-115,180-115,700-185,745-185,935-290,955-290,970-290"
+
+
+def _trajectory(run: Path) -> np.ndarray:
+    """``[N, 4, 4]`` c2w of a run's trajectory.txt (TUM: t tx ty tz qx qy qz qw)."""
+    from slc2.geometry.se3 import pose_from_tq
+
+    t = np.loadtxt(run / "trajectory.txt")
+    return pose_from_tq(t[:, 1:4], t[:, 4:8])
+
+
+def _pairs(text: str) -> list[tuple[int, int]]:
+    return [tuple(int(x) for x in p.split("-")) for p in text.split(",") if p]
+
+
+def _rel_error(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    from slc2.geometry.se3 import rotation_angle_deg
+
+    d = np.linalg.inv(gt) @ est
+    return 100.0 * float(np.linalg.norm(d[:3, 3])), float(rotation_angle_deg(d[:3, :3]))
+
+
+def _correspond(fq, pq, fp, pp, tol=0.05):
+    """Pixels of ``fq`` whose back-projection under ``pq`` lands in ``fp`` (under ``pp``) at a consistent depth:
+    ``(mask [H, W], rows, cols)`` of the partner pixel."""
+    from slc2.geometry.camera import backproject_depth
+
+    cam = backproject_depth(fq.depth.astype(np.float64), fq.K)
+    c = (cam @ pq[:3, :3].T + pq[:3, 3] - pp[:3, 3]) @ pp[:3, :3]
+    z = c[..., 2]
+    zs = np.maximum(z, 1e-6)
+    u = np.round(fp.K[0, 0] * c[..., 0] / zs + fp.K[0, 2]).astype(int)
+    v = np.round(fp.K[1, 1] * c[..., 1] / zs + fp.K[1, 2]).astype(int)
+    h, w = fp.depth.shape
+    inb = (fq.depth > 0) & (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d = np.zeros_like(z)
+    d[inb] = fp.depth[v[inb], u[inb]]
+    return inb & (d > 0) & (np.abs(d - z) < tol), v, u
+
+
+def report_labels(args) -> None:
+    import torch
+
+    from slc2.data import open_dataset
+    from slc2.geometry.camera import backproject_depth
+    from slc2.loop.detector import semantic_agreement
+    from slc2.loop.sampling import dominant_azimuth, geometric_labels, stratified_sample
+
+    ds = open_dataset(args.dataset, scale=args.scale)
+    est = _trajectory(Path(args.run))
+    up = -est[0][:3, 1]  # as slc2.slam.loops: frame 0's camera -y
+    az0 = dominant_azimuth(ds[0].depth, ds[0].K, est[0], up)
+    variants = {"first session (colour, raw normals, x-aligned)": dict(colour=True, smooth=1, azimuth0=0.0),
+                "default (no colour, 5x5 normals, aligned)": dict(azimuth0=az0)}
+    for name, kw in variants.items():
+        print(name)
+        for q, p in _pairs(args.pairs):
+            fq, fp = ds[q], ds[p]
+            lq = geometric_labels(fq.depth, fq.rgb / 255.0, fq.K, est[q], up, **kw)
+            lp = geometric_labels(fp.depth, fp.rgb / 255.0, fp.K, est[p], up, **kw)
+            good, v, u = _correspond(fq, est[q], fp, est[p])
+            dense = float(np.mean(lq[good] == lp[v[good], u[good]]))
+            orient_div = 24 if kw.get("colour") else 4  # label = (orientation * 4 + band) [* 6 + colour]
+            orient = float(np.mean(lq[good] // orient_div == lp[v[good], u[good]] // orient_div))
+
+            def samples(f, lab, pose, seed):
+                uv = stratified_sample(lab, f.depth > 0, 1024, 16, seed)
+                cam = backproject_depth(f.depth.astype(np.float64), f.K)[uv[:, 1], uv[:, 0]]
+                return torch.from_numpy(cam @ pose[:3, :3].T + pose[:3, 3]), torch.from_numpy(lab[uv[:, 1], uv[:, 0]])
+
+            wq, sq = samples(fq, lq, est[q], q)
+            wp, sp = samples(fp, lp, est[p], p)
+            sem, n = semantic_agreement(wq, sq, wp, sp, 0.1)
+            print(f"  {q}-{p}: dense label {dense:.2f}, orientation {orient:.2f} ({int(good.sum())} pixels); "
+                  f"sampled agreement {sem:.2f} ({n} points)")
+
+
+
+def report_icp(args) -> None:
+    import dataclasses
+
+    from slc2.data import open_dataset
+    from slc2.geometry.camera import backproject_depth
+    from slc2.loop.closer import icp_edge
+    from slc2.loop.config import LoopConfig
+
+    ds = open_dataset(args.dataset, scale=args.scale)
+    gt = ds.poses()
+    est = _trajectory(Path(args.run))
+    cfg = LoopConfig()
+    if args.voxels:
+        cfg = dataclasses.replace(cfg, icp_voxels=tuple(float(v) for v in args.voxels.split(",")))
+
+    def cloud(i):
+        f = ds[i]
+        return backproject_depth(f.depth.astype(np.float64), f.K)[f.depth > 0]
+
+    print(f"scale {args.scale}, voxels {cfg.icp_voxels}")
+    for q, p in _pairs(args.pairs):
+        init = np.linalg.inv(est[p]) @ est[q]
+        rg = np.linalg.inv(gt[p]) @ gt[q]
+        r = icp_edge(cloud(q), cloud(p), init, cfg)
+        e0, a0 = _rel_error(init, rg)
+        e1, a1 = _rel_error(r.transform, rg)
+        print(f"  {q}-{p}: estimate {e0:.1f} cm {a0:.2f} deg -> ICP {e1:.1f} cm {a1:.2f} deg "
+              f"(fitness {r.fitness:.2f}, RMSE {100 * r.rmse:.2f} cm){'; ' + r.rejected if r.rejected else ''}")
+
+
+def report_runs(args) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_loop_closure import _false_loops
+
+    from slc2.data import open_dataset
+    from slc2.eval.trajectory import umeyama
+
+    gt = open_dataset(args.dataset).poses()
+    g = gt[:, :3, 3]
+    for run in args.runs:
+        run = Path(run)
+        rep = json.loads((run / "run.json").read_text())
+        est = _trajectory(run)[:, :3, 3]
+        r, t, _ = umeyama(est, g[: len(est)])
+        err = np.linalg.norm((r @ est.T).T + t - g[: len(est)], axis=1)
+        bins = " ".join(f"{100 * np.sqrt(np.mean(err[i:i + 100] ** 2)):.1f}" for i in range(0, len(err), 100))
+        line = f"{run}: ATE {rep['metrics']['ate_rmse_cm']:.2f} cm, per 100 frames {bins}; fps {rep['fps']:.2f}"
+        loops = run / "loops.json"
+        if loops.is_file():
+            L = json.loads(loops.read_text())
+            acc = [x for x in L["loops"] if x["accepted"]]
+            line += (f"; loops accepted {len(acc)}, false {_false_loops(L['loops'], gt)}; detection "
+                     f"{L['summary']['detect_ms_per_query']:.1f} ms/query")
+        print(line)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name, fn, pairs in (("labels", report_labels, PAIRS), ("icp", report_icp, ICP_PAIRS)):
+        p = sub.add_parser(name)
+        p.add_argument("dataset")
+        p.add_argument("run", help="a finished slc2 run folder (its trajectory.txt is the estimate)")
+        p.add_argument("--pairs", default=pairs, help=f"query-place frame pairs ({pairs})")
+        p.add_argument("--scale", type=float, default=0.25, help="image scale (0.25: the cpu preset's 160x120)")
+        if name == "icp":
+            p.add_argument("--voxels", default=None, help="ICP voxel sizes, m (default: LoopConfig's)")
+        p.set_defaults(func=fn)
+    p = sub.add_parser("runs")
+    p.add_argument("dataset")
+    p.add_argument("runs", nargs="+")
+    p.set_defaults(func=report_runs)
+    args = ap.parse_args(argv)
+    args.func(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
