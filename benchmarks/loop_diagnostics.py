@@ -35,10 +35,10 @@ ICP_PAIRS = "40-0,55-0,75-0,95-0,110-0,125-0,140-0,165-115,180-115,700-185,745-1
 
 
 def _trajectory(run: Path) -> np.ndarray:
-    """``[N, 4, 4]`` c2w of a run's trajectory.txt (TUM: t tx ty tz qx qy qz qw)."""
+    """``[N, 4, 4]`` c2w of a run's trajectory.txt, or of a TUM file itself (t tx ty tz qx qy qz qw)."""
     from slc2.geometry.se3 import pose_from_tq
 
-    t = np.loadtxt(run / "trajectory.txt")
+    t = np.loadtxt(run if run.is_file() else run / "trajectory.txt")
     return pose_from_tq(t[:, 1:4], t[:, 4:8])
 
 
@@ -124,11 +124,23 @@ def report_icp(args) -> None:
     if args.voxels:
         cfg = dataclasses.replace(cfg, icp_voxels=tuple(float(v) for v in args.voxels.split(",")))
 
-    def cloud(i):
+    def single(i):
         f = ds[i]
         return backproject_depth(f.depth.astype(np.float64), f.K)[f.depth > 0]
 
-    print(f"scale {args.scale}, voxels {cfg.icp_voxels}")
+    def cloud(i):
+        """Frame i's points, with --neighbors K: fused with keyframes i-5K .. i+5K (every 5th frame) under the
+        run's estimated poses, in frame i's camera coordinates (a local submap)."""
+        if not args.neighbors:
+            return single(i)
+        parts = []
+        for j in range(i - 5 * args.neighbors, i + 5 * args.neighbors + 1, 5):
+            if 0 <= j < len(est):
+                rel = np.linalg.inv(est[i]) @ est[j]
+                parts.append(single(j) @ rel[:3, :3].T + rel[:3, 3])
+        return np.concatenate(parts)
+
+    print(f"scale {args.scale}, voxels {cfg.icp_voxels}, neighbours {args.neighbors}")
     for q, p in _pairs(args.pairs):
         init = np.linalg.inv(est[p]) @ est[q]
         rg = np.linalg.inv(gt[p]) @ gt[q]
@@ -150,12 +162,13 @@ def report_runs(args) -> None:
     g = gt[:, :3, 3]
     for run in args.runs:
         run = Path(run)
-        rep = json.loads((run / "run.json").read_text())
         est = _trajectory(run)[:, :3, 3]
         r, t, _ = umeyama(est, g[: len(est)])
         err = np.linalg.norm((r @ est.T).T + t - g[: len(est)], axis=1)
         bins = " ".join(f"{100 * np.sqrt(np.mean(err[i:i + 100] ** 2)):.1f}" for i in range(0, len(err), 100))
-        line = f"{run}: ATE {rep['metrics']['ate_rmse_cm']:.2f} cm, per 100 frames {bins}; fps {rep['fps']:.2f}"
+        line = f"{run}: ATE {100 * np.sqrt(np.mean(err ** 2)):.2f} cm, per 100 frames {bins}"
+        if (run / "run.json").is_file():
+            line += f"; fps {json.loads((run / 'run.json').read_text())['fps']:.2f}"
         loops = run / "loops.json"
         if loops.is_file():
             L = json.loads(loops.read_text())
@@ -176,10 +189,12 @@ def main(argv=None) -> int:
         p.add_argument("--scale", type=float, default=0.25, help="image scale (0.25: the cpu preset's 160x120)")
         if name == "icp":
             p.add_argument("--voxels", default=None, help="ICP voxel sizes, m (default: LoopConfig's)")
+            p.add_argument("--neighbors", type=int, default=0,
+                           help="fuse each frame with K keyframes either side (every 5th frame) under the estimate")
         p.set_defaults(func=fn)
     p = sub.add_parser("runs")
     p.add_argument("dataset")
-    p.add_argument("runs", nargs="+")
+    p.add_argument("runs", nargs="+", help="slc2 run folders or TUM trajectory files (e.g. benchmarks/open3d_f2m.py --trajectory)")
     p.set_defaults(func=report_runs)
     args = ap.parse_args(argv)
     args.func(args)

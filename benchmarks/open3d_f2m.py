@@ -4,6 +4,7 @@ process so that its peak memory is its own. Prints one JSON object.
 Usage::
 
     PYTHONPATH=python python benchmarks/open3d_f2m.py DATASET [--frames A:B] [--width 640] [--voxel 0.01]
+        [--trajectory OUT.txt]
 """
 
 from __future__ import annotations
@@ -20,12 +21,14 @@ def main() -> int:
     ap.add_argument("--frames", default=None, help="A:B (default: all)")
     ap.add_argument("--width", type=int, default=0, help="downscale to this width (0: full resolution)")
     ap.add_argument("--voxel", type=float, default=0.01, help="TSDF voxel size in metres (0.01)")
+    ap.add_argument("--trajectory", default=None, metavar="OUT.txt",
+                    help="also write the estimated trajectory here (TUM format), e.g. for benchmarks/loop_diagnostics.py")
     args = ap.parse_args()
     import open3d as o3d
 
     from slc2.data import open_dataset
     from slc2.eval.open3d_slam import Open3DSLAMOptions, track_frame_to_model
-    from slc2.eval.trajectory import Trajectory, evaluate_trajectory
+    from slc2.eval.trajectory import Trajectory, evaluate_trajectory, write_tum
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     start, stop = 0, None
@@ -40,6 +43,8 @@ def main() -> int:
     res = track_frame_to_model(ds, ds.K, Open3DSLAMOptions(voxel_size=args.voxel))
     stamps = ds.timestamps()
     ev = evaluate_trajectory(Trajectory(stamps, res.poses), Trajectory(stamps, ds.poses()))
+    if args.trajectory:
+        write_tum(args.trajectory, Trajectory(stamps, res.poses))
     h, w = ds.size
     out = {
         "method": "open3d frame-to-model (t.pipelines.slam)", "frames": len(res.poses), "size": [w, h],
