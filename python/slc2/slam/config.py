@@ -47,6 +47,9 @@ class TrackingConfig:
             samples carry the pose signal; the uniform ones mostly feed the free-space term.
         converge_tol, converge_window: stop before ``iters`` once the best loss fell by less than
             ``converge_tol`` (relative) over the last ``converge_window`` iterations; 0 = never.
+        edge_fraction: share of the rays drawn in proportion to the image's colour and depth gradient
+            magnitude (the pixels that constrain the pose; on a wall or table top uniform rays mostly see a
+            plane, which leaves the pose free along it); the rest uniform. 0 = all uniform (Co-SLAM).
     """
 
     iters: int = 10
@@ -59,6 +62,7 @@ class TrackingConfig:
     n_uniform: int = -1
     converge_tol: float = 0.0
     converge_window: int = 3
+    edge_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -174,6 +178,7 @@ _RANGES = {
     "tracking.n_uniform": (lambda v: v >= -1, ">= -1 (-1: sampling.n_uniform)"),
     "tracking.converge_tol": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "tracking.converge_window": (lambda v: v >= 1, ">= 1"),
+    "tracking.edge_fraction": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     "mapping.first_iters": (lambda v: v >= 1, ">= 1"),
     "mapping.iters": (lambda v: v >= 0, ">= 0"),
     "mapping.map_every": (lambda v: v >= 1, ">= 1"),

@@ -16,13 +16,40 @@ from .config import TrackingConfig
 from .frames import FrameTensors
 
 
-def sample_pixels(frame: FrameTensors, n: int, border: int, gen: torch.Generator) -> RayBatch:
-    """``n`` uniformly random pixels at least ``border`` pixels from the image edge (with replacement)."""
+def gradient_weights(frame: FrameTensors) -> torch.Tensor:
+    """``[H, W]`` float32 sampling weights: colour gradient magnitude (grey level, central differences) plus
+    depth gradient magnitude over depth (relative, so near and far edges count alike); 0 where the depth or a
+    neighbour's depth is invalid."""
+    grey = frame.rgb.mean(-1).cpu()
+    d = frame.depth.cpu()
+    gw = torch.zeros_like(grey)
+    ok = (d[1:-1, 1:-1] > 0) & (d[1:-1, 2:] > 0) & (d[1:-1, :-2] > 0) & (d[2:, 1:-1] > 0) & (d[:-2, 1:-1] > 0)
+    gc = (grey[1:-1, 2:] - grey[1:-1, :-2]).abs() + (grey[2:, 1:-1] - grey[:-2, 1:-1]).abs()
+    gd = ((d[1:-1, 2:] - d[1:-1, :-2]).abs() + (d[2:, 1:-1] - d[:-2, 1:-1]).abs()) / d[1:-1, 1:-1].clamp_min(1e-3)
+    gw[1:-1, 1:-1] = torch.where(ok, gc + gd.clamp_max(1.0), torch.zeros_like(gc))
+    return gw
+
+
+def sample_pixels(frame: FrameTensors, n: int, border: int, gen: torch.Generator,
+                  edge_fraction: float = 0.0) -> RayBatch:
+    """``n`` random pixels at least ``border`` pixels from the image edge (with replacement): a share
+    ``edge_fraction`` drawn in proportion to :func:`gradient_weights`, the rest uniformly."""
     h, w = frame.depth.shape
     b = min(border, (h - 1) // 2, (w - 1) // 2)
+    n_edge = int(round(n * edge_fraction))
     # Drawn on the CPU generator the run owns (one stream on every device), then moved.
-    v = torch.randint(b, h - b, (n,), generator=gen).to(frame.depth.device)
-    u = torch.randint(b, w - b, (n,), generator=gen).to(frame.depth.device)
+    v = torch.randint(b, h - b, (n - n_edge,), generator=gen)
+    u = torch.randint(b, w - b, (n - n_edge,), generator=gen)
+    if n_edge:
+        wgt = gradient_weights(frame)[b:h - b, b:w - b]
+        if float(wgt.sum()) > 0:
+            flat = torch.multinomial(wgt.reshape(-1), n_edge, replacement=True, generator=gen)
+            v = torch.cat([v, flat // (w - 2 * b) + b])
+            u = torch.cat([u, flat % (w - 2 * b) + b])
+        else:  # a featureless frame: uniform
+            v = torch.cat([v, torch.randint(b, h - b, (n_edge,), generator=gen)])
+            u = torch.cat([u, torch.randint(b, w - b, (n_edge,), generator=gen)])
+    v, u = v.to(frame.depth.device), u.to(frame.depth.device)
     return RayBatch(
         pixels=torch.stack([u, v], dim=1).to(torch.float32),
         rgb=frame.rgb[v, u],
@@ -81,7 +108,7 @@ def track_frame(
     # One pixel set for the whole frame (as Co-SLAM): losses of different iterations stay comparable, so the
     # lowest one picks the best pose rather than the luckiest draw.
     with record_function("slc2/pixels"):
-        batch = sample_pixels(frame, cfg.rays, cfg.border, gen)
+        batch = sample_pixels(frame, cfg.rays, cfg.border, gen, cfg.edge_fraction)
     it = 0
     with _Frozen(field):
         while True:

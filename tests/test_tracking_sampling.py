@@ -1,0 +1,59 @@
+"""Tracking-ray sampling: uniform (Co-SLAM) and gradient-weighted (``tracking.edge_fraction``)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from slc2.slam.config import ConfigError, load_config
+from slc2.slam.frames import FrameTensors
+from slc2.slam.tracker import gradient_weights, sample_pixels
+
+
+def _frame(h=40, w=60, edge_col=None):
+    rgb = torch.full((h, w, 3), 0.5)
+    depth = torch.full((h, w), 2.0)
+    if edge_col is not None:  # a step in colour and depth at one column
+        rgb[:, edge_col:] = 0.9
+        depth[:, edge_col:] = 2.5
+    return FrameTensors(index=0, rgb=rgb, depth=depth, labels=None, K=torch.eye(3))
+
+
+def test_edge_fraction_zero_is_the_uniform_draw():
+    f = _frame(edge_col=30)
+    a = sample_pixels(f, 100, 3, torch.Generator().manual_seed(5))
+    g = torch.Generator().manual_seed(5)
+    v = torch.randint(3, 37, (100,), generator=g)
+    u = torch.randint(3, 57, (100,), generator=g)
+    assert torch.equal(a.pixels, torch.stack([u, v], 1).float())
+    b = sample_pixels(f, 100, 3, torch.Generator().manual_seed(5), edge_fraction=0.0)
+    assert torch.equal(a.pixels, b.pixels)
+
+
+def test_edge_rays_land_on_the_gradient_and_respect_the_border():
+    f = _frame(edge_col=30)
+    w = gradient_weights(f)
+    assert float(w[:, :28].abs().sum()) == 0.0 and float(w[1:-1, 29:31].min()) > 0
+    batch = sample_pixels(f, 400, 3, torch.Generator().manual_seed(1), edge_fraction=0.5)
+    u, v = batch.pixels[:, 0].long(), batch.pixels[:, 1].long()
+    assert len(u) == 400 and u.min() >= 3 and u.max() < 57 and v.min() >= 3 and v.max() < 37
+    near = ((u - 29.5).abs() <= 1).sum().item()
+    # 200 edge rays all within a pixel of the step, plus the uniform ones that happen to fall there
+    assert 200 <= near < 260
+    # values are read at the drawn pixels
+    assert torch.equal(batch.depth, f.depth[v, u]) and torch.equal(batch.rgb, f.rgb[v, u])
+
+
+def test_featureless_frame_falls_back_to_uniform_and_invalid_depth_has_no_weight():
+    f = _frame()
+    batch = sample_pixels(f, 50, 2, torch.Generator().manual_seed(0), edge_fraction=1.0)
+    assert len(batch.pixels) == 50
+    g = _frame(edge_col=30)
+    g.depth[:, 25:35] = 0.0  # the edge lies in a hole: no weight there
+    assert float(gradient_weights(g)[:, 24:36].abs().sum()) == 0.0
+
+
+def test_edge_fraction_is_validated():
+    assert load_config("cpu", overrides={"tracking": {"edge_fraction": 0.5}}).tracking.edge_fraction == 0.5
+    with pytest.raises(ConfigError, match=r"tracking\.edge_fraction"):
+        load_config("cpu", overrides={"tracking": {"edge_fraction": 1.5}})
