@@ -518,7 +518,8 @@ def optimize(
     Args:
         graph: the pose graph (validated here).
         backend: ``None`` / ``"auto"`` (ceres where built, else torch), ``"ceres"``, ``"torch"``, ``"pypose"``.
-        max_iters: most LM iterations.
+        max_iters: most LM iterations (0 returns the start: the chordal estimate where
+            ``options.initialization`` resolves to ``"chordal"``).
         fixed: node indices held constant; None: ``graph.fixed`` or else the first node.
         robust: ``None``, ``"huber"`` or ``"cauchy"``: robust loss on loop edges.
         robust_scale: the loss's scale in whitened residual units.
