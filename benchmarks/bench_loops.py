@@ -1,23 +1,31 @@
-"""The 7-Scenes loop-detection table: random, hsv and orb-bow (2000 words) under the SLC2-SLAM protocol,
-with the paper's criterion (1 m / 35 deg) and the strict one (0.3 m / 30 deg).
+"""The loop-detection table: random, hsv, orb-bow (2000 words), latent-random and latent under the SLC2-SLAM
+protocol, with the paper's criterion (1 m / 35 deg) and the strict one (0.3 m / 30 deg), on 7-Scenes RedKitchen
+and on the default synthetic scene (``slc2 synth`` defaults: 300 frames, 320x240).
 
-Keyframes are read and every method is fitted and run once; both criteria share the places, queries,
-candidates and scores, and differ only in which candidates count as true. ORB-BoW is also run with a few
-more k-means seeds (``--seeds``) to show how much the vocabulary alone moves its figures, and the place
-selection is repeated with every pixel (``overlap_step=1``) to show the subsampling does not change it.
+Per sequence the keyframes are read once and every method is fitted and run once; both criteria share the
+places, queries, candidates and scores, and differ only in which candidates count as true. The latent methods
+(:mod:`slc2.eval.latent`) read a finished ``slc2 run`` (cpu preset): ``--run-7scenes`` / ``--run-synth`` name
+one (several: ``NAME=DIR``, each gets its own rows), else the benchmark runs ``slc2 run --preset cpu`` itself
+into ``--work``. ``latent`` uses the default semantics source (``auto``: SemNet's rendered labels where the
+run has them, else geometric); every other source the data allows is a row ``latent-<source>``.
+``--ablate`` adds rows for other codebook sizes and sample counts (the figures behind RESULTS.md's reading).
+ORB-BoW can be repeated with more k-means seeds (``--seeds``) to show how much the vocabulary alone moves it.
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_loops.py [--dataset PATH] [--json PATH] [--seeds 0 1 2]
+    PYTHONPATH=python python benchmarks/bench_loops.py [--only 7scenes|synth] [--run-7scenes [NAME=]DIR ...]
+        [--run-synth [NAME=]DIR ...] [--work DIR] [--json PATH] [--seeds 0 1 2] [--ablate]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -40,94 +48,188 @@ from slc2.eval.loops import (
 from slc2.geometry.overlap import make_view
 
 ROOT = Path(__file__).resolve().parents[1]
+SEVEN = ROOT.parent / "shared" / "data" / "7scenes-redkitchen"
 CRITERIA = {"paper_1m_35deg": (1.0, 35.0), "strict_0.3m_30deg": (0.3, 30.0)}
-REFERENCE = {  # the issue's independent implementation, recall@1 (paper / strict)
+REFERENCE = {  # the issue's independent implementation on 7-Scenes, recall@1 (paper / strict)
     "places": 6, "queries": 194,
     "recall_at_1": {"random": [0.56, 0.18], "hsv": [0.85, 0.62], "orb-bow": [0.90, 0.86]},
     "orb-bow_best_f1_paper": 0.88,
 }
+ABLATIONS = [("codebook_size", 16), ("codebook_size", 256), ("samples", 256), ("samples", 4096),
+             ("kmeans_iters", 50)]
 
 
 def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--dataset", type=Path, default=ROOT.parent / "shared" / "data" / "7scenes-redkitchen")
-    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_loops.json")
-    ap.add_argument("--vocab", type=int, default=2000)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="ORB-BoW k-means seeds (first: table)")
-    args = ap.parse_args()
+def _uptime() -> str:
+    try:
+        return " ".join(open("/proc/loadavg").read().split()[:3])
+    except OSError:
+        return "n/a"
+
+
+def ensure_run(dataset: Path, out: Path) -> Path:
+    """A finished cpu-preset run of ``dataset`` in ``out`` (made with ``slc2 run`` when absent)."""
+    if (out / "run.json").is_file():
+        log(f"reusing the run in {out}")
+        return out
+    cmd = [sys.executable, "-m", "slc2", "run", str(dataset), "--preset", "cpu", "--out", str(out), "--no-mesh",
+           "--no-report", "--overwrite"]
+    log("running " + " ".join(cmd[2:]))
+    subprocess.run(cmd, check=True)
+    return out
+
+
+def _runs(spec: list[str] | None, default: Path) -> dict[str, Path]:
+    if not spec:
+        return {"": default}
+    out = {}
+    for s in spec:
+        name, _, path = s.rpartition("=")
+        out[name] = Path(path)
+    return out
+
+
+def _row(res, ms: float) -> dict:
+    res.ms_per_query = ms
+    return res.to_json()
+
+
+def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab: int, ablate: bool) -> dict:
+    """Every method on one sequence, both criteria."""
+    from slc2.eval.latent import LatentMethod
+    from slc2.slam.run import load_run
 
     t_all = time.perf_counter()
     base = LoopProtocol()
-    frames = load_keyframes(args.dataset, base.keyframe_every, progress=log)
+    frames = load_keyframes(dataset, base.keyframe_every, progress=log)
     ids = np.array([f.index for f in frames])
     poses = np.stack([f.pose for f in frames])
     t0 = time.perf_counter()
     views = [make_view(f.depth, f.K, f.pose, base.overlap_step) for f in frames]
     places = select_places(views, base.place_overlap, base.depth_tol)
+    del views
     t_places = time.perf_counter() - t0
-    log(f"places (overlap_step {base.overlap_step}): {len(places)} in {t_places:.1f} s")
-    views1 = [make_view(f.depth, f.K, f.pose, 1) for f in frames]
-    places1 = select_places(views1, base.place_overlap, base.depth_tol)
-    del views, views1
-    log(f"places (overlap_step 1): {len(places1)}")
-
-    sets = {}
-    for name, (d, a) in CRITERIA.items():
-        proto = LoopProtocol(true_dist_m=d, true_angle_deg=a)
-        sets[name] = build_eval_set(ids, poses, places, proto)
+    log(f"{dataset.name}: {len(places)} places of {len(frames)} keyframes ({t_places:.1f} s)")
+    sets = {name: build_eval_set(ids, poses, places, LoopProtocol(true_dist_m=d, true_angle_deg=a))
+            for name, (d, a) in CRITERIA.items()}
     es0 = sets["paper_1m_35deg"]
     pl, qu = split_frames(frames, es0)
+    stripped = [strip_ground_truth(f) for f in frames]
+    table = {c: {"places": int(len(es0.place_ids)), "queries": int(len(es0.query_ids)),
+                 "positives": int(sets[c].positives.sum()), "methods": {}} for c in CRITERIA}
+    timing: dict = {"place_selection_s": t_places}
+    seed_runs: dict = {c: [] for c in CRITERIA}
 
-    table: dict = {c: {"places": int(len(es0.place_ids)), "queries": int(len(es0.query_ids)),
-                       "positives": int(sets[c].positives.sum()), "methods": {}} for c in CRITERIA}
-    timing: dict = {}
-    seeds_runs: dict = {c: [] for c in CRITERIA}
-    for name in ["random", "hsv", "orb-bow"]:
-        for seed in (args.seeds if name == "orb-bow" else [args.seeds[0]]):
-            m = make_method(name, vocab_size=args.vocab, seed=seed)
-            if hasattr(m, "progress"):
-                m.progress = log
-            t0 = time.perf_counter()
-            m.fit([strip_ground_truth(f) for f in frames])
-            t_fit = time.perf_counter() - t0
-            scores, ms = score_method(m, pl, qu, es0, fit=False)
-            for c, es in sets.items():
-                res = expected_random_metrics(es) if name == "random" else retrieval_metrics(scores, es)
-                res.ms_per_query = ms
-                if seed == args.seeds[0]:
-                    table[c]["methods"][name] = res.to_json()
-                if name == "orb-bow":
-                    seeds_runs[c].append({"seed": seed, "f1": res.f1, "recall_at": res.recall_at})
-            if seed == args.seeds[0]:
-                timing[name] = {"fit_s": t_fit, "ms_per_query": ms, **getattr(m, "fit_timing", {})}
-            log(f"{name} seed {seed}: fit {t_fit:.1f} s, {ms:.1f} ms/query")
+    def record(name, method, fit=True, seed_list=None):
+        t0 = time.perf_counter()
+        if fit:
+            method.fit(stripped)
+        t_fit = time.perf_counter() - t0
+        scores, ms = score_method(method, pl, qu, es0, fit=False)
+        for c, es in sets.items():
+            res = expected_random_metrics(es) if name == "random" else retrieval_metrics(scores, es)
+            if seed_list is None or seed_list == "first":
+                table[c]["methods"][name] = _row(res, ms)
+            if seed_list is not None:
+                seed_runs[c].append({"f1": res.f1, "recall_at": res.recall_at})
+        if seed_list != "more":
+            timing[name] = {"fit_s": t_fit, "ms_per_query": ms, **getattr(method, "fit_timing", {})}
+        s = table["strict_0.3m_30deg"]["methods"].get(name)
+        log(f"{name}: fit {t_fit:.1f} s, {ms:.1f} ms/query" +
+            (f", strict F1 {s['f1']:.3f} R@1 {s['recall_at'][0]:.3f}" if s else ""))
+
+    for name in ["random", "hsv"]:
+        record(name, make_method(name, vocab_size=vocab, seed=seeds[0]))
+    for k, seed in enumerate(seeds):
+        m = make_method("orb-bow", vocab_size=vocab, seed=seed)
+        m.progress = log
+        record("orb-bow", m, seed_list="first" if k == 0 else "more")
+
+    run_info = {}
+    for run_name, run_dir in runs.items():
+        slam, _ = load_run(run_dir, str(dataset))
+        sfx = f" [{run_name}]" if run_name else ""
+        rj = json.loads((run_dir / "run.json").read_text())
+        run_info[run_name or "run"] = {"dir": str(run_dir), "ate_rmse_cm": rj.get("metrics", {}).get("ate_rmse_cm"),
+                                       "loops_accepted": rj.get("loops_accepted"), "frames": rj.get("frames")}
+        sources = ["random", "auto"]
+        if slam.field.sem is not None:
+            sources += ["rendered"]
+        if slam.view.class_names:
+            sources += ["input"]
+        sources += ["geometric"]
+        for src in sources:
+            name = {"random": "latent-random", "auto": "latent"}.get(src, f"latent-{src}") + sfx
+            m = LatentMethod(slam, source=src, name=name)
+            record(name, m)
+            if src == "auto":
+                run_info[run_name or "run"]["latent_source"] = m.source
+                run_info[run_name or "run"]["latent_place_frames"] = [int(slam.frame_ids[i]) for i in m.place_positions]
+        if ablate:
+            for key, val in ABLATIONS:
+                for src in ("auto", "random"):
+                    cfg = dataclasses.replace(slam.cfg.loop, **{key: val})
+                    name = f"{'latent' if src == 'auto' else 'latent-random'} {key}={val}{sfx}"
+                    record(name, LatentMethod(slam, source=src, name=name, loop=cfg))
+        del slam
 
     def spread(c):
-        r = np.array([s["recall_at"][0] for s in seeds_runs[c]])
-        f = np.array([s["f1"] for s in seeds_runs[c]])
-        return {"recall_at_1_min": float(r.min()), "recall_at_1_max": float(r.max()),
-                "f1_min": float(f.min()), "f1_max": float(f.max()), "runs": seeds_runs[c]}
+        r = np.array([s["recall_at"][0] for s in seed_runs[c]])
+        f = np.array([s["f1"] for s in seed_runs[c]])
+        return {"seeds": seeds, "recall_at_1_min": float(r.min()), "recall_at_1_max": float(r.max()),
+                "f1_min": float(f.min()), "f1_max": float(f.max())}
+
+    timing["total_s"] = time.perf_counter() - t_all
+    return {"dataset": str(dataset), "place_frames": es0.place_ids.tolist(), "tables": table,
+            "orb_bow_seed_spread": {c: spread(c) for c in CRITERIA}, "runs": run_info, "timing": timing}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", choices=["7scenes", "synth"], action="append")
+    ap.add_argument("--dataset", type=Path, default=SEVEN, help="the 7-Scenes sequence")
+    ap.add_argument("--run-7scenes", nargs="+", metavar="[NAME=]DIR", help="finished cpu runs of --dataset")
+    ap.add_argument("--run-synth", nargs="+", metavar="[NAME=]DIR", help="finished cpu runs of the synthetic scene")
+    ap.add_argument("--work", type=Path, default=ROOT / "out" / "bench_loops", help="scene and runs made here")
+    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_loops_latent.json",
+                    help="(issue 7's baseline-only figures are in bench_loops.json, from this script's first version)")
+    ap.add_argument("--vocab", type=int, default=2000)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="ORB-BoW k-means seeds (first: table)")
+    ap.add_argument("--ablate", action="store_true", help="latent rows with other K, M, k-means iterations")
+    args = ap.parse_args()
+    parts = args.only or ["7scenes", "synth"]
 
     result = {
         "benchmark": "loops",
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} "
                    f"{platform.python_version()}",
-        "dataset": str(args.dataset),
-        "protocol": {"keyframe_every": base.keyframe_every, "place_overlap": base.place_overlap,
-                     "depth_tol": base.depth_tol, "overlap_step": base.overlap_step,
-                     "exclude_window": base.exclude_window, "vocab": args.vocab},
-        "place_frames": es0.place_ids.tolist(),
-        "places_with_overlap_step_1": int(len(places1)),
-        "tables": table,
-        "orb_bow_seed_spread": {c: spread(c) for c in CRITERIA},
-        "timing": {"place_selection_s": t_places, **timing, "total_s": time.perf_counter() - t_all},
+        "load_before": _uptime(),
+        "protocol": dataclasses.asdict(LoopProtocol()) | {"vocab": args.vocab},
+        "command": " ".join(sys.argv),
+        "sequences": {},
         "reference": REFERENCE,
     }
+    if "7scenes" in parts:
+        runs = _runs(args.run_7scenes, args.work / "run-7scenes")
+        for d in runs.values():
+            ensure_run(args.dataset, d)
+        result["sequences"]["7scenes"] = bench_sequence(args.dataset, runs, args.seeds, args.vocab, args.ablate)
+    if "synth" in parts:
+        scene = args.work / "synth-default"
+        if not (scene / "scene.json").is_file():
+            from slc2.data.synth import SynthConfig, synthesize
+
+            log(f"writing the default synthetic scene to {scene}")
+            synthesize(scene, SynthConfig(), overwrite=True)
+        runs = _runs(args.run_synth, args.work / "run-synth")
+        for d in runs.values():
+            ensure_run(scene, d)
+        result["sequences"]["synth"] = bench_sequence(scene, runs, args.seeds, args.vocab, args.ablate)
+    result["load_after"] = _uptime()
     args.json.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=args.json.parent, prefix=args.json.name, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
@@ -135,19 +237,20 @@ def main() -> None:
     os.chmod(tmp, 0o644)
     os.replace(tmp, args.json)
 
-    print(f"places {len(es0.place_ids)} {es0.place_ids.tolist()}  queries {len(es0.query_ids)}")
-    print("| criterion | positives | method | precision | recall | F1 | R@1 | R@2 | R@3 | ms/query |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for c, t in table.items():
-        for name, m in t["methods"].items():
-            r = m["recall_at"]
-            print(f"| {c} | {t['positives']} | {name} | {m['precision']:.3f} | {m['recall']:.3f} | {m['f1']:.3f} "
-                  f"| {r[0]:.3f} | {r[1]:.3f} | {r[2]:.3f} | {m['ms_per_query']:.2f} |")
-    for c in CRITERIA:
-        s = spread(c)
-        print(f"orb-bow seeds {args.seeds} ({c}): R@1 {s['recall_at_1_min']:.3f}-{s['recall_at_1_max']:.3f}, "
-              f"F1 {s['f1_min']:.3f}-{s['f1_max']:.3f}")
-    print(f"timing: {json.dumps(result['timing'])}")
+    for seq, r in result["sequences"].items():
+        t = r["tables"]["paper_1m_35deg"]
+        print(f"\n{seq}: places {t['places']} {r['place_frames']}  queries {t['queries']}  runs {json.dumps(r['runs'])}")
+        print("| criterion | positives | method | precision | recall | F1 | R@1 | R@2 | R@3 | ms/query |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for c, t in r["tables"].items():
+            for name, m in t["methods"].items():
+                q = m["recall_at"]
+                print(f"| {c} | {t['positives']} | {name} | {m['precision']:.3f} | {m['recall']:.3f} | "
+                      f"{m['f1']:.3f} | {q[0]:.3f} | {q[1]:.3f} | {q[2]:.3f} | {m['ms_per_query']:.2f} |")
+        for c, s in r["orb_bow_seed_spread"].items():
+            print(f"orb-bow seeds {s['seeds']} ({c}): R@1 {s['recall_at_1_min']:.3f}-{s['recall_at_1_max']:.3f}, "
+                  f"F1 {s['f1_min']:.3f}-{s['f1_max']:.3f}")
+        print(f"timing: {json.dumps(r['timing'])}")
 
 
 if __name__ == "__main__":

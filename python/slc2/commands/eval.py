@@ -49,7 +49,24 @@ def register(sub) -> None:
                          "sequence without revisits has no positives: the command then warns on stderr and exits 0 "
                          "with \"positives\": 0 and zero recall/F1.")
     lp.add_argument("dataset", help="dataset folder with depth and ground-truth poses")
-    lp.add_argument("--method", default="all", help="random, hsv, orb-bow or all; comma-separated list allowed")
+    lp.add_argument("--method", default="all",
+                    help="random, hsv, orb-bow, latent (VLAD over the hash-grid latent codes of a finished run's "
+                    "map at its estimated poses, semantic-guided sampling), latent-random (the same with plain "
+                    "random pixel sampling), latent-rendered / latent-input / latent-geometric (latent with that "
+                    "semantics source, to compare sources side by side), or all (random, hsv, orb-bow, and with "
+                    "--run also latent-random and latent); comma-separated list allowed")
+    lp.add_argument("--run", metavar="RUN_DIR", default=None,
+                    help="finished `slc2 run` folder whose final map and estimated poses the latent methods use "
+                    "(it must cover every protocol keyframe). Without it a latent method first runs `slc2 run "
+                    "DATASET --preset cpu` into --run-out (said on stderr), or reuses the finished run there")
+    lp.add_argument("--run-out", metavar="DIR", default=None,
+                    help="where a latent method without --run writes (or finds) its run "
+                    "(out/eval-loops/<dataset folder name>)")
+    lp.add_argument("--semantics-source", default="auto",
+                    choices=["auto", "rendered", "input", "geometric"],
+                    help="labels guiding the sampling of `latent`: rendered (the map's SemNet), input (the "
+                    "dataset's masks), geometric (label-free: orientation x height x colour), auto (rendered when "
+                    "the map has SemNet, else geometric; the default). 7-Scenes has no masks: geometric")
     lp.add_argument("--true-dist", type=float, default=1.0, help="a retrieval is correct within this many m (1.0)")
     lp.add_argument("--true-angle", type=float, default=35.0, help="... and this many degrees (35)")
     lp.add_argument("--keyframe-every", type=int, default=5, help="keyframe spacing in frames (5)")
@@ -220,17 +237,92 @@ def run_mesh(args) -> int:
     return 0
 
 
+def _loop_run_dir(args):
+    """The run the latent methods use: --run, else a finished run of DATASET in --run-out, else a new one
+    made there with the cpu preset (CLIError for a folder that is neither)."""
+    from ..cli import CLIError
+
+    if args.run is not None:
+        run = Path(args.run)
+        if not run.is_dir():
+            raise CLIError(f"--run: {run}: run folder not found")
+        return run
+    from ..slam.checkpoint import CheckpointError, load_checkpoint
+    from ..slam.run import USER_ERRORS, RunOptions, run_slam
+    from .checks import check_out_dir
+
+    run = Path(args.run_out) if args.run_out else Path("out/eval-loops") / Path(args.dataset).resolve().name
+    if run.is_dir() and any(run.iterdir()):
+        try:
+            meta = load_checkpoint(run)["meta"]
+        except CheckpointError:
+            meta = {}
+        if meta.get("finished") and meta.get("dataset") == str(Path(args.dataset).resolve()):
+            _progress(f"slc2 eval loops: no --run given: using the finished run of {args.dataset} in {run}")
+            return run
+        raise CLIError(f"--run-out: {run} is not empty and holds no finished run of {args.dataset} "
+                       "(give --run RUN_DIR, or another --run-out)")
+    check_out_dir(str(run), "--run-out", reuse=True)
+    stop = None if args.max_frames is None else args.max_frames * args.stride
+    _progress(f"slc2 eval loops: no --run given: running `slc2 run {args.dataset} --preset cpu --out {run}"
+              + (f" --frames 0:{stop}" if stop else "") + "` first (no mesh, no report)")
+    try:
+        run_slam(RunOptions(dataset=args.dataset, out=str(run), preset="cpu", frames=(0, stop), mesh=False,
+                            views=0, command=["slc2", "eval", "loops", "(its own run)"]))
+    except USER_ERRORS as exc:
+        raise CLIError(str(exc)) from None
+    _progress(f"slc2 eval loops: the run is in {run} (reuse it with --run {run})")
+    return run
+
+
+def _latent_methods(args, names: list[str]) -> list:
+    """The latent methods of ``names`` on the run of :func:`_loop_run_dir` (CLIError for a bad run, or a
+    semantics source its data cannot give)."""
+    from ..cli import CLIError
+    from ..eval.latent import LatentMethod, latent_source
+    from ..slam.run import USER_ERRORS, load_run
+
+    run = _loop_run_dir(args)
+    info = run / "run.json"
+    try:
+        recorded = json.loads(info.read_text()).get("dataset") if info.is_file() else None
+    except ValueError:
+        recorded = None
+    if recorded and recorded != str(Path(args.dataset).resolve()):
+        _progress(f"slc2 eval loops: warning: {run} is a run of {recorded}; reading its frames from {args.dataset}")
+    try:
+        slam, _ = load_run(run, args.dataset)
+    except USER_ERRORS as exc:
+        raise CLIError(f"--run: {exc}") from None
+    methods = []
+    for name in names:
+        source = latent_source(name, args.semantics_source)
+        try:
+            methods.append(LatentMethod(slam, source=source, name=name))
+        except ValueError as exc:
+            flag = "--semantics-source" if name == "latent" else f"--method {name}"
+            raise CLIError(f"{flag}: {exc}") from None
+    return methods
+
+
 def run_loops(args) -> int:
     from ..cli import CLIError
     from .checks import check_range
     from ..eval.baselines import METHOD_NAMES
+    from ..eval.latent import LATENT_METHODS
     from ..eval.loops import LoopProtocol, run_loop_benchmark
 
-    names = METHOD_NAMES if args.method == "all" else [m.strip() for m in args.method.split(",") if m.strip()]
-    unknown = [m for m in names if m not in METHOD_NAMES]
+    if args.method == "all":
+        names = METHOD_NAMES + (["latent-random", "latent"] if args.run is not None else [])
+    else:
+        names = [m.strip() for m in args.method.split(",") if m.strip()]
+    known = METHOD_NAMES + list(LATENT_METHODS)
+    unknown = [m for m in names if m not in known]
     if unknown or not names:
         raise CLIError(f"--method: unknown method {', '.join(unknown) or repr(args.method)} "
-                       f"(choose from {', '.join(METHOD_NAMES)}, all)")
+                       f"(choose from {', '.join(known)}, all)")
+    if not Path(args.dataset).is_dir():
+        raise CLIError(f"{args.dataset}: dataset folder not found")
     check_range("--keyframe-every", args.keyframe_every, 1)
     check_range("--exclude-window", args.exclude_window, 0)
     check_range("--place-overlap", args.place_overlap, 0, 1, low_open=True)
@@ -239,6 +331,8 @@ def run_loops(args) -> int:
     check_range("--vocab", args.vocab, 1)
     check_range("--stride", args.stride, 1)
     check_range("--max-frames", args.max_frames, 1)
+    latent = _latent_methods(args, [n for n in names if n in LATENT_METHODS]) \
+        if any(n in LATENT_METHODS for n in names) else []
     try:
         proto = LoopProtocol(
             keyframe_every=args.keyframe_every,
@@ -247,8 +341,9 @@ def run_loops(args) -> int:
             true_dist_m=args.true_dist,
             true_angle_deg=args.true_angle,
         )
-        out = run_loop_benchmark(Path(args.dataset), names, proto, vocab_size=args.vocab, seed=args.seed,
-                                 stride=args.stride, max_frames=args.max_frames, progress=_progress)
+        out = run_loop_benchmark(Path(args.dataset), [n for n in names if n not in LATENT_METHODS], proto,
+                                 vocab_size=args.vocab, seed=args.seed, stride=args.stride,
+                                 max_frames=args.max_frames, progress=_progress, methods=latent)
     except _user_errors() as exc:
         raise CLIError(str(exc)) from None
     if out["positives"] == 0:
@@ -260,9 +355,9 @@ def run_loops(args) -> int:
         return 0
     print(f"places {out['places']}  queries {out['queries']}  positives {out['positives']}  "
           f"(true within {args.true_dist:g} m / {args.true_angle:g} deg)")
-    print(f"{'method':10s} {'prec':>6s} {'recall':>6s} {'F1':>6s} {'R@1':>6s} {'R@2':>6s} {'R@3':>6s} {'ms/q':>8s}")
+    print(f"{'method':16s} {'prec':>6s} {'recall':>6s} {'F1':>6s} {'R@1':>6s} {'R@2':>6s} {'R@3':>6s} {'ms/q':>8s}")
     for name, m in out["methods"].items():
         r = m["recall_at"]
-        print(f"{name:10s} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
+        print(f"{name:16s} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
               f"{r[0]:6.3f} {r[1]:6.3f} {r[2]:6.3f} {m['ms_per_query']:8.2f}")
     return 0

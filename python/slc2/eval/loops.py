@@ -362,14 +362,22 @@ def run_loop_benchmark(
     stride: int = 1,
     max_frames: int | None = None,
     progress: Callable[[str], None] | None = None,
+    methods: Sequence[LoopMethod] = (),
 ) -> dict:
-    """Read a dataset's keyframes and run :func:`evaluate_loops` with methods named as on the command line."""
+    """Read a dataset's keyframes and run :func:`evaluate_loops` with methods named as on the command line,
+    then the ready-made ``methods`` (e.g. :class:`slc2.eval.latent.LatentMethod`). A method with a
+    ``check_frames(frames)`` method checks the keyframes before any protocol work (the latent methods: that
+    the run estimated every one of them)."""
     from .baselines import make_method
     from .datasets import load_keyframes
 
-    methods = [make_method(n, vocab_size=vocab_size, seed=seed) for n in method_names]
+    methods = [make_method(n, vocab_size=vocab_size, seed=seed) for n in method_names] + list(methods)
     for m in methods:
         if hasattr(m, "progress"):
             m.progress = progress
     frames = load_keyframes(dataset, proto.keyframe_every, stride=stride, max_frames=max_frames, progress=progress)
+    for m in methods:
+        check = getattr(m, "check_frames", None)
+        if callable(check):
+            check(frames)
     return evaluate_loops(frames, methods, proto, progress)

@@ -28,7 +28,12 @@ from ..loop.detector import (
 from ..loop.sampling import geometric_labels
 from .keyframes import KeyframeHierarchy
 
-__all__ = ["LoopClosure", "resolve_source"]
+__all__ = ["LoopClosure", "frame_labels", "resolve_source", "world_up"]
+
+
+def world_up(first_pose: np.ndarray) -> np.ndarray:
+    """World "up" ``[3]`` of the geometric labels: the first keyframe's camera -y (OpenCV's y points down)."""
+    return -np.asarray(first_pose, np.float64)[:3, 1]
 
 
 def resolve_source(cfg: LoopConfig, has_semnet: bool) -> str:
@@ -36,6 +41,28 @@ def resolve_source(cfg: LoopConfig, has_semnet: bool) -> str:
     if cfg.semantics_source == "auto":
         return "rendered" if has_semnet else "geometric"
     return cfg.semantics_source
+
+
+def frame_labels(field, ft, K: np.ndarray, pose: np.ndarray, source: str, up: np.ndarray | None) -> np.ndarray:
+    """``int64 [H, W]`` sampling regions of a frame (``ft``: :class:`slc2.slam.frames.FrameTensors`) for a
+    resolved ``source``: zeros (``random``), the input masks, :func:`geometric_labels` under the estimated
+    ``pose [4, 4]`` about the world ``up [3]``, or SemNet's argmax at the back-projected depth (``rendered``;
+    -1 where the depth is invalid)."""
+    depth = ft.depth.cpu().numpy()
+    if source == "random":
+        return np.zeros(depth.shape, np.int64)
+    if source == "input":
+        if ft.labels is None:
+            raise ValueError(f"frame {ft.index}: semantics source 'input' but the frame has no semantic mask")
+        return ft.labels.cpu().numpy()
+    if source == "geometric":
+        return geometric_labels(depth, ft.rgb.cpu().numpy(), K, pose, up)
+    if source != "rendered":
+        raise ValueError(f"unknown semantics source {source!r}")
+    v = make_view(depth, K, pose)
+    lab = np.full(depth.shape, -1, np.int64)
+    lab[depth > 0] = render_labels(field, torch.from_numpy(v.points).float()).numpy()
+    return lab
 
 
 class LoopClosure:
@@ -54,18 +81,7 @@ class LoopClosure:
 
     # ------------------------------------------------------------------ labels
     def _labels(self, slam, ft, pose: np.ndarray, source: str) -> np.ndarray:
-        depth = ft.depth.cpu().numpy()
-        if source == "random":
-            return np.zeros(depth.shape, np.int64)
-        if source == "input":
-            return ft.labels.cpu().numpy()
-        if source == "geometric":
-            return geometric_labels(depth, ft.rgb.cpu().numpy(), slam.view.K, pose, self.up)
-        # rendered: SemNet at the back-projected depth under the estimated pose
-        v = make_view(depth, slam.view.K, pose)
-        lab = np.full(depth.shape, -1, np.int64)
-        lab[depth > 0] = render_labels(slam.field, torch.from_numpy(v.points).float()).numpy()
-        return lab
+        return frame_labels(slam.field, ft, slam.view.K, pose, source, self.up)
 
     def _place_labels(self, slam, world: torch.Tensor, stored: torch.Tensor, source: str) -> torch.Tensor:
         # SemNet keeps learning: rendered labels are re-read at query time like the codes.
@@ -81,7 +97,7 @@ class LoopClosure:
         poses = slam.kf_poses.double().numpy()
         pose = poses[kf]
         if self.up is None:
-            self.up = -pose[:3, 1]
+            self.up = world_up(pose)
         source = resolve_source(cfg, slam.field.sem is not None)
         depth = ft.depth.cpu().numpy()
         labels = self._labels(slam, ft, pose, source)

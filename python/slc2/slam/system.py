@@ -55,6 +55,7 @@ class SLAM:
 
     def __init__(self, view: SLAMView, cfg: SLAMConfig, seed: int = 0, device: str = "cpu") -> None:
         self.view, self.cfg, self.device = view, cfg, device
+        self.seed = int(seed)
         nu = cfg.tracking.n_uniform
         self._track_sampling = cfg.sampling if nu < 0 else dataclasses.replace(cfg.sampling, n_uniform=nu)
         self.gen = torch.Generator().manual_seed(int(seed))

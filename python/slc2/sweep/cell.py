@@ -190,10 +190,12 @@ def _evaluate(cell: Cell, evals: tuple[str, ...], folder: Path, env: dict) -> tu
             notes.append("mesh: no mesh metrics (the dataset has no ground-truth mesh, or the mesh is disabled)")
     if "loops" in evals:
         args = ["eval", "loops", cell.dataset.path, "--seed", str(cell.seed)]
-        if cell.dataset.frames and cell.dataset.frames.split(":")[1]:
-            a, b = cell.dataset.frames.split(":")
-            if not a or int(a) == 0:
-                args += ["--max-frames", b]
+        a, b = cell.dataset.frames.split(":") if cell.dataset.frames else ("", "")
+        from_start = not a or int(a) == 0
+        if b and from_start:
+            args += ["--max-frames", b]
+        if from_start:  # the run covers every protocol keyframe: the latent methods join (latent-random, latent)
+            args += ["--run", str(folder)]
         res, err = _slc2_json(args, folder, env)
         if res is None:
             notes.append(f"loops: {err}")
