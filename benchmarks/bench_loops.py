@@ -56,7 +56,7 @@ REFERENCE = {  # the issue's independent implementation on 7-Scenes, recall@1 (p
     "orb-bow_best_f1_paper": 0.88,
 }
 ABLATIONS = [("codebook_size", 16), ("codebook_size", 256), ("samples", 256), ("samples", 4096),
-             ("kmeans_iters", 50)]
+             ("kmeans_iters", 50), ("levels", tuple(range(8))), ("levels", tuple(range(8, 16)))]
 
 
 def log(msg: str) -> None:
@@ -129,17 +129,17 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
             method.fit(stripped)
         t_fit = time.perf_counter() - t0
         scores, ms = score_method(method, pl, qu, es0, fit=False)
+        strict = None
         for c, es in sets.items():
             res = expected_random_metrics(es) if name == "random" else retrieval_metrics(scores, es)
+            strict = res if c == "strict_0.3m_30deg" else strict
             if seed_list is None or seed_list == "first":
                 table[c]["methods"][name] = _row(res, ms)
             if seed_list is not None:
                 seed_runs[c].append({"f1": res.f1, "recall_at": res.recall_at})
         if seed_list != "more":
             timing[name] = {"fit_s": t_fit, "ms_per_query": ms, **getattr(method, "fit_timing", {})}
-        s = table["strict_0.3m_30deg"]["methods"].get(name)
-        log(f"{name}: fit {t_fit:.1f} s, {ms:.1f} ms/query" +
-            (f", strict F1 {s['f1']:.3f} R@1 {s['recall_at'][0]:.3f}" if s else ""))
+        log(f"{name}: fit {t_fit:.1f} s, {ms:.1f} ms/query, strict F1 {strict.f1:.3f} R@1 {strict.recall_at[0]:.3f}")
 
     for name in ["random", "hsv"]:
         record(name, make_method(name, vocab_size=vocab, seed=seeds[0]))
@@ -168,6 +168,11 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
             if src == "auto":
                 run_info[run_name or "run"]["latent_source"] = m.source
                 run_info[run_name or "run"]["latent_place_frames"] = [int(slam.frame_ids[i]) for i in m.place_positions]
+        for seed in seeds[1:]:  # how much the pixel draws and the codebook's initial centres alone move it
+            for src in ("random", "auto"):
+                name = {"random": "latent-random", "auto": "latent"}[src]
+                m = LatentMethod(slam, source=src, name=f"{name} seed={seed}{sfx}", seed=seed)
+                record(m.name, m)
         if ablate:
             for key, val in ABLATIONS:
                 for src in ("auto", "random"):
@@ -197,7 +202,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_loops_latent.json",
                     help="(issue 7's baseline-only figures are in bench_loops.json, from this script's first version)")
     ap.add_argument("--vocab", type=int, default=2000)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="ORB-BoW k-means seeds (first: table)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="ORB-BoW k-means seeds (first: table); the latent methods get rows for the others")
     ap.add_argument("--ablate", action="store_true", help="latent rows with other K, M, k-means iterations")
     args = ap.parse_args()
     parts = args.only or ["7scenes", "synth"]

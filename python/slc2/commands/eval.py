@@ -300,7 +300,7 @@ def _latent_methods(args, names: list[str]) -> list:
         try:
             methods.append(LatentMethod(slam, source=source, name=name))
         except ValueError as exc:
-            flag = "--semantics-source" if name == "latent" else f"--method {name}"
+            flag = f"--semantics-source {args.semantics_source}" if name == "latent" else f"--method {name}"
             raise CLIError(f"{flag}: {exc}") from None
     return methods
 

@@ -49,8 +49,12 @@ def load_keyframes(
     stride: int = 1,
     max_frames: int | None = None,
     progress: Callable[[str], None] | None = None,
+    check: Callable[[list], None] | None = None,
 ) -> list:
     """Frames ``0, every, 2 every, ...`` of the sequence read with ``stride``/``max_frames``.
+
+    ``check``, when given, is called with the keyframes as objects with ``index`` and ``source_index`` only,
+    before any image is read (e.g. to refuse keyframes a method cannot describe, without a progress line first).
 
     The folder is opened (and checked) before the first progress line. A keyframe without a valid ground-truth
     pose raises ValueError naming its pose file (or line) and its own frame number in the dataset, e.g.
@@ -70,6 +74,10 @@ def load_keyframes(
             reason = why.get(src, "no pose").split(": ")[-1]
             raise ValueError(f"{f.pose_source or path}: frame {src} (keyframe {n}) has no valid ground-truth pose "
                              f"({reason}); the loop protocol needs one for every keyframe")
+    if check is not None:
+        from types import SimpleNamespace
+
+        check([SimpleNamespace(index=int(i), source_index=int(ds.source_index(int(i)))) for i in pos])
     if progress:
         progress(f"reading {len(pos)} keyframes (every {every}) of {path} ...")
     frames = []

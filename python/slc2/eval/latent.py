@@ -54,13 +54,15 @@ class LatentMethod:
             ``geometric`` or ``random``.
         name: the method's name in the results.
         loop: the loop settings (samples, codebook size, k-means, levels, ``tau_place``); default the run's.
+        seed: seeds the pixel draws and the codebook's initial centres (default the run's seed, so the samples
+            are those the run's loop layer drew for its keyframes).
 
     Raises:
         ValueError: a source the run or its data cannot give (``rendered`` without SemNet, ``input`` without
             masks).
     """
 
-    def __init__(self, slam, source: str = "auto", name: str = "latent", loop=None) -> None:
+    def __init__(self, slam, source: str = "auto", name: str = "latent", loop=None, seed: int | None = None) -> None:
         from ..loop.sampling import SOURCES
         from ..slam.loops import resolve_source
 
@@ -70,11 +72,11 @@ class LatentMethod:
         self.cfg = loop if loop is not None else slam.cfg.loop
         self.source = resolve_source(dataclasses.replace(self.cfg, semantics_source=source), slam.field.sem is not None)
         if self.source == "rendered" and slam.field.sem is None:
-            raise ValueError("semantics source 'rendered': the run's map has no SemNet (its dataset has no "
+            raise ValueError("source 'rendered' needs SemNet and the run's map has none (its dataset has no "
                              "semantic masks); use geometric or random")
         if self.source == "input" and not slam.view.class_names:
-            raise ValueError("semantics source 'input': the dataset has no semantic masks; use geometric or random")
-        self.seed = int(slam.seed)
+            raise ValueError("source 'input' needs semantic masks and the dataset has none; use geometric or random")
+        self.seed = int(slam.seed if seed is None else seed)
         self._poses = torch.from_numpy(slam.poses()).float()  # [N, 4, 4] estimated c2w of every run frame
         self._pos: dict[int, int] | None = None
         self._frames: dict[int, object] = {}  # run position -> FrameTensors (read once, in fit)

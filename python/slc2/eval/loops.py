@@ -366,8 +366,8 @@ def run_loop_benchmark(
 ) -> dict:
     """Read a dataset's keyframes and run :func:`evaluate_loops` with methods named as on the command line,
     then the ready-made ``methods`` (e.g. :class:`slc2.eval.latent.LatentMethod`). A method with a
-    ``check_frames(frames)`` method checks the keyframes before any protocol work (the latent methods: that
-    the run estimated every one of them)."""
+    ``check_frames(keyframes)`` method checks the keyframes (``index``, ``source_index``) before any image is
+    read (the latent methods: that the run estimated every one of them)."""
     from .baselines import make_method
     from .datasets import load_keyframes
 
@@ -375,9 +375,12 @@ def run_loop_benchmark(
     for m in methods:
         if hasattr(m, "progress"):
             m.progress = progress
-    frames = load_keyframes(dataset, proto.keyframe_every, stride=stride, max_frames=max_frames, progress=progress)
-    for m in methods:
-        check = getattr(m, "check_frames", None)
-        if callable(check):
-            check(frames)
+    checks = [m.check_frames for m in methods if callable(getattr(m, "check_frames", None))]
+
+    def check(keyframes):
+        for c in checks:
+            c(keyframes)
+
+    frames = load_keyframes(dataset, proto.keyframe_every, stride=stride, max_frames=max_frames, progress=progress,
+                            check=check)
     return evaluate_loops(frames, methods, proto, progress)
