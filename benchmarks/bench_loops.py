@@ -15,6 +15,7 @@ Usage::
 
     PYTHONPATH=python python benchmarks/bench_loops.py [--only 7scenes|synth] [--run-7scenes [NAME=]DIR ...]
         [--run-synth [NAME=]DIR ...] [--work DIR] [--json PATH] [--seeds 0 1 2] [--ablate]
+        [--synth-place-overlap 0.6 ...]
 """
 
 from __future__ import annotations
@@ -97,13 +98,35 @@ def _row(res, ms: float) -> dict:
     return res.to_json()
 
 
-def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab: int, ablate: bool) -> dict:
-    """Every method on one sequence, both criteria."""
+def descriptor_noise(slam, source: str, frames, poses: np.ndarray, ids: np.ndarray, window: int) -> dict:
+    """How much of a latent descriptor is the pixel draw: the mean VLAD distance between a keyframe described
+    twice (two sampling seeds, one codebook) against the mean distance between keyframes that revisit each
+    other (GT centres within 0.3 m, more than ``window`` frames apart) and that do not (0.3 m or more)."""
+    from slc2.eval.latent import LatentMethod
+
+    a = LatentMethod(slam, source=source)
+    a.fit(frames)
+    b = LatentMethod(slam, source=source, seed=12345)
+    b.centres = a.centres
+    A = np.stack([a.describe(f) for f in frames])
+    B = np.stack([b.describe(f) for f in frames])
+    D = np.linalg.norm(A[:, None] - A[None], axis=-1)
+    gt = np.linalg.norm(poses[:, None, :3, 3] - poses[None, :, :3, 3], axis=-1)
+    apart = np.abs(ids[:, None] - ids[None]) > window
+    iu = np.triu_indices(len(frames), 1)
+    return {"source": a.source, "same_frame_other_draw": float(np.linalg.norm(A - B, axis=1).mean()),
+            "revisit_lt_0.3m": float(D[apart & (gt < 0.3)].mean()) if (apart & (gt < 0.3)).any() else None,
+            "other_ge_0.3m": float(D[gt >= 0.3].mean()), "corr_with_gt_distance": float(np.corrcoef(D[iu], gt[iu])[0, 1])}
+
+
+def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab: int, ablate: bool,
+                   place_overlap: float = 0.3) -> dict:
+    """Every method on one sequence, both criteria (places at ``place_overlap``; the paper's 0.3 by default)."""
     from slc2.eval.latent import LatentMethod
     from slc2.slam.run import load_run
 
     t_all = time.perf_counter()
-    base = LoopProtocol()
+    base = LoopProtocol(place_overlap=place_overlap)
     frames = load_keyframes(dataset, base.keyframe_every, progress=log)
     ids = np.array([f.index for f in frames])
     poses = np.stack([f.pose for f in frames])
@@ -113,7 +136,8 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
     del views
     t_places = time.perf_counter() - t0
     log(f"{dataset.name}: {len(places)} places of {len(frames)} keyframes ({t_places:.1f} s)")
-    sets = {name: build_eval_set(ids, poses, places, LoopProtocol(true_dist_m=d, true_angle_deg=a))
+    sets = {name: build_eval_set(ids, poses, places, LoopProtocol(place_overlap=place_overlap, true_dist_m=d,
+                                                                  true_angle_deg=a))
             for name, (d, a) in CRITERIA.items()}
     es0 = sets["paper_1m_35deg"]
     pl, qu = split_frames(frames, es0)
@@ -173,7 +197,22 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
                 name = {"random": "latent-random", "auto": "latent"}[src]
                 m = LatentMethod(slam, source=src, name=f"{name} seed={seed}{sfx}", seed=seed)
                 record(m.name, m)
+        for seed in seeds:  # the codebook fitted on a second pixel draw of the place frames (not the run's way)
+            for src in ("random", "auto"):
+                name = {"random": "latent-random", "auto": "latent"}[src] + " codebook=fresh-pixels"
+                name += (f" seed={seed}" if seed != seeds[0] else "") + sfx
+                record(name, LatentMethod(slam, source=src, name=name, seed=seed if seed != seeds[0] else None,
+                                          codebook_pixels="fresh"))
+        run_info[run_name or "run"]["descriptor_noise"] = {
+            f"samples={n}": {src: descriptor_noise(slam, src, stripped, poses, ids, base.exclude_window)
+                             for src in ("auto", "random")} for n in (slam.cfg.loop.samples,)}
         if ablate:
+            big = dataclasses.replace(slam.cfg.loop, samples=4096)
+            slam_cfg = slam.cfg
+            slam.cfg = dataclasses.replace(slam_cfg, loop=big)
+            run_info[run_name or "run"]["descriptor_noise"]["samples=4096"] = {
+                src: descriptor_noise(slam, src, stripped, poses, ids, base.exclude_window) for src in ("auto", "random")}
+            slam.cfg = slam_cfg
             for key, val in ABLATIONS:
                 for src in ("auto", "random"):
                     cfg = dataclasses.replace(slam.cfg.loop, **{key: val})
@@ -205,6 +244,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
                     help="ORB-BoW k-means seeds (first: table); the latent methods get rows for the others")
     ap.add_argument("--ablate", action="store_true", help="latent rows with other K, M, k-means iterations")
+    ap.add_argument("--synth-place-overlap", type=float, nargs="*", default=[],
+                    help="also the synthetic scene with places at these overlaps (0.3 gives it a single place)")
     args = ap.parse_args()
     parts = args.only or ["7scenes", "synth"]
 
@@ -235,6 +276,9 @@ def main() -> None:
         for d in runs.values():
             ensure_run(scene, d)
         result["sequences"]["synth"] = bench_sequence(scene, runs, args.seeds, args.vocab, args.ablate)
+        for po in args.synth_place_overlap:
+            result["sequences"][f"synth place_overlap={po:g}"] = bench_sequence(scene, runs, args.seeds, args.vocab,
+                                                                                False, place_overlap=po)
     result["load_after"] = _uptime()
     args.json.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=args.json.parent, prefix=args.json.name, suffix=".tmp")
@@ -257,6 +301,9 @@ def main() -> None:
             print(f"orb-bow seeds {s['seeds']} ({c}): R@1 {s['recall_at_1_min']:.3f}-{s['recall_at_1_max']:.3f}, "
                   f"F1 {s['f1_min']:.3f}-{s['f1_max']:.3f}")
         print(f"timing: {json.dumps(r['timing'])}")
+        for rn, info in r["runs"].items():
+            for k, v in info.get("descriptor_noise", {}).items():
+                print(f"descriptor noise {rn} {k}: {json.dumps(v)}")
 
 
 if __name__ == "__main__":

@@ -272,3 +272,4 @@ def test_cli_latent_without_run_makes_one_then_reuses_it(tiny, tmp_path):
     r3 = _cli(data, "--method", "latent", "--run-out", tmp_path / "other", "--max-frames", "8", cwd=tmp_path)
     assert r3.returncode == 2 and "--run-out" in r3.stderr and len(r3.stderr.strip().splitlines()) == 1
     assert (tmp_path / "other" / "x.txt").read_text() == "mine"
+

@@ -11,9 +11,9 @@ other frames through their keyframe), then runs the loop layer's pipeline on the
 2. ``samples`` stratified valid-depth pixels (:func:`slc2.loop.detector.sample_frame`, seeded per frame as
    in the run), back-projected and moved to the world by the estimated pose;
 3. the grid's codes at those points (:func:`slc2.loop.detector.query_descriptor`) aggregated by VLAD over a
-   codebook fitted (:meth:`slc2.loop.detector.PlaceDatabase.update_codebook`) on the codes of the method's own
-   place frames: the keyframes chosen by the protocol's greedy overlap rule (:func:`slc2.eval.loops.select_places`,
-   threshold ``tau_place``) under the *estimated* poses;
+   codebook fitted (:meth:`slc2.loop.detector.PlaceDatabase.update_codebook`) on the codes of the method's
+   own place frames (``codebook_pixels``): the keyframes chosen by the protocol's greedy overlap rule
+   (:func:`slc2.eval.loops.select_places`, threshold ``tau_place``) under the *estimated* poses;
 4. score = minus the L2 distance of the unit VLAD vectors (the loop layer's retrieval order).
 
 Ground truth never enters: frames come in without poses and the run's frames are read through its GT-free view.
@@ -28,6 +28,9 @@ import numpy as np
 import torch
 
 __all__ = ["LatentMethod", "LATENT_METHODS", "latent_source", "run_frame_positions"]
+
+#: Seed offset of the codebook's own pixel draw (far from any run's ``seed * 1_000_003 + frame``).
+CODEBOOK_DRAW_OFFSET = 1 << 40
 
 #: Command-line names: ``latent`` uses the chosen semantics source, the others name theirs.
 LATENT_METHODS = ("latent", "latent-random", "latent-rendered", "latent-input", "latent-geometric")
@@ -56,13 +59,21 @@ class LatentMethod:
         loop: the loop settings (samples, codebook size, k-means, levels, ``tau_place``); default the run's.
         seed: seeds the pixel draws and the codebook's initial centres (default the run's seed, so the samples
             are those the run's loop layer drew for its keyframes).
+        codebook_pixels: ``same`` (default, as the run's loop layer does): the codebook is fitted on the very
+            samples the place frames are described with; ``fresh``: on a second, independent pixel draw of them.
+            With ``same`` a place's codes sit in clusters whose centres are (at Lloyd's fixed point) means of its
+            own codes, so its residual sums are ~0 and its intra-normalised VLAD is mostly noise: with a single
+            place frame (the default synthetic scene) it lies ~1.41 (orthogonal) from every query, its revisits
+            included. ``fresh`` moves that, but a second draw of the same frames gives nearly the same centres;
+            both are measured in benchmarks/RESULTS.md (issue 15).
 
     Raises:
         ValueError: a source the run or its data cannot give (``rendered`` without SemNet, ``input`` without
             masks).
     """
 
-    def __init__(self, slam, source: str = "auto", name: str = "latent", loop=None, seed: int | None = None) -> None:
+    def __init__(self, slam, source: str = "auto", name: str = "latent", loop=None, seed: int | None = None,
+                 codebook_pixels: str = "same") -> None:
         from ..loop.sampling import SOURCES
         from ..slam.loops import resolve_source
 
@@ -76,6 +87,9 @@ class LatentMethod:
                              "semantic masks); use geometric or random")
         if self.source == "input" and not slam.view.class_names:
             raise ValueError("source 'input' needs semantic masks and the dataset has none; use geometric or random")
+        if codebook_pixels not in ("fresh", "same"):
+            raise ValueError(f"codebook_pixels must be 'fresh' or 'same', got {codebook_pixels!r}")
+        self.codebook_pixels = codebook_pixels
         self.seed = int(slam.seed if seed is None else seed)
         self._poses = torch.from_numpy(slam.poses()).float()  # [N, 4, 4] estimated c2w of every run frame
         self._pos: dict[int, int] | None = None
@@ -107,7 +121,9 @@ class LatentMethod:
             self._frames[i] = ft
         return ft
 
-    def _samples(self, i: int):
+    def _samples(self, i: int, draw: int = 0):
+        """The stratified samples of run frame ``i``; ``draw`` 0 is the run's own draw (its seed), 1 a second,
+        independent one (the codebook's training pixels)."""
         from ..loop.detector import sample_frame
         from ..slam.loops import frame_labels
 
@@ -115,7 +131,8 @@ class LatentMethod:
         pose = self._poses[i].double().numpy()
         labels = frame_labels(self.slam.field, ft, self.slam.view.K, pose, self.source, self._up)
         d = int(self.slam.frame_ids[i])
-        return sample_frame(ft.depth.cpu().numpy(), self.slam.view.K, labels, self.cfg, self.seed * 1_000_003 + d)
+        seed = self.seed * 1_000_003 + d + draw * CODEBOOK_DRAW_OFFSET
+        return sample_frame(ft.depth.cpu().numpy(), self.slam.view.K, labels, self.cfg, seed)
 
     # ------------------------------------------------------------------ LoopMethod
     def fit(self, frames: Sequence) -> None:
@@ -134,8 +151,9 @@ class LatentMethod:
         del views
         self.place_positions = [pos[k] for k in chosen]
         db = PlaceDatabase()
+        draw = 1 if self.codebook_pixels == "fresh" else 0
         for i in self.place_positions:
-            db.add(i, int(self.slam.frame_ids[i]), self._samples(i))
+            db.add(i, int(self.slam.frame_ids[i]), self._samples(i, draw))
         db.update_codebook(self.slam.field, self._poses, self.cfg, self.seed + len(db))
         if db.centres is None:
             raise ValueError("latent: no place sample lies inside the map's bounds (codebook empty)")
