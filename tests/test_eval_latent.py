@@ -273,3 +273,30 @@ def test_cli_latent_without_run_makes_one_then_reuses_it(tiny, tmp_path):
     assert r3.returncode == 2 and "--run-out" in r3.stderr and len(r3.stderr.strip().splitlines()) == 1
     assert (tmp_path / "other" / "x.txt").read_text() == "mine"
 
+
+
+@pytest.mark.parametrize("frames, with_run", [(None, True), ("0:40", True), ("5:40", False)])
+def test_sweep_cell_loops_eval_passes_its_run(tiny, monkeypatch, capsys, frames, with_run):
+    """A sweep cell's `loops` evaluation gives `slc2 eval loops` the cell's own run (so latent-random and latent
+    join) whenever the run covers the protocol's keyframes, i.e. its frames start at 0."""
+    from slc2.cli import main as cli_main
+    from slc2.sweep import cell as cellmod
+    from slc2.sweep.spec import Cell, Dataset, RunConfig
+
+    seen = []
+
+    def fake(args, folder, env):
+        seen.append(list(args))
+        if args[1] != "loops":
+            return None, "not this test's"
+        cli_main([*args, "--json", "--vocab", "50", "--exclude-window", "10"])  # the tiny images: a small vocabulary
+        return json.loads(capsys.readouterr().out), ""
+
+    monkeypatch.setattr(cellmod, "_slc2_json", fake)
+    c = Cell(Dataset(key="tiny", label="tiny", path=str(tiny["seq"]), frames=frames), RunConfig(name="cpu"), 0)
+    metrics, notes = cellmod._evaluate(c, ("loops",), tiny["run"], {})
+    args = seen[0]
+    assert ("--run" in args) == with_run and (not with_run or args[args.index("--run") + 1] == str(tiny["run"]))
+    names = set(metrics["loops"])
+    assert names == ({"random", "hsv", "orb-bow", "latent-random", "latent"} if with_run else {"random", "hsv", "orb-bow"})
+    assert all(set(v) == {"f1", "recall_at_1", "precision", "recall"} for v in metrics["loops"].values())
