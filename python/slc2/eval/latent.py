@@ -94,8 +94,17 @@ class LatentMethod:
         self._poses = torch.from_numpy(slam.poses()).float()  # [N, 4, 4] estimated c2w of every run frame
         self._pos: dict[int, int] | None = None
         self._frames: dict[int, object] = {}  # run position -> FrameTensors (read once, in fit)
-        up_src = slam.loops.up if slam.loops is not None and slam.loops.up is not None else None
-        self._up = up_src if up_src is not None else -slam.kf_poses[0].double().numpy()[:3, 1]
+        # The geometric labels' frame: the run's own (up, first wall direction) where its loop layer kept them,
+        # else computed the same way from the first keyframe (its depth and its current pose).
+        if slam.loops is not None and slam.loops.up is not None:
+            self._up, self._azimuth0 = slam.loops.up, float(slam.loops.azimuth0)
+        else:
+            from ..loop.sampling import dominant_azimuth
+            from ..slam.loops import world_up
+
+            first = slam.kf_poses[0].double().numpy()
+            self._up = world_up(first)
+            self._azimuth0 = float(dominant_azimuth(slam.kf_depths[0].numpy(), slam.view.K, first, self._up))
         self.centres: torch.Tensor | None = None
         self.place_positions: list[int] = []
 
@@ -129,7 +138,7 @@ class LatentMethod:
 
         ft = self._tensors(i)
         pose = self._poses[i].double().numpy()
-        labels = frame_labels(self.slam.field, ft, self.slam.view.K, pose, self.source, self._up)
+        labels = frame_labels(self.slam.field, ft, self.slam.view.K, pose, self.source, self._up, self._azimuth0)
         d = int(self.slam.frame_ids[i])
         seed = self.seed * 1_000_003 + d + draw * CODEBOOK_DRAW_OFFSET
         return sample_frame(ft.depth.cpu().numpy(), self.slam.view.K, labels, self.cfg, seed)

@@ -25,7 +25,7 @@ from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
 )
-from ..loop.sampling import geometric_labels
+from ..loop.sampling import dominant_azimuth, geometric_labels
 from .keyframes import KeyframeHierarchy
 
 __all__ = ["LoopClosure", "frame_labels", "resolve_source", "world_up"]
@@ -43,11 +43,13 @@ def resolve_source(cfg: LoopConfig, has_semnet: bool) -> str:
     return cfg.semantics_source
 
 
-def frame_labels(field, ft, K: np.ndarray, pose: np.ndarray, source: str, up: np.ndarray | None) -> np.ndarray:
+def frame_labels(field, ft, K: np.ndarray, pose: np.ndarray, source: str, up: np.ndarray | None,
+                 azimuth0: float = 0.0) -> np.ndarray:
     """``int64 [H, W]`` sampling regions of a frame (``ft``: :class:`slc2.slam.frames.FrameTensors`) for a
     resolved ``source``: zeros (``random``), the input masks, :func:`geometric_labels` under the estimated
-    ``pose [4, 4]`` about the world ``up [3]``, or SemNet's argmax at the back-projected depth (``rendered``;
-    -1 where the depth is invalid)."""
+    ``pose [4, 4]`` about the world ``up [3]`` with wall quadrants from ``azimuth0`` (the first keyframe's
+    :func:`dominant_azimuth`), or SemNet's argmax at the back-projected depth (``rendered``; -1 where the
+    depth is invalid)."""
     depth = ft.depth.cpu().numpy()
     if source == "random":
         return np.zeros(depth.shape, np.int64)
@@ -56,7 +58,7 @@ def frame_labels(field, ft, K: np.ndarray, pose: np.ndarray, source: str, up: np
             raise ValueError(f"frame {ft.index}: semantics source 'input' but the frame has no semantic mask")
         return ft.labels.cpu().numpy()
     if source == "geometric":
-        return geometric_labels(depth, ft.rgb.cpu().numpy(), K, pose, up)
+        return geometric_labels(depth, ft.rgb.cpu().numpy(), K, pose, up, azimuth0=azimuth0)
     if source != "rendered":
         raise ValueError(f"unknown semantics source {source!r}")
     v = make_view(depth, K, pose)
@@ -78,10 +80,11 @@ class LoopClosure:
         self.detect_ms: list[float] = []  # per query
         self.last_accept = -(10 ** 9)
         self.up: np.ndarray | None = None  # world "up" for the geometric labels: frame 0's camera -y
+        self.azimuth0 = 0.0  # the first keyframe's wall direction (geometric labels' quadrants)
 
     # ------------------------------------------------------------------ labels
     def _labels(self, slam, ft, pose: np.ndarray, source: str) -> np.ndarray:
-        return frame_labels(slam.field, ft, slam.view.K, pose, source, self.up)
+        return frame_labels(slam.field, ft, slam.view.K, pose, source, self.up, self.azimuth0)
 
     def _place_labels(self, slam, world: torch.Tensor, stored: torch.Tensor, source: str) -> torch.Tensor:
         # SemNet keeps learning: rendered labels are re-read at query time like the codes.
@@ -98,6 +101,7 @@ class LoopClosure:
         pose = poses[kf]
         if self.up is None:
             self.up = world_up(pose)
+            self.azimuth0 = dominant_azimuth(ft.depth.cpu().numpy(), K, pose, self.up)
         source = resolve_source(cfg, slam.field.sem is not None)
         depth = ft.depth.cpu().numpy()
         labels = self._labels(slam, ft, pose, source)
@@ -212,7 +216,7 @@ class LoopClosure:
     def state_dict(self) -> dict:
         return {"hier": self.hier.state_dict(), "db": self.db.state_dict(), "log": list(self.log),
                 "queries": self.queries, "detect_ms": list(self.detect_ms), "last_accept": self.last_accept,
-                "up": torch.as_tensor(self.up if self.up is not None else np.zeros(0))}
+                "up": torch.as_tensor(self.up if self.up is not None else np.zeros(0)), "azimuth0": self.azimuth0}
 
     def load_state_dict(self, s: dict) -> None:
         self.hier.load_state_dict(s["hier"])
@@ -220,3 +224,4 @@ class LoopClosure:
         self.log, self.queries, self.last_accept = list(s["log"]), int(s["queries"]), int(s["last_accept"])
         self.detect_ms = list(s["detect_ms"])
         self.up = s["up"].numpy() if s["up"].numel() else None
+        self.azimuth0 = float(s.get("azimuth0", 0.0))
