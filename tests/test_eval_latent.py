@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 import yaml
 
+from _gt_guard import NoGT
+
 from slc2.data import open_dataset
 from slc2.data.synth import SynthConfig, synthesize
 from slc2.eval.datasets import load_keyframes
@@ -64,40 +66,9 @@ def tiny(tmp_path_factory):
     return {"seq": seq, "run": base / "run", "nomask": nomask, "run_nomask": base / "run-nomask"}
 
 
-class _NoGT:
-    """A dataset whose every ground-truth access raises."""
-
-    def __init__(self, ds):
-        self._ds = ds
-        self.K, self.size, self.info = ds.K, ds.size, ds.info
-
-    def __len__(self):
-        return len(self._ds)
-
-    def poses(self):
-        raise AssertionError("the latent method read ground-truth poses")
-
-    def timestamps(self):
-        return self._ds.timestamps()
-
-    def source_index(self, i):
-        return self._ds.source_index(i)
-
-    def __getitem__(self, i):
-        f = self._ds[i]
-
-        class Guarded:
-            def __getattr__(self, name):
-                if name == "pose":
-                    raise AssertionError(f"the latent method read the ground-truth pose of frame {f.index}")
-                return getattr(f, name)
-
-        return Guarded()
-
-
 def test_latent_on_a_run_reads_no_ground_truth(tiny):
     slam, ds = load_run(tiny["run"])
-    slam.view = SLAMView(_NoGT(ds))  # the protocol builds its set from GT; the method's side must never touch it
+    slam.view = SLAMView(NoGT(ds, who="the latent method"))  # the protocol builds its set from GT; the method's side must never touch it
     frames = load_keyframes(tiny["seq"], 5)
     proto = _proto()
     es = evaluation_set_from_frames(frames, proto)
@@ -272,7 +243,6 @@ def test_cli_latent_without_run_makes_one_then_reuses_it(tiny, tmp_path):
     r3 = _cli(data, "--method", "latent", "--run-out", tmp_path / "other", "--max-frames", "8", cwd=tmp_path)
     assert r3.returncode == 2 and "--run-out" in r3.stderr and len(r3.stderr.strip().splitlines()) == 1
     assert (tmp_path / "other" / "x.txt").read_text() == "mine"
-
 
 
 @pytest.mark.parametrize("frames, with_run", [(None, True), ("0:40", True), ("5:40", False)])

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
+from _gt_guard import NoGT
+
 from slc2.data import open_dataset
 from slc2.data.synth import SceneLayout, SynthConfig, build_scene, camera_path, synthesize
 from slc2.slam.config import ConfigError, load_config
@@ -38,37 +40,6 @@ FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 
         "field": {"voxel_size": 0.04}}
 
 
-class _NoGT:
-    """A dataset whose every ground-truth access raises."""
-
-    def __init__(self, ds):
-        self._ds = ds
-        self.K, self.size, self.info = ds.K, ds.size, ds.info
-
-    def __len__(self):
-        return len(self._ds)
-
-    def poses(self):
-        raise AssertionError("the SLAM read ground-truth poses")
-
-    def timestamps(self):
-        return self._ds.timestamps()
-
-    def source_index(self, i):
-        return self._ds.source_index(i)
-
-    def __getitem__(self, i):
-        f = self._ds[i]
-
-        class Guarded:
-            def __getattr__(self, name):
-                if name == "pose":
-                    raise AssertionError(f"the SLAM read the ground-truth pose of frame {f.index}")
-                return getattr(f, name)
-
-        return Guarded()
-
-
 @pytest.fixture(scope="module")
 def loopseq(tmp_path_factory):
     # 90 frames at 80x60: a 1.3 m loop that closes at frame ~78 and walks on past the start.
@@ -97,7 +68,7 @@ def test_slam_with_loops_never_reads_ground_truth(loopseq):
 
 def _run_guarded(loopseq):
     ds = open_dataset(loopseq, max_frames=40)  # queries at frames 30 and 35 find place frame 0
-    slam = SLAM(SLAMView(_NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": {"semantics_source": "geometric"}}),
+    slam = SLAM(SLAMView(NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": {"semantics_source": "geometric"}}),
                 seed=0)
     while slam.next_frame < len(ds):
         slam.step()

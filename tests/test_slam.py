@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from _gt_guard import NoGT
+
 from slc2.data import open_dataset
 from slc2.data.synth import SynthConfig, synthesize
 from slc2.geometry.lie import se3_exp_matrix, skew
@@ -112,45 +114,10 @@ def test_run_end_to_end(seq, tmp_path):
     assert "mesh" in m and m["mesh"]["completion_ratio_pct"] > 0
 
 
-class _NoGT:
-    """A dataset whose every ground-truth access raises (poses, frame.pose, mesh)."""
-
-    def __init__(self, ds, allow_first: bool = False):
-        self._ds, self.allow_first, self.first_reads = ds, allow_first, 0
-        self.K, self.size, self.info = ds.K, ds.size, ds.info
-
-    def __len__(self):
-        return len(self._ds)
-
-    def poses(self):
-        raise AssertionError("the SLAM read ground-truth poses")
-
-    def timestamps(self):
-        return self._ds.timestamps()
-
-    def source_index(self, i):
-        return self._ds.source_index(i)
-
-    def __getitem__(self, i):
-        f = self._ds[i]
-        guard = self
-
-        class Guarded:
-            def __getattr__(self, name):
-                if name == "pose":
-                    if guard.allow_first and f.index == 0:
-                        guard.first_reads += 1
-                        return f.pose
-                    raise AssertionError(f"the SLAM read the ground-truth pose of frame {f.index}")
-                return getattr(f, name)
-
-        return Guarded()
-
-
 @pytest.mark.parametrize("align_first", [False, True])
 def test_slam_never_reads_ground_truth(seq, align_first):
     ds = open_dataset(seq, max_frames=12)
-    guarded = _NoGT(ds, allow_first=align_first)
+    guarded = NoGT(ds, allow_first=align_first)
     slam = SLAM(SLAMView(guarded, align_first_gt=align_first), load_config("cpu", overrides=FAST), seed=0)
     while slam.next_frame < len(ds):
         slam.step()
@@ -257,7 +224,7 @@ def test_run_reads_no_ground_truth_before_the_metrics(seq, tmp_path, monkeypatch
     guards = []
 
     def guarded_open(*a, **k):
-        g = _NoGT(real_open(*a, **k))
+        g = NoGT(real_open(*a, **k))
         guards.append(g)
         return g
 

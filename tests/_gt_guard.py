@@ -1,0 +1,42 @@
+"""A dataset wrapper whose ground-truth accesses raise: the GT-leak tests of the SLAM, the loop layer and the
+latent loop-detection method share it (not a test module)."""
+
+from __future__ import annotations
+
+
+class NoGT:
+    """Wraps a dataset; ``poses()`` and every frame's ``pose`` raise AssertionError naming ``who``.
+
+    ``allow_first``: frame 0's pose may be read (``--align-first-gt``); ``first_reads`` counts those reads.
+    """
+
+    def __init__(self, ds, allow_first: bool = False, who: str = "the SLAM"):
+        self._ds, self.allow_first, self.first_reads, self.who = ds, allow_first, 0, who
+        self.K, self.size, self.info = ds.K, ds.size, ds.info
+
+    def __len__(self):
+        return len(self._ds)
+
+    def poses(self):
+        raise AssertionError(f"{self.who} read ground-truth poses")
+
+    def timestamps(self):
+        return self._ds.timestamps()
+
+    def source_index(self, i):
+        return self._ds.source_index(i)
+
+    def __getitem__(self, i):
+        f = self._ds[i]
+        guard = self
+
+        class Guarded:
+            def __getattr__(self, name):
+                if name == "pose":
+                    if guard.allow_first and f.index == 0:
+                        guard.first_reads += 1
+                        return f.pose
+                    raise AssertionError(f"{guard.who} read the ground-truth pose of frame {f.index}")
+                return getattr(f, name)
+
+        return Guarded()
