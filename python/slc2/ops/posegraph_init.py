@@ -121,7 +121,7 @@ def chordal_initialization(poses: np.ndarray, edge_i: np.ndarray, edge_j: np.nda
     Args:
         poses: ``[N, 7]`` (t, quat xyzw) or ``[N, 3]`` (x, y, theta) c2w poses; only the fixed ones are read.
         edge_i, edge_j: ``[M]``. measurements: ``[M, 7]`` / ``[M, 3]`` (``T_i^-1 T_j``).
-        information: ``[M, 6, 6]`` / ``[M, 3, 3]`` (translation block first). fixed: ``[F]`` node indices (>= 1).
+        information: ``[M, 6, 6]`` / ``[M, 3, 3]`` (translation block first). fixed: ``[F]`` node indices, at least one.
     Returns:
         ``[N, 7]`` / ``[N, 3]`` poses: the fixed nodes unchanged, the others from the two linear solves.
     """
