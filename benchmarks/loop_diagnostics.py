@@ -194,7 +194,8 @@ def main(argv=None) -> int:
         p.set_defaults(func=fn)
     p = sub.add_parser("runs")
     p.add_argument("dataset")
-    p.add_argument("runs", nargs="+", help="slc2 run folders or TUM trajectory files (e.g. benchmarks/open3d_f2m.py --trajectory)")
+    p.add_argument("runs", nargs="+",
+                   help="slc2 run folders or TUM trajectory files (e.g. benchmarks/open3d_f2m.py --trajectory)")
     p.set_defaults(func=report_runs)
     args = ap.parse_args(argv)
     args.func(args)

@@ -68,7 +68,8 @@ def tiny(tmp_path_factory):
 
 def test_latent_on_a_run_reads_no_ground_truth(tiny):
     slam, ds = load_run(tiny["run"])
-    slam.view = SLAMView(NoGT(ds, who="the latent method"))  # the protocol builds its set from GT; the method's side must never touch it
+    # the protocol builds its set from GT; the method's side must never touch it
+    slam.view = SLAMView(NoGT(ds, who="the latent method"))
     frames = load_keyframes(tiny["seq"], 5)
     proto = _proto()
     es = evaluation_set_from_frames(frames, proto)
