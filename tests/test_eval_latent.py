@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from _gt_guard import NoGT
+from _slam_helpers import FAST as BASE_FAST, NoGT
 
 from slc2.data import open_dataset
 from slc2.data.synth import SynthConfig, synthesize
@@ -24,9 +24,7 @@ from slc2.eval.loops import LoopProtocol, evaluate_loops, evaluation_set_from_fr
 from slc2.slam.frames import SLAMView
 from slc2.slam.run import RunOptions, load_run, run_slam
 
-FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
-        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
-        "field": {"voxel_size": 0.04},
+FAST = {**BASE_FAST,
         # loop closure on with label-free uniform sampling: its place database must hold the very pixels the
         # latent-random method draws for the same frames (the same sampler, the same seeds)
         "loop": {"semantics_source": "random", "samples": 256, "codebook_size": 8, "exclude_recent": 10}}

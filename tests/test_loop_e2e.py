@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from _gt_guard import NoGT
+from _slam_helpers import FAST, NoGT
 
 from slc2.data import open_dataset
 from slc2.data.synth import SceneLayout, SynthConfig, build_scene, camera_path, synthesize
@@ -33,11 +33,6 @@ def test_twin_layout_repeats_the_first_room():
     assert p[:, 0, 3].min() < L - 1 and p[:, 0, 3].max() > L + 1  # the camera visits both rooms
     plain = build_scene(0, SceneLayout())
     assert len(plain.triangles) != len(s.triangles) or not np.array_equal(plain.tri_material, s.tri_material)
-
-
-FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
-        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
-        "field": {"voxel_size": 0.04}}
 
 
 @pytest.fixture(scope="module")

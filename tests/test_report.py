@@ -20,15 +20,14 @@ import pytest
 import yaml
 from PIL import Image
 
+from _slam_helpers import FAST
+
 from slc2.data.synth import SynthConfig, synthesize
 from slc2.report import build_report, mesh_preview, render_html
 from slc2.slam.run import RunOptions, run_slam
 from slc2.slam.views import load_views
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
-        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
-        "field": {"voxel_size": 0.04}}
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from _gt_guard import NoGT
+from _slam_helpers import FAST, NoGT
 
 from slc2.data import open_dataset
 from slc2.data.synth import SynthConfig, synthesize
@@ -23,11 +23,6 @@ from slc2.slam.system import SLAM
 from slc2.slam.tracker import track_frame
 
 ROOT = Path(__file__).resolve().parents[1]
-
-# Small and fast, still the cpu preset's method.
-FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
-        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
-        "field": {"voxel_size": 0.04}}
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,8 @@ import pytest
 import torch
 from torch.profiler import record_function
 
+from _slam_helpers import FAST
+
 from slc2.data import open_dataset
 from slc2.data.synth import SynthConfig, synthesize
 from slc2.slam.config import ConfigError, load_config
@@ -15,10 +17,6 @@ from slc2.slam.profile import OpProfiler
 from slc2.slam.run import RunOptions, run_slam
 from slc2.slam.system import SLAM
 from slc2.slam.tracker import track_frame
-
-FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
-        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
-        "field": {"voxel_size": 0.04}}
 
 
 @pytest.fixture(scope="module")

@@ -142,14 +142,15 @@ def _world_geometry(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, smooth: i
     ok = np.isfinite(depth) & (depth > 0)
     d0 = np.where(ok, depth, 0.0)
     K = np.asarray(K, np.float64)
+    cam = backproject_depth(d0, K)
     if smooth > 1:
         dm, share = _box_mean(d0, ok, int(smooth) | 1)
         ok_n = ok & (share >= 0.8)  # windows mostly off the surface (depth edges) give no normal
         n_cam, n_ok = _normals(backproject_depth(np.where(ok_n, dm, 0.0), K), ok_n)
     else:
-        n_cam, n_ok = _normals(backproject_depth(d0, K), ok)
+        n_cam, n_ok = _normals(cam, ok)
     R, t = np.asarray(c2w, np.float64)[:3, :3], np.asarray(c2w, np.float64)[:3, 3]
-    x_w = backproject_depth(d0, K) @ R.T + t
+    x_w = cam @ R.T + t
     return ok, n_cam @ R.T, n_ok, x_w
 
 

@@ -1,7 +1,12 @@
-"""A dataset wrapper whose ground-truth accesses raise: the GT-leak tests of the SLAM, the loop layer and the
-latent loop-detection method share it (not a test module)."""
+"""Shared by the SLAM test files (not a test module): a small run budget and a dataset wrapper whose
+ground-truth accesses raise (the GT-leak tests of the SLAM, the loop layer and the latent loop-detection method)."""
 
 from __future__ import annotations
+
+# Small and fast, still the cpu preset's method.
+FAST = {"mapping": {"first_iters": 60, "iters": 5, "rays": 512, "current_rays": 128},
+        "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
+        "field": {"voxel_size": 0.04}}
 
 
 class NoGT:
