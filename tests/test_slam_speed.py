@@ -25,8 +25,9 @@ def seq(tmp_path_factory):
 
 
 def test_profiler_charges_backward_to_the_forward_scope():
-    """A big matmul under encode and a cheap sum under loss: the matmul's backward (two matmuls) is charged to
-    track/encode.backward, and nothing of it to the loss."""
+    """A matmul under encode and a sum under loss: the matmul's backward (one matmul, as only ``a`` needs a
+    gradient) is charged to track/encode.backward, and no matmul to the loss. Attribution is checked by which
+    scope each op landed in, never by comparing times (which a loaded CI machine scrambles)."""
     prof = OpProfiler(block=1, period=1)
     a = torch.randn(300, 300, requires_grad=True)
     b = torch.randn(300, 300)
@@ -40,7 +41,8 @@ def test_profiler_charges_backward_to_the_forward_scope():
             loss.backward()
     ops = prof.op_us
     assert ops["track/encode.backward"] > 0 and ops["track/encode"] > 0
-    assert ops["track/encode.backward"] > 3 * ops.get("track/loss.backward", 0.0)
+    mm = {scope: n for (scope, op), n in prof.calls.items() if op == "aten::mm"}
+    assert mm == {"track/encode": 1, "track/encode.backward": 1}, mm
     assert not prof.wants(0) and OpProfiler(5, 50).wants(5) and not OpProfiler(5, 50).wants(6)
     rep = prof.report({"track": 1.0}, 1, 1.0)
     assert set(rep) >= {"phases", "ops", "top_ops", "profiled_frames"} and rep["profiled_frames"] == 1

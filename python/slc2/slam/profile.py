@@ -43,6 +43,7 @@ class OpProfiler:
         self.block, self.period = int(block), int(period)
         self.op_us: dict[str, float] = defaultdict(float)  # "phase/category[.backward]" -> self time
         self.aten_us: dict[str, float] = defaultdict(float)  # op name -> self time
+        self.calls: dict[tuple[str, str], int] = defaultdict(int)  # ("phase/category[.backward]", op) -> count
         self.wall_us = 0.0  # inside the profiled frames' work
         self.frames = 0
         # What the profiled frames (slowed by the profiler, plus its own bookkeeping) add to the run's
@@ -111,9 +112,11 @@ class OpProfiler:
                     seq_label[e.sequence_nr] = (phase, cat)
         for e in events:
             phase, cat, bwd = label(e)
-            self.op_us[f"{phase}/{cat}" + (".backward" if bwd else "")] += float(e.self_cpu_time_total)
+            scope = f"{phase}/{cat}" + (".backward" if bwd else "")
+            self.op_us[scope] += float(e.self_cpu_time_total)
             if not e.name.startswith(("slc2/", "slc2.", "autograd::engine")):
                 self.aten_us[e.name] += float(e.self_cpu_time_total)
+                self.calls[(scope, e.name)] += 1
 
     def report(self, phases_s: dict[str, float], n_frames: int, wall_s: float, top: int = 15) -> dict:
         """``profile.json``: phases over the whole run, ops over the profiled frames.
