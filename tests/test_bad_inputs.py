@@ -93,7 +93,7 @@ def test_synth_signal_cleans_up_its_temp_folder(tmp_path, sig, status, word):
     proc = subprocess.Popen([sys.executable, "-m", "slc2", "synth", "--out", str(tmp_path / "a" / "b" / "s"),
                              "--frames", "2000", "--size", "64x48", "--quiet"], stderr=subprocess.PIPE, text=True,
                             env=_env(), preexec_fn=_default_sigint)
-    deadline = time.time() + 120
+    deadline = time.time() + 600  # guards against a hang only: a loaded machine may start slowly
     while time.time() < deadline and not any(tmp_path.glob("a/b/.s.tmp-*/results/depth000001.png")):
         time.sleep(0.05)  # until frames are being written
     assert any(tmp_path.glob("a/b/.s.tmp-*/results/depth000001.png"))

@@ -238,9 +238,13 @@ def test_resume_after_kill_runs_only_missing_cells(scenes, full_sweep, tmp_path)
            "--max-parallel", "1"]
     # A background job starts with SIGTERM's default handler: slc2 turns it into a clean stop.
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
+    # The deadline only guards against a hang: a loaded machine may take minutes over the first cell.
+    deadline = time.time() + 1200
     while time.time() < deadline and not list(out.glob("*/tiny/seed-*/status.json")):
+        if proc.poll() is not None:
+            break
         time.sleep(0.5)
+    assert list(out.glob("*/tiny/seed-*/status.json")), "no cell finished before the stop signal"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode != 0, err
