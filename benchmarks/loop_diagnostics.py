@@ -9,6 +9,8 @@ Three reports, each from finished ``slc2 run`` folders and the dataset:
 ``icp``     accuracy of the pairwise point-to-plane ICP loop edge (``slc2.loop.closer.icp_edge``) against the
             ground truth: relative-pose error of the run's estimate before, and of the ICP result after.
 ``runs``    ATE, its aligned error per 100 frames, loops accepted and false loops (GT > 1 m or > 35 deg) of runs.
+``rpe``     relative pose error per lag (drift against per-frame noise) and, at lag 1, per frame phase modulo
+            the keyframe spacing (the step onto a keyframe, which BA moves after tracking).
 
 Usage::
 
@@ -16,6 +18,8 @@ Usage::
     PYTHONPATH=python python benchmarks/loop_diagnostics.py icp DATASET RUN_DIR [--pairs ...] [--scale 0.25]
         [--voxels 0.08,0.04,0.02]
     PYTHONPATH=python python benchmarks/loop_diagnostics.py runs DATASET RUN_DIR [RUN_DIR ...]
+    PYTHONPATH=python python benchmarks/loop_diagnostics.py rpe DATASET RUN_DIR [RUN_DIR ...] [--start A]
+        [--lags 1,5,30]
 
 ``RUN_DIR`` for ``labels`` / ``icp`` should be a ``--no-loop`` run (its poses are the estimate a loop would
 correct). Frame indices are positions in the sequence.
@@ -178,6 +182,32 @@ def report_runs(args) -> None:
         print(line)
 
 
+def rpe(est: np.ndarray, gt: np.ndarray, lag: int) -> np.ndarray:
+    """``[N - lag]`` translation error (m) of the estimated motion over ``lag`` frames against the GT's:
+    ``| trans( inv(GT_i^-1 GT_i+lag) (T_i^-1 T_i+lag) ) |``."""
+    n = min(len(est), len(gt)) - lag
+    out = np.empty(max(n, 0))
+    for i in range(n):
+        g = np.linalg.inv(gt[i]) @ gt[i + lag]
+        out[i] = np.linalg.norm((np.linalg.inv(g) @ (np.linalg.inv(est[i]) @ est[i + lag]))[:3, 3])
+    return out
+
+
+def report_rpe(args) -> None:
+    from slc2.data import open_dataset
+
+    gt = open_dataset(args.dataset).poses()
+    lags = [int(x) for x in args.lags.split(",")]
+    for run in args.runs:
+        est = _trajectory(Path(run))
+        g = gt[args.start: args.start + len(est)]
+        parts = [f"RPE_{k} {100 * rpe(est, g, k).mean():.2f} cm" for k in lags]
+        r1 = rpe(est, g, 1)
+        phases = " / ".join(f"{100 * r1[j::args.keyframe_every].mean():.2f}"
+                            for j in ((p - args.start) % args.keyframe_every for p in range(args.keyframe_every)))
+        print(f"{run}: {', '.join(parts)}; RPE_1 from frame phase 0..{args.keyframe_every - 1}: {phases} cm")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -197,6 +227,13 @@ def main(argv=None) -> int:
     p.add_argument("runs", nargs="+",
                    help="slc2 run folders or TUM trajectory files (e.g. benchmarks/open3d_f2m.py --trajectory)")
     p.set_defaults(func=report_runs)
+    p = sub.add_parser("rpe")
+    p.add_argument("dataset")
+    p.add_argument("runs", nargs="+", help="slc2 run folders or TUM trajectory files")
+    p.add_argument("--start", type=int, default=0, help="sequence position of the runs' first frame (--frames A:)")
+    p.add_argument("--lags", default="1,5,30", help="lags in frames (1,5,30)")
+    p.add_argument("--keyframe-every", type=int, default=5, help="keyframe spacing of the runs (5)")
+    p.set_defaults(func=report_rpe)
     args = ap.parse_args(argv)
     args.func(args)
     return 0
