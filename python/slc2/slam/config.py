@@ -82,6 +82,10 @@ class MappingConfig:
         optimize_poses: refine keyframe poses during BA (the first keyframe stays fixed).
         pose_every: BA iterations whose pose gradients are accumulated into one pose step (Co-SLAM: 5).
         lr_grid, lr_decoder, lr_pose: Adam learning rates.
+        frame_poses: how the reported pose of a frame between two keyframes follows their later BA and loop
+            corrections: ``anchor`` (it moves rigidly with the keyframe before it, Co-SLAM's) or ``interpolate``
+            (its correction is interpolated on SE(3) between that keyframe's and the next one's, so that the
+            trajectory does not step where the anchor changes). Tracking itself is unaffected.
         smooth_points: random points per iteration for the feature-smoothness loss (0 disables).
         table_optimizer: ``touched`` (Adam on the rows the batch touched, :class:`slc2.ops.table_adam.TableAdam`;
             untouched rows keep their moments) or ``dense`` (``torch.optim.Adam`` on the whole table, Co-SLAM's).
@@ -100,6 +104,7 @@ class MappingConfig:
     lr_grid: float = 1e-2
     lr_decoder: float = 1e-2
     lr_pose: float = 1e-3
+    frame_poses: str = "anchor"
     smooth_points: int = 256
     table_optimizer: str = "dense"
 
@@ -190,6 +195,7 @@ _RANGES = {
     "mapping.smooth_points": (lambda v: v >= 0, ">= 0"),
     "mapping.pose_every": (lambda v: v >= 1, ">= 1"),
     "mapping.table_optimizer": (lambda v: v in ("touched", "dense"), "touched or dense"),
+    "mapping.frame_poses": (lambda v: v in ("anchor", "interpolate"), "anchor or interpolate"),
     "sampling.n_uniform": (lambda v: v >= 0, ">= 0"),
     "sampling.n_surface": (lambda v: v >= 0, ">= 0"),
     "sampling.near": (lambda v: v >= 0, ">= 0"),

@@ -70,6 +70,7 @@ class SLAM:
         self.kf_depths: list[torch.Tensor] = []  # each keyframe's depth map (mesh culling, overlap tests)
         self.frame_kf: list[int] = []  # keyframe id each processed frame is anchored to
         self.rel_poses: list[torch.Tensor] = []  # pose of each frame relative to its keyframe
+        self.tracked: list[torch.Tensor] = []  # each frame's world pose when it was tracked (keyframes: created)
         self.track_log: list[dict] = []
         self.bounds_source = ""
         self.timer = PhaseTimer()
@@ -86,11 +87,41 @@ class SLAM:
         return self.kf_poses[self.frame_kf[i]] @ self.rel_poses[i]
 
     def poses(self) -> np.ndarray:
-        """``float64 [N, 4, 4]`` c2w of every processed frame."""
+        """``float64 [N, 4, 4]`` c2w of every processed frame (``mapping.frame_poses`` says how a frame between
+        two keyframes follows their BA and loop corrections)."""
         if not self.rel_poses:
             return np.zeros((0, 4, 4))
         kf = self.kf_poses[torch.as_tensor(self.frame_kf)]
-        return (kf @ torch.stack(self.rel_poses)).double().numpy()
+        anchored = (kf @ torch.stack(self.rel_poses)).double()
+        if self.cfg.mapping.frame_poses == "interpolate" and len(self.tracked) == len(self.rel_poses):
+            anchored = self._interpolated(anchored)
+        return anchored.numpy()
+
+    def _interpolated(self, anchored: torch.Tensor) -> torch.Tensor:
+        """Each frame's correction since it was tracked, interpolated on SE(3) between its keyframe's
+        (``D_a = T_now T_then^-1``, the anchored pose times the tracked one's inverse) and the next keyframe's
+        (``D_b``, since its creation) by the frame's place between them: ``D_a Exp(t Log(D_a^-1 D_b)) T_tracked``.
+        Frames after the last keyframe keep ``D_a`` (the anchored pose)."""
+        from ..geometry.lie import matrix_to_pose7, se3_exp_matrix, se3_log
+
+        tracked = torch.stack(self.tracked).double()
+        corr = anchored @ torch.linalg.inv(tracked)  # D_a of every frame
+        pos = {f: i for i, f in enumerate(self.frame_ids)}
+        a = torch.as_tensor(self.frame_kf)
+        kf_d = torch.as_tensor(self.kf_frames, dtype=torch.float64)
+        d = torch.as_tensor(self.frame_ids, dtype=torch.float64)
+        # Frames with a next keyframe that are not keyframes themselves.
+        between = (a + 1 < len(self.kf_frames)) & (d != kf_d[a])
+        out = anchored.clone()
+        if not bool(between.any()):
+            return out
+        i = between.nonzero()[:, 0]
+        nxt = a[i] + 1
+        kf_corr = corr[torch.as_tensor([pos[f] for f in self.kf_frames])]  # a keyframe's D: since its creation
+        t = (d[i] - kf_d[a[i]]) / (kf_d[nxt] - kf_d[a[i]])
+        step = se3_log(matrix_to_pose7(torch.linalg.inv(corr[i]) @ kf_corr[nxt]))
+        out[i] = corr[i] @ se3_exp_matrix(t[:, None] * step) @ tracked[i]
+        return out
 
     def _next_seed(self, n: int = 1) -> int:
         s = self.seed_counter
@@ -206,6 +237,7 @@ class SLAM:
         return rec
 
     def _add_keyframe(self, ft: FrameTensors, pose: torch.Tensor, i: int) -> None:
+        self.tracked.append(pose.detach().cpu().float().clone())
         self.store.add(ft, len(self.kf_frames), self.gen)
         self.kf_depths.append(ft.depth.cpu())
         self.kf_poses = torch.cat([self.kf_poses, pose[None].float()])
@@ -225,6 +257,7 @@ class SLAM:
         return closed
 
     def _anchor(self, pose: torch.Tensor) -> None:
+        self.tracked.append(pose.detach().cpu().float().clone())
         k = len(self.kf_frames) - 1
         self.frame_kf.append(k)
         self.rel_poses.append(torch.linalg.inv(self.kf_poses[k]) @ pose)
@@ -257,6 +290,7 @@ class SLAM:
             "kf_depths": torch.stack(self.kf_depths) if self.kf_depths else torch.empty(0),
             "frame_kf": list(self.frame_kf),
             "rel_poses": torch.stack(self.rel_poses) if self.rel_poses else torch.empty(0, 4, 4),
+            "tracked": torch.stack(self.tracked) if self.tracked else torch.empty(0, 4, 4),
             "gen": self.gen.get_state(),
             "seed_counter": self.seed_counter,
             "map_iters": self.map_iters,
@@ -277,6 +311,8 @@ class SLAM:
         self.kf_depths = list(s["kf_depths"].unbind(0)) if len(s["kf_frames"]) else []
         self.frame_kf = list(s["frame_kf"])
         self.rel_poses = list(s["rel_poses"].unbind(0))
+        tracked = s.get("tracked")  # absent from checkpoints before mapping.frame_poses: frames stay anchored
+        self.tracked = list(tracked.unbind(0)) if tracked is not None else []
         self.gen.set_state(s["gen"])
         self.seed_counter = int(s["seed_counter"])
         self.map_iters = int(s["map_iters"])

@@ -16,9 +16,12 @@ loss: {rgb: 5.0, depth: 0.1, sdf: 1000.0, fs: 10.0, sem: 10.0, smooth: 1.0e-6}
 # plane that leaves the pose free along it): 7-Scenes 4.00 -> 3.61 cm, synthetic 1.55 -> 1.36 cm (issue 13).
 tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3,
            converge_tol: 0.01, converge_window: 3, edge_fraction: 0.75}
+# A frame between two keyframes takes its share of both keyframes' later BA corrections instead of moving
+# rigidly with the one before it (the step onto each keyframe was twice the others): reported poses only,
+# 7-Scenes 3.61 -> 3.50 cm, synthetic 1.36 -> 1.14 cm on the same runs (issue 13).
 mapping: {first_iters: 150, iters: 10, map_every: 5, keyframe_every: 5, rays: 1024, current_rays: 256,
           store_fraction: 0.1, store_max_rays: 200000, optimize_poses: true, lr_grid: 1.0e-2,
-          lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0}
+          lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0, frame_poses: interpolate}
 bounds: {source: auto, margin: 2.5}
 mesh: {voxel_size: 0.02}
 # Loop closure (slc2/loop/config.py documents every key; unlisted keys take its defaults).
