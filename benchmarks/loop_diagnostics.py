@@ -183,14 +183,12 @@ def report_runs(args) -> None:
 
 
 def rpe(est: np.ndarray, gt: np.ndarray, lag: int) -> np.ndarray:
-    """``[N - lag]`` translation error (m) of the estimated motion over ``lag`` frames against the GT's:
-    ``| trans( inv(GT_i^-1 GT_i+lag) (T_i^-1 T_i+lag) ) |``."""
-    n = min(len(est), len(gt)) - lag
-    out = np.empty(max(n, 0))
-    for i in range(n):
-        g = np.linalg.inv(gt[i]) @ gt[i + lag]
-        out[i] = np.linalg.norm((np.linalg.inv(g) @ (np.linalg.inv(est[i]) @ est[i + lag]))[:3, 3])
-    return out
+    """``[N - lag]`` translation error (m) of the estimated motion over ``lag`` frames against the GT's
+    (:func:`slc2.eval.trajectory.relative_pose_errors` on the pairs ``(i, i + lag)``)."""
+    from slc2.eval.trajectory import relative_pose_errors
+
+    k = np.arange(max(min(len(est), len(gt)) - lag, 0))
+    return relative_pose_errors(est, gt, np.stack([k, k + lag], axis=1))[0]
 
 
 def report_rpe(args) -> None:

@@ -99,12 +99,10 @@ class LatentMethod:
         if slam.loops is not None and slam.loops.up is not None:
             self._up, self._azimuth0 = slam.loops.up, float(slam.loops.azimuth0)
         else:
-            from ..loop.sampling import dominant_azimuth
-            from ..slam.loops import world_up
+            from ..slam.loops import label_axes
 
-            first = slam.kf_poses[0].double().numpy()
-            self._up = world_up(first)
-            self._azimuth0 = float(dominant_azimuth(slam.kf_depths[0].numpy(), slam.view.K, first, self._up))
+            self._up, self._azimuth0 = label_axes(slam.kf_depths[0].numpy(), slam.view.K,
+                                                  slam.kf_poses[0].double().numpy())
         self.centres: torch.Tensor | None = None
         self.place_positions: list[int] = []
 

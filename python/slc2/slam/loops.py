@@ -28,12 +28,14 @@ from ..loop.detector import (
 from ..loop.sampling import dominant_azimuth, geometric_labels
 from .keyframes import KeyframeHierarchy
 
-__all__ = ["LoopClosure", "frame_labels", "resolve_source", "world_up"]
+__all__ = ["LoopClosure", "frame_labels", "label_axes", "resolve_source"]
 
 
-def world_up(first_pose: np.ndarray) -> np.ndarray:
-    """World "up" ``[3]`` of the geometric labels: the first keyframe's camera -y (OpenCV's y points down)."""
-    return -np.asarray(first_pose, np.float64)[:3, 1]
+def label_axes(first_depth: np.ndarray, K: np.ndarray, first_pose: np.ndarray) -> tuple[np.ndarray, float]:
+    """The geometric labels' frame, from the first keyframe: world "up" ``[3]`` (its camera -y, OpenCV's y
+    points down) and the wall direction ``azimuth0`` (its :func:`dominant_azimuth` about that up)."""
+    up = -np.asarray(first_pose, np.float64)[:3, 1]
+    return up, float(dominant_azimuth(first_depth, K, first_pose, up))
 
 
 def resolve_source(cfg: LoopConfig, has_semnet: bool) -> str:
@@ -100,8 +102,7 @@ class LoopClosure:
         poses = slam.kf_poses.double().numpy()
         pose = poses[kf]
         if self.up is None:
-            self.up = world_up(pose)
-            self.azimuth0 = dominant_azimuth(ft.depth.cpu().numpy(), K, pose, self.up)
+            self.up, self.azimuth0 = label_axes(ft.depth.cpu().numpy(), K, pose)
         source = resolve_source(cfg, slam.field.sem is not None)
         depth = ft.depth.cpu().numpy()
         labels = self._labels(slam, ft, pose, source)
