@@ -98,15 +98,16 @@ def _row(res, ms: float) -> dict:
     return res.to_json()
 
 
-def descriptor_noise(slam, source: str, frames, poses: np.ndarray, ids: np.ndarray, window: int) -> dict:
+def descriptor_noise(slam, source: str, frames, poses: np.ndarray, ids: np.ndarray, window: int, loop=None) -> dict:
     """How much of a latent descriptor is the pixel draw: the mean VLAD distance between a keyframe described
     twice (two sampling seeds, one codebook) against the mean distance between keyframes that revisit each
-    other (GT centres within 0.3 m, more than ``window`` frames apart) and that do not (0.3 m or more)."""
+    other (GT centres within 0.3 m, more than ``window`` frames apart) and that do not (0.3 m or more).
+    ``loop``: the loop settings (default the run's)."""
     from slc2.eval.latent import LatentMethod
 
-    a = LatentMethod(slam, source=source)
+    a = LatentMethod(slam, source=source, loop=loop)
     a.fit(frames)
-    b = LatentMethod(slam, source=source, seed=12345)
+    b = LatentMethod(slam, source=source, seed=12345, loop=loop)
     b.centres = a.centres
     A = np.stack([a.describe(f) for f in frames])
     B = np.stack([b.describe(f) for f in frames])
@@ -208,11 +209,9 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
                              for src in ("auto", "random")} for n in (slam.cfg.loop.samples,)}
         if ablate:
             big = dataclasses.replace(slam.cfg.loop, samples=4096)
-            slam_cfg = slam.cfg
-            slam.cfg = dataclasses.replace(slam_cfg, loop=big)
             run_info[run_name or "run"]["descriptor_noise"]["samples=4096"] = {
-                src: descriptor_noise(slam, src, stripped, poses, ids, base.exclude_window) for src in ("auto", "random")}
-            slam.cfg = slam_cfg
+                src: descriptor_noise(slam, src, stripped, poses, ids, base.exclude_window, loop=big)
+                for src in ("auto", "random")}
             for key, val in ABLATIONS:
                 for src in ("auto", "random"):
                     cfg = dataclasses.replace(slam.cfg.loop, **{key: val})
