@@ -9,12 +9,15 @@ per-phase milliseconds per frame.
 Usage::
 
     PYTHONPATH=python python benchmarks/bench_slam.py [--quick] [--json PATH]
-        [--only synth|7scenes|open3d|scaling ...] [--preset cpu] [--out DIR] [--extra ARG ...]
+        [--only synth|7scenes|open3d|scaling ...] [--preset cpu] [--seeds 0 1 ...] [--out DIR] [--extra ARG ...]
 
 Parts: ``synth`` (default synthetic scene, 300 frames), ``7scenes`` (1000 frames), ``open3d`` (Open3D's
 frame-to-model SLAM on the same 7-Scenes frames at 640x480, right after ours: ``summary.open3d`` and
 ``summary.vs_open3d``), ``scaling`` (the first 300 7-Scenes frames at 160, 320 and 640 pixels wide:
 ``summary.scaling``). ``--quick``: 60 synthetic and 100 7-Scenes frames (a smoke run, not the recorded figures).
+``--seeds``: the synthetic and 7-Scenes runs once per seed (the full-sequence ATE moves by 0.03-0.3 cm between
+seeds, benchmarks/RESULTS.md); ``results.NAME`` stays the first seed's run, ``results.NAME_seeds`` lists them all,
+``summary.NAME`` gains ``ate_cm_seeds`` and ``ate_cm_mean``, and ``summary.vs_open3d`` compares the mean.
 """
 
 from __future__ import annotations
@@ -83,6 +86,7 @@ def main() -> int:
     ap.add_argument("--only", choices=["synth", "7scenes", "open3d", "scaling"], action="append",
                     help="run only these parts (repeatable; default: all four)")
     ap.add_argument("--preset", default="cpu", help="SLAM preset (cpu)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds of the synth and 7scenes runs (0)")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_slam"), help="work folder (out/bench_slam)")
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="further `slc2 run` arguments")
     args = ap.parse_args()
@@ -97,14 +101,17 @@ def main() -> int:
             from slc2.data.synth import SynthConfig, synthesize
 
             synthesize(scene, SynthConfig(), overwrite=True)
-        results["synth"] = run_one("synth", scene, "0:60" if args.quick else None, work / "run-synth",
-                                   args.preset, args.extra)
+        _seeded(results, "synth", args.seeds, lambda seed, out: run_one(
+            "synth" if seed is None else f"synth seed {seed}", scene, "0:60" if args.quick else None,
+            work / f"run-synth{out}", args.preset, args.extra + ([] if seed is None else ["--seed", str(seed)])))
     if parts & {"7scenes", "open3d", "scaling"} and not SEVEN.is_dir():
         print(f"bench_slam: {SEVEN} not found, 7-Scenes parts skipped", file=sys.stderr)
         parts -= {"7scenes", "open3d", "scaling"}
     # slc2 and Open3D one after the other on the same frames, so that the comparison is one of the same time.
     if "7scenes" in parts:
-        results["7scenes"] = run_one("7scenes", SEVEN, seven_frames, work / "run-7scenes", args.preset, args.extra)
+        _seeded(results, "7scenes", args.seeds, lambda seed, out: run_one(
+            "7scenes" if seed is None else f"7scenes seed {seed}", SEVEN, seven_frames, work / f"run-7scenes{out}",
+            args.preset, args.extra + ([] if seed is None else ["--seed", str(seed)])))
     if "open3d" in parts:
         results["open3d"] = run_open3d(SEVEN, seven_frames, 640)
     if "scaling" in parts:
@@ -119,14 +126,19 @@ def main() -> int:
     summary = {name: {"ate_cm": r["ate_cm"], "fps": r["fps"], "peak_rss_mb": r["peak_rss_mb"],
                       **({"phases_ms_per_frame": r["phases_ms_per_frame"]} if "phases_ms_per_frame" in r else {})}
                for name, r in results.items() if name in ("synth", "7scenes")}
+    for name in ("synth", "7scenes"):
+        if f"{name}_seeds" in results:
+            ates = [r["ate_cm"] for r in results[f"{name}_seeds"]]
+            summary[name].update(ate_cm_seeds=ates, ate_cm_mean=sum(ates) / len(ates))
     if "open3d" in results:
         o = results["open3d"]
         summary["open3d"] = {"ate_cm": o["ate_cm"], "fps": o["fps"], "peak_rss_mb": o["peak_rss_mb"],
                              "size": o["size"], "tracking_failures": o["tracking_failures"]}
         if "7scenes" in results:
             s7 = results["7scenes"]
-            summary["vs_open3d"] = {"ate_ratio": s7["ate_cm"] / o["ate_cm"], "fps_ratio": s7["fps"] / o["fps"],
-                                    "ate_not_worse": s7["ate_cm"] <= o["ate_cm"]}
+            ate = summary["7scenes"].get("ate_cm_mean", s7["ate_cm"])
+            summary["vs_open3d"] = {"ate_ratio": ate / o["ate_cm"], "fps_ratio": s7["fps"] / o["fps"],
+                                    "ate_not_worse": ate <= o["ate_cm"]}
     if "scaling" in results:
         summary["scaling"] = {w: {"fps": r["fps"], "peak_rss_mb": r["peak_rss_mb"], "ate_cm": r["ate_cm"]}
                               for w, r in results["scaling"].items()}
@@ -138,6 +150,17 @@ def main() -> int:
         Path(args.json).write_text(text + "\n")
     print(text)
     return 0
+
+
+def _seeded(results: dict, name: str, seeds: list[int], run) -> None:
+    """``results[name]``: the first seed's run (``--seed`` left to the preset's default when it is the only seed,
+    0, so that the one-seed output is what it always was); with several seeds also ``results[name + "_seeds"]``.
+    ``run(seed, out_suffix)`` runs one."""
+    if len(seeds) == 1 and seeds[0] == 0:
+        results[name] = run(None, "")
+        return
+    runs = [run(seed, "" if i == 0 else f"-seed{seed}") for i, seed in enumerate(seeds)]
+    results[name], results[f"{name}_seeds"] = runs[0], runs
 
 
 def _width_config(work: Path, width: int) -> Path:
