@@ -15,7 +15,7 @@ Parts: ``synth`` (default synthetic scene, 300 frames), ``7scenes`` (1000 frames
 frame-to-model SLAM on the same 7-Scenes frames at 640x480, right after ours: ``summary.open3d`` and
 ``summary.vs_open3d``), ``scaling`` (the first 300 7-Scenes frames at 160, 320 and 640 pixels wide:
 ``summary.scaling``). ``--quick``: 60 synthetic and 100 7-Scenes frames (a smoke run, not the recorded figures).
-``--seeds``: the synthetic and 7-Scenes runs once per seed (the full-sequence ATE moves by 0.03-0.3 cm between
+``--seeds``: the synthetic and 7-Scenes runs once per seed (the full-sequence ATE moves by up to 0.4 cm between
 seeds, benchmarks/RESULTS.md); ``results.NAME`` stays the first seed's run, ``results.NAME_seeds`` lists them all,
 ``summary.NAME`` gains ``ate_cm_seeds`` and ``ate_cm_mean``, and ``summary.vs_open3d`` compares the mean.
 """
@@ -101,17 +101,13 @@ def main() -> int:
             from slc2.data.synth import SynthConfig, synthesize
 
             synthesize(scene, SynthConfig(), overwrite=True)
-        _seeded(results, "synth", args.seeds, lambda seed, out: run_one(
-            "synth" if seed is None else f"synth seed {seed}", scene, "0:60" if args.quick else None,
-            work / f"run-synth{out}", args.preset, args.extra + ([] if seed is None else ["--seed", str(seed)])))
+        _seeded(results, "synth", scene, "0:60" if args.quick else None, work, args)
     if parts & {"7scenes", "open3d", "scaling"} and not SEVEN.is_dir():
         print(f"bench_slam: {SEVEN} not found, 7-Scenes parts skipped", file=sys.stderr)
         parts -= {"7scenes", "open3d", "scaling"}
     # slc2 and Open3D one after the other on the same frames, so that the comparison is one of the same time.
     if "7scenes" in parts:
-        _seeded(results, "7scenes", args.seeds, lambda seed, out: run_one(
-            "7scenes" if seed is None else f"7scenes seed {seed}", SEVEN, seven_frames, work / f"run-7scenes{out}",
-            args.preset, args.extra + ([] if seed is None else ["--seed", str(seed)])))
+        _seeded(results, "7scenes", SEVEN, seven_frames, work, args)
     if "open3d" in parts:
         results["open3d"] = run_open3d(SEVEN, seven_frames, 640)
     if "scaling" in parts:
@@ -152,14 +148,15 @@ def main() -> int:
     return 0
 
 
-def _seeded(results: dict, name: str, seeds: list[int], run) -> None:
-    """``results[name]``: the first seed's run (``--seed`` left to the preset's default when it is the only seed,
-    0, so that the one-seed output is what it always was); with several seeds also ``results[name + "_seeds"]``.
-    ``run(seed, out_suffix)`` runs one."""
-    if len(seeds) == 1 and seeds[0] == 0:
-        results[name] = run(None, "")
+def _seeded(results: dict, name: str, dataset: Path, frames: str | None, work: Path, args) -> None:
+    """``results[name]``: the run of ``args.seeds[0]`` in ``work/run-NAME`` (with the one seed 0, ``--seed`` is
+    left to its default, so that the one-seed output is what it always was); with several seeds also
+    ``results[name + "_seeds"]``, the others in ``work/run-NAME-seedS``."""
+    if args.seeds == [0]:
+        results[name] = run_one(name, dataset, frames, work / f"run-{name}", args.preset, args.extra)
         return
-    runs = [run(seed, "" if i == 0 else f"-seed{seed}") for i, seed in enumerate(seeds)]
+    runs = [run_one(f"{name} seed {seed}", dataset, frames, work / f"run-{name}{'' if i == 0 else f'-seed{seed}'}",
+                    args.preset, [*args.extra, "--seed", str(seed)]) for i, seed in enumerate(args.seeds)]
     results[name], results[f"{name}_seeds"] = runs[0], runs
 
 
