@@ -8,6 +8,8 @@ Three reports, each from finished ``slc2 run`` folders and the dataset:
             orientation) and on sampled points as the loop validation measures it.
 ``icp``     accuracy of the pairwise point-to-plane ICP loop edge (``slc2.loop.closer.icp_edge``) against the
             ground truth: relative-pose error of the run's estimate before, and of the ICP result after.
+``tsdf``    the same pairs with the query tracked frame-to-model against a TSDF of the place's window (its
+            first visit fused under the estimate) instead of ICP against one raw frame.
 ``runs``    ATE, its aligned error per 100 frames, loops accepted and false loops (GT > 1 m or > 35 deg) of runs.
 ``rpe``     relative pose error per lag (drift against per-frame noise) and, at lag 1, per frame phase modulo
             the keyframe spacing (the step onto a keyframe, which BA moves after tracking).
@@ -16,7 +18,9 @@ Usage::
 
     PYTHONPATH=python python benchmarks/loop_diagnostics.py labels DATASET RUN_DIR [--pairs 30-0,915-270]
     PYTHONPATH=python python benchmarks/loop_diagnostics.py icp DATASET RUN_DIR [--pairs ...] [--scale 0.25]
-        [--voxels 0.08,0.04,0.02]
+        [--voxels 0.08,0.04,0.02,0.01] [--neighbors K | --fused W]
+    PYTHONPATH=python python benchmarks/loop_diagnostics.py tsdf DATASET RUN_DIR [--pairs ...] [--scale 0.25]
+        [--window 6] [--voxel 0.01]
     PYTHONPATH=python python benchmarks/loop_diagnostics.py runs DATASET RUN_DIR [RUN_DIR ...]
     PYTHONPATH=python python benchmarks/loop_diagnostics.py rpe DATASET RUN_DIR [RUN_DIR ...] [--start A]
         [--lags 1,5,30]
@@ -144,15 +148,76 @@ def report_icp(args) -> None:
                 parts.append(single(j) @ rel[:3, :3].T + rel[:3, 3])
         return np.concatenate(parts)
 
-    print(f"scale {args.scale}, voxels {cfg.icp_voxels}, neighbours {args.neighbors}")
+    def fused(q, p):
+        """The loop layer's ``edge_target: fused``: keyframes p - 5W .. p + 5W (at least 30 frames before the
+        query) fused under the estimate, the surface inside the query's view, in the place camera's frame."""
+        from slc2.loop.fusion import fused_surface
+
+        window = [j for j in range(p - 5 * args.fused, p + 5 * args.fused + 1, 5)
+                  if 0 <= j < len(est) and (j == p or j <= q - 30)]
+        pts = fused_surface([ds[j].depth for j in window], est[window], ds.K, est[q], cfg.fuse_voxel)
+        rel = np.linalg.inv(est[p]) @ est[q]
+        return pts @ rel[:3, :3].T + rel[:3, 3]
+
+    print(f"scale {args.scale}, voxels {cfg.icp_voxels}, neighbours {args.neighbors}, fused window {args.fused}")
+    errs = []
     for q, p in _pairs(args.pairs):
         init = np.linalg.inv(est[p]) @ est[q]
         rg = np.linalg.inv(gt[p]) @ gt[q]
-        r = icp_edge(cloud(q), cloud(p), init, cfg)
+        r = icp_edge(single(q) if args.fused else cloud(q), fused(q, p) if args.fused else cloud(p), init, cfg)
         e0, a0 = _rel_error(init, rg)
         e1, a1 = _rel_error(r.transform, rg)
+        errs.append((e0, a0, e1, a1))
         print(f"  {q}-{p}: estimate {e0:.1f} cm {a0:.2f} deg -> ICP {e1:.1f} cm {a1:.2f} deg "
               f"(fitness {r.fitness:.2f}, RMSE {100 * r.rmse:.2f} cm){'; ' + r.rejected if r.rejected else ''}")
+    m = np.mean(errs, 0)
+    print(f"  mean: estimate {m[0]:.2f} cm {m[1]:.2f} deg -> ICP {m[2]:.2f} cm {m[3]:.2f} deg")
+
+
+def report_tsdf(args) -> None:
+    """The query tracked (Open3D's projective point-to-plane frame-to-model ICP) against a TSDF fused from the
+    place frame's window (frames p - 5W .. p + 5W, every 5th, under the run's estimated poses), i.e. a loop
+    edge against a fused surface of the first visit instead of one raw frame."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from slc2.data import open_dataset
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    ds = open_dataset(args.dataset, scale=args.scale)
+    gt, est = ds.poses(), _trajectory(Path(args.run))
+    dev, intr, mm = o3c.Device("CPU:0"), o3c.Tensor(np.asarray(ds.K, np.float64)), 1000.0
+    h, w = ds.size
+
+    def load(frame, i):
+        depth = np.clip(np.rint(ds[i].depth.astype(np.float64) * mm), 0, 65535).astype(np.uint16)
+        frame.set_data_from_image("depth", o3d.t.geometry.Image(o3c.Tensor(depth)))
+        frame.set_data_from_image("color", o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(ds[i].rgb))))
+
+    print(f"scale {args.scale}, window +-{5 * args.window} frames, voxel {args.voxel} m")
+    err = {"estimate": [], "tsdf": []}
+    for q, p in _pairs(args.pairs):
+        model = o3d.t.pipelines.slam.Model(args.voxel, 16, 20000, o3c.Tensor(np.eye(4)), dev)
+        frame, ray = o3d.t.pipelines.slam.Frame(h, w, intr, dev), o3d.t.pipelines.slam.Frame(h, w, intr, dev)
+        for j in range(max(0, p - 5 * args.window), min(len(est) - 1, p + 5 * args.window) + 1, 5):
+            load(frame, j)
+            model.update_frame_pose(j, o3c.Tensor(est[j]))
+            model.integrate(frame, mm, 3.0, 8.0)
+        load(frame, q)
+        T = est[q].copy()
+        for _ in range(3):  # re-raycast at the moved pose
+            model.update_frame_pose(q, o3c.Tensor(T))
+            model.synthesize_model_frame(ray, mm, 0.1, 3.0, 8.0, False)
+            res = model.track_frame_to_model(frame, ray, mm, 3.0, 0.07)
+            T = T @ res.transformation.cpu().numpy()
+        rg = np.linalg.inv(gt[p]) @ gt[q]
+        e0, e1 = _rel_error(np.linalg.inv(est[p]) @ est[q], rg), _rel_error(np.linalg.inv(est[p]) @ T, rg)
+        err["estimate"].append(e0)
+        err["tsdf"].append(e1)
+        print(f"  {q}-{p}: estimate {e0[0]:.1f} cm {e0[1]:.2f} deg -> TSDF {e1[0]:.1f} cm {e1[1]:.2f} deg "
+              f"(fitness {res.fitness:.2f})")
+    m0, m1 = np.mean(err["estimate"], 0), np.mean(err["tsdf"], 0)
+    print(f"  mean: estimate {m0[0]:.2f} cm {m0[1]:.2f} deg -> TSDF {m1[0]:.2f} cm {m1[1]:.2f} deg")
 
 
 def report_runs(args) -> None:
@@ -209,7 +274,8 @@ def report_rpe(args) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name, fn, pairs in (("labels", report_labels, PAIRS), ("icp", report_icp, ICP_PAIRS)):
+    for name, fn, pairs in (("labels", report_labels, PAIRS), ("icp", report_icp, ICP_PAIRS),
+                            ("tsdf", report_tsdf, ICP_PAIRS)):
         p = sub.add_parser(name)
         p.add_argument("dataset")
         p.add_argument("run", help="a finished slc2 run folder (its trajectory.txt is the estimate)")
@@ -219,6 +285,12 @@ def main(argv=None) -> int:
             p.add_argument("--voxels", default=None, help="ICP voxel sizes, m (default: LoopConfig's)")
             p.add_argument("--neighbors", type=int, default=0,
                            help="fuse each frame with K keyframes either side (every 5th frame) under the estimate")
+            p.add_argument("--fused", type=int, default=0, metavar="W",
+                           help="the place side as the loop layer's fused target (slc2.loop.fusion) of W "
+                                "keyframes either side; the query side one frame")
+        if name == "tsdf":
+            p.add_argument("--window", type=int, default=6, help="keyframes either side of the place fused (6)")
+            p.add_argument("--voxel", type=float, default=0.01, help="TSDF voxel, m (0.01)")
         p.set_defaults(func=fn)
     p = sub.add_parser("runs")
     p.add_argument("dataset")

@@ -233,6 +233,42 @@ def test_icp_recovers_a_known_transform():
     assert bad.rejected is not None
 
 
+def test_fused_surface_of_the_box_is_on_it_and_averages_noise():
+    from slc2.loop.fusion import fused_surface
+
+    K = np.array([[40.0, 0, 39.5], [0, 40.0, 29.5], [0, 0, 1]])
+    poses = np.stack([_se3(5 * k, 10 * k - 20, 0, [0.1 * k - 0.2, 0.05 * k, 0.0]) for k in range(5)])
+    view = _se3(3, -7, 2, [0.05, 0.08, 0.02])  # seen by none of the fused cameras
+
+    def off_box(cam_points, c2w):
+        """Distance (m) of points in a camera frame from the box's walls (|x|, |y| or |z| = 2)."""
+        world = cam_points @ c2w[:3, :3].T + c2w[:3, 3]
+        return np.abs(2.0 - np.abs(world)).min(1)
+
+    def fuse(depths):
+        pts = fused_surface(depths, poses, K, view, voxel=0.01, depth_max=5.0)
+        assert len(pts) > 5000
+        u, v = K[0, 0] * pts[:, 0] / pts[:, 2] + K[0, 2], K[1, 1] * pts[:, 1] / pts[:, 2] + K[1, 2]
+        assert (pts[:, 2] > 0).all() and (u > -0.5).all() and (u < 79.5).all() and (v > -0.5).all() and (v < 59.5).all()
+        return pts, off_box(pts, view)
+
+    # Exact depth: the surface is where the walls are (a half-pixel convention error put it ~1 cm off).
+    _, err = fuse([_box_depth(K, p) for p in poses])
+    assert np.median(err) < 0.003 and np.percentile(err, 95) < 0.01
+    # 1 cm noise (Kinect's at 2 m) in each of five frames: the fused surface is closer to the walls than a
+    # raw frame's points.
+    rng = np.random.default_rng(0)
+    noisy = [_box_depth(K, p) + rng.normal(0, 0.01, (60, 80)).astype(np.float32) for p in poses]
+    pts, err = fuse(noisy)
+    raw = off_box(make_view(noisy[0], K, np.eye(4)).points, poses[0])
+    assert np.median(err) < 0.7 * np.median(raw), (np.median(err), np.median(raw))
+    assert np.array_equal(pts, fuse(noisy)[0])  # deterministic
+    with pytest.raises(ValueError, match="poses of shape"):
+        fused_surface(noisy, poses[:2], K, view)
+    # One image is not a fused surface: nothing (the loop edge then rejects "too few points").
+    assert fused_surface(noisy[:1], poses[:1], K, view, voxel=0.01, depth_max=5.0).shape == (0, 3)
+
+
 def test_pose_graph_closes_the_loop_and_spreads_the_drift():
     # A square walk of 8 nodes; the estimate drifted 0.2 m in x by the end; the loop edge says the last
     # node sits exactly where the truth has it relative to the first.

@@ -49,7 +49,9 @@ def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 def test_tracking_recovers_a_perturbed_pose(seq):
     """Map fitted to frame 0 only; frame 0 re-tracked from a pose 3 cm / 1.5 degrees off."""
     torch.manual_seed(0)
-    cfg = load_config("cpu", overrides={"mapping": {"first_iters": 300}})
+    # 600 iterations: after 300 the map is coarse enough that where tracking lands depends on the CPU's
+    # rounding (under 1 cm on one VM, 1.18 cm on an AVX-512 one); after 600 it is 0.35 cm there.
+    cfg = load_config("cpu", overrides={"mapping": {"first_iters": 600}})
     ds = open_dataset(seq, max_frames=1)
     slam = SLAM(SLAMView(ds), cfg, seed=0)
     slam.step()

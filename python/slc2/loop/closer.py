@@ -56,6 +56,8 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
 
     reg = o3d.pipelines.registration
     T = np.asarray(init, np.float64).copy()
+    if len(src) < 10 or len(tgt) < 10:  # before Open3D, which warns on an empty cloud's normals
+        return IcpResult(T, 0.0, float("inf"), 0, np.zeros((6, 6)), "too few points for ICP")
     res = None
     for voxel in cfg.icp_voxels:
         s, t = _cloud(src, voxel), _cloud(tgt, voxel)

@@ -35,6 +35,14 @@ class LoopConfig:
             through the drift the loop is about to correct).
         semantic_radius: metres within which a query sample and a candidate sample count as the same surface.
         min_semantic: validation: share of such overlapping samples whose labels agree.
+        edge_target: what the query's depth is registered to: ``frame`` (default, the paper's): the place
+            frame's depth; ``fused``: the keyframes within ``fuse_window`` keyframes of the place frame (and at
+            least ``exclude_recent`` frames before the query) fused into a TSDF of ``fuse_voxel`` voxels under
+            their estimated poses, its surface inside the query's view (:mod:`slc2.loop.fusion`; use with a
+            finest ``icp_voxels`` of ``fuse_voxel``). On 7-Scenes ``fused`` edges are closer to the ground
+            truth (2.7 against 3.3 cm, offline), but in the SLAM they cost 1.5 s a hypothesis and did not
+            lower ATE (benchmarks/RESULTS.md, "Loop closure", fifth session).
+        fuse_window, fuse_voxel: see ``edge_target``.
         icp_voxels: voxel sizes (m) of the coarse-to-fine point-to-plane ICP; correspondences within 2 voxels.
         icp_iters: ICP iterations per level.
         min_fitness: ICP acceptance: share of query points with a correspondence at the finest level.
@@ -83,6 +91,9 @@ class LoopConfig:
     validate_depth_tol: float = 0.15
     semantic_radius: float = 0.1
     min_semantic: float = 0.6
+    edge_target: str = "frame"
+    fuse_window: int = 6
+    fuse_voxel: float = 0.01
     icp_voxels: tuple = (0.08, 0.04, 0.02)
     icp_iters: int = 30
     min_fitness: float = 0.3

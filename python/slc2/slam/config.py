@@ -233,7 +233,8 @@ _RANGES = {
     **{f"loop.{k}": (lambda v: v >= 1, ">= 1")
        for k in ("overlap_step", "samples", "codebook_size", "kmeans_iters", "kmeans_points", "top_k",
                  "shortlist", "icp_iters")},
-    **{f"loop.{k}": (lambda v: v >= 0, ">= 0") for k in ("min_per_region", "exclude_recent", "ba_iters", "cooldown")},
+    **{f"loop.{k}": (lambda v: v >= 0, ">= 0")
+       for k in ("min_per_region", "exclude_recent", "ba_iters", "cooldown", "fuse_window")},
     "loop.max_correction_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
     "loop.max_loop_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
     "loop.max_loop_m": (lambda v: v > 0, "> 0"),
@@ -243,6 +244,8 @@ _RANGES = {
     "loop.robust": (lambda v: v in ("huber", "cauchy"), "huber or cauchy"),
     "loop.backend": (lambda v: v in ("auto", "ceres", "torch", "pypose"), "auto, ceres, torch or pypose"),
     "loop.icp_voxels": (lambda v: len(v) >= 1 and all(x > 0 for x in v), "a non-empty list of sizes > 0"),
+    "loop.edge_target": (lambda v: v in ("fused", "frame"), "fused or frame"),
+    "loop.fuse_voxel": (lambda v: v > 0, "> 0"),
     "loop.levels": (lambda v: all(x >= 0 and x == int(x) for x in v) and len(set(v)) == len(v),
                     "distinct level indices >= 0 (empty: all)"),
 }

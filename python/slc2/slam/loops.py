@@ -4,7 +4,8 @@ Per keyframe (after bundle adjustment, once it has joined the keyframe list):
 
 1. labels (``semantics_source``) and the stratified samples of its valid depth;
 2. its place in the hierarchy (covisible / place frame, anchor) by overlap under the estimated poses;
-3. a query: descriptors of every place frame from the current map, top-k retrieval, validation, ICP, and
+3. a query: descriptors of every place frame from the current map, top-k retrieval, validation, ICP (against
+   the place frame's depth, or the place's keyframes fused into a TSDF: ``edge_target``), and
    for the first candidate that passes all, the pose graph; the corrected keyframe poses are applied
    (through the anchors) and ``ba_iters`` bundle-adjustment iterations follow;
 4. a new place frame joins the database and the codebook is updated (warm start).
@@ -21,6 +22,7 @@ import torch
 
 from ..geometry.overlap import make_view
 from ..loop.closer import close_loop, icp_edge, propagate
+from ..loop.fusion import fused_surface
 from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
@@ -170,8 +172,16 @@ class LoopClosure:
         poses = slam.kf_poses.double().numpy()
         eye = np.eye(4)
         src = make_view(ft.depth.cpu().numpy(), K, eye).points
-        tgt = make_view(slam.kf_depths[pk].numpy(), K, eye).points
-        icp = icp_edge(src, tgt, np.linalg.inv(poses[pk]) @ poses[kf], cfg)
+        rel = np.linalg.inv(poses[pk]) @ poses[kf]
+        if cfg.edge_target == "fused":
+            window = self._fuse_window(slam, pk, rec["query_frame"])
+            pts = fused_surface([slam.kf_depths[k].numpy() for k in window], poses[window], K, poses[kf],
+                                cfg.fuse_voxel)
+            tgt = pts @ rel[:3, :3].T + rel[:3, 3]  # query camera -> place camera
+            rec["fused_keyframes"] = len(window)
+        else:
+            tgt = make_view(slam.kf_depths[pk].numpy(), K, eye).points
+        icp = icp_edge(src, tgt, rel, cfg)
         t_icp = time.perf_counter() - t0
         timer.add("loop_icp", t_icp)
         rec.update({"icp_fitness": icp.fitness, "icp_rmse": icp.rmse, "icp_correspondences": icp.correspondences,
@@ -199,6 +209,13 @@ class LoopClosure:
                     "pgo_update_ms": 1000.0 * t_pgo, "ba_ms": 1000.0 * t_ba, "max_keyframe_shift_m": float(moved.max())})
         self.last_accept = rec["query_frame"]
         return rec
+
+    def _fuse_window(self, slam, pk: int, query_frame: int) -> list[int]:
+        """Keyframes within ``fuse_window`` of the place keyframe ``pk`` and at least ``exclude_recent`` frames
+        before the query (the place's visit, not the query's own approach to it)."""
+        last = query_frame - self.cfg.exclude_recent
+        lo, hi = max(0, pk - self.cfg.fuse_window), min(len(slam.kf_frames) - 1, pk + self.cfg.fuse_window)
+        return [k for k in range(lo, hi + 1) if k == pk or slam.kf_frames[k] <= last]
 
     # ------------------------------------------------------------------ state
     def summary(self) -> dict:

@@ -19,7 +19,10 @@ tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border:
 # A frame between two keyframes takes its share of both keyframes' later BA corrections instead of moving
 # rigidly with the one before it (the step onto each keyframe was twice the others): reported poses only,
 # 7-Scenes 3.61 -> 3.50 cm, synthetic 1.36 -> 1.14 cm on the same runs (issue 13).
-mapping: {first_iters: 150, iters: 10, map_every: 5, keyframe_every: 5, rays: 1024, current_rays: 256,
+# BA every frame for 2 iterations instead of every 5th for 10 (the same BA work, and every frame's rays reach
+# the map as the current frame, not only the keyframes'): 7-Scenes 3.70 -> 3.40 cm (mean of seeds 0-3, each
+# seed lower), synthetic 1.24 -> 1.13 cm (seeds 0-1), frames/s unchanged (issue 13).
+mapping: {first_iters: 150, iters: 2, map_every: 1, keyframe_every: 5, rays: 1024, current_rays: 256,
           store_fraction: 0.1, store_max_rays: 200000, optimize_poses: true, lr_grid: 1.0e-2,
           lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0, frame_poses: interpolate}
 bounds: {source: auto, margin: 2.5}
