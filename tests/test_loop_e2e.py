@@ -107,6 +107,23 @@ def test_loop_closure_end_to_end(loopseq, tmp_path):
     assert len(places) == on["loops"]["place_frames"] >= 1
 
 
+def test_fused_edge_target_registers_against_the_place_keyframes(loopseq, tmp_path):
+    cfg = _cfg(tmp_path, {"edge_target": "fused", "fuse_voxel": 0.02})
+    run_slam(RunOptions(dataset=str(loopseq), out=str(tmp_path / "fused"), config=cfg, quiet=True, mesh=False))
+    loops = json.loads((tmp_path / "fused" / "loops.json").read_text())["loops"]
+    tried = [r for r in loops if "fused_keyframes" in r]
+    assert tried and max(r["fused_keyframes"] for r in tried) >= 2
+    # The window is the place's visit, at least exclude_recent (30) frames before the query: one keyframe
+    # (too few views to fuse) right at the start, more later.
+    assert all(r["fused_keyframes"] <= 1 + 2 * 6 for r in tried)
+    assert any(r["icp_fitness"] > 0.3 for r in tried)
+    gt = open_dataset(loopseq).poses()
+    for r in loops:
+        if r["accepted"]:
+            rel = np.linalg.inv(gt[r["place_frame"]]) @ gt[r["query_frame"]]
+            assert np.linalg.norm(rel[:3, 3]) < 1.0
+
+
 def test_resume_through_loops_gives_the_same_trajectory(loopseq, tmp_path, monkeypatch):
     """A run cut after a loop was closed, resumed from its checkpoint, ends bit for bit like the uncut run
     (the loop state, hierarchy and place database are in the checkpoint)."""
