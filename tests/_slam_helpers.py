@@ -3,8 +3,9 @@ ground-truth accesses raise (the GT-leak tests of the SLAM, the loop layer and t
 
 from __future__ import annotations
 
-# Small and fast, still the cpu preset's method (BA every frame, as the preset: 1 iteration a frame here).
-FAST = {"mapping": {"first_iters": 60, "iters": 1, "rays": 512, "current_rays": 128},
+# Small and fast, still the cpu preset's method, with BA every 5th frame (the preset's is every frame): one BA
+# iteration a frame leaves these short runs' maps too coarse for what the tests check.
+FAST = {"mapping": {"first_iters": 60, "iters": 5, "map_every": 5, "rays": 512, "current_rays": 128},
         "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
         "field": {"voxel_size": 0.04}}
 

@@ -127,7 +127,10 @@ def test_fused_edge_target_registers_against_the_place_keyframes(loopseq, tmp_pa
 def test_resume_through_loops_gives_the_same_trajectory(loopseq, tmp_path, monkeypatch):
     """A run cut after a loop was closed, resumed from its checkpoint, ends bit for bit like the uncut run
     (the loop state, hierarchy and place database are in the checkpoint)."""
-    common = dict(dataset=str(loopseq), config=_cfg(tmp_path, None), quiet=True, mesh=False, frames=(0, 50))
+    # A 2 cm closing gate: this test is about the loop state surviving a resume, and with the default 5 cm the
+    # first 50 frames close a loop on one CPU and none on another (AVX-512 rounding).
+    gate = {"min_correction_m": 0.02, "min_correction_deg": 1.0}
+    common = dict(dataset=str(loopseq), config=_cfg(tmp_path, gate), quiet=True, mesh=False, frames=(0, 50))
     cfg = yaml.safe_load(open(common["config"]))
     cfg["checkpoint_every"] = 40
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))

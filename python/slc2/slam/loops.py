@@ -22,11 +22,11 @@ import torch
 
 from ..geometry.overlap import make_view
 from ..loop.closer import close_loop, icp_edge, propagate
-from ..loop.fusion import fused_surface
 from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
 )
+from ..loop.fusion import fused_surface
 from ..loop.sampling import dominant_azimuth, geometric_labels
 from .keyframes import KeyframeHierarchy
 
