@@ -49,6 +49,7 @@ from slc2.eval.loops import (
     split_frames,
     strip_ground_truth,
 )
+from slc2.eval.trajectory import read_tum, trajectory_from_frames
 from slc2.geometry.overlap import frame_overlap, make_view
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,30 +126,23 @@ def descriptor_noise(slam, source: str, frames, poses: np.ndarray, ids: np.ndarr
 
 class OverlapReference:
     """A reference row, not a descriptor: ranks the places by their geometric overlap with the query
-    (:func:`slc2.geometry.overlap.frame_overlap`, the loop validation's measure) under given camera poses
-    (``stamps [N]``, ``poses [N, 4, 4]``, matched to the frames by timestamp): a finished run's estimated
-    trajectory, or the ground truth. The latent codes are a function of world position, so a latent
+    (:func:`slc2.geometry.overlap.frame_overlap`, the loop validation's measure) under the poses of a
+    ``trajectory`` (:class:`slc2.eval.trajectory.Trajectory`, matched to the frames by timestamp): a finished
+    run's estimate, or the ground truth. The latent codes are a function of world position, so a latent
     descriptor can at best tell which surfaces a frame sees; this computes that exactly, the ceiling of any
     such descriptor under the protocol's criteria."""
 
-    def __init__(self, stamps: np.ndarray, poses: np.ndarray, name: str, step: int, depth_tol: float) -> None:
-        self.stamps, self.poses = np.asarray(stamps, np.float64), np.asarray(poses, np.float64)
-        self.name, self.step, self.depth_tol = name, step, depth_tol
+    def __init__(self, trajectory, name: str, step: int, depth_tol: float) -> None:
+        self.trajectory, self.name, self.step, self.depth_tol = trajectory, name, step, depth_tol
         self.views: dict[int, object] = {}
 
-    @classmethod
-    def of_run(cls, run_dir: Path, name: str, step: int, depth_tol: float) -> "OverlapReference":
-        from slc2.geometry.se3 import pose_from_tq
-
-        t = np.loadtxt(run_dir / "trajectory.txt", ndmin=2)
-        return cls(t[:, 0], pose_from_tq(t[:, 1:4], t[:, 4:8]), name, step, depth_tol)
-
     def fit(self, frames) -> None:
+        stamps = self.trajectory.timestamps
         for f in frames:
-            k = int(np.argmin(np.abs(self.stamps - f.timestamp)))
-            if abs(self.stamps[k] - f.timestamp) > 1e-6:
+            k = int(np.argmin(np.abs(stamps - f.timestamp)))
+            if abs(stamps[k] - f.timestamp) > 1e-6:
                 raise ValueError(f"{self.name}: frame {f.index} (t={f.timestamp}) has no pose here")
-            self.views[int(f.index)] = make_view(f.depth, f.K, self.poses[k], self.step)
+            self.views[int(f.index)] = make_view(f.depth, f.K, self.trajectory.poses[k], self.step)
 
     def describe(self, frame) -> np.ndarray:
         return np.array([frame.index], np.float64)
@@ -207,8 +201,7 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
     for name in ["random", "hsv"]:
         record(name, make_method(name, vocab_size=vocab, seed=seeds[0]))
     name = "overlap under the GT poses (reference)"
-    record(name, OverlapReference(np.array([f.timestamp for f in frames]), poses, name, base.overlap_step,
-                                  base.depth_tol))
+    record(name, OverlapReference(trajectory_from_frames(frames), name, base.overlap_step, base.depth_tol))
     for k, seed in enumerate(seeds):
         m = make_method("orb-bow", vocab_size=vocab, seed=seed)
         m.progress = log
@@ -235,7 +228,7 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
                 run_info[run_name or "run"]["latent_source"] = m.source
                 run_info[run_name or "run"]["latent_place_frames"] = [int(slam.frame_ids[i]) for i in m.place_positions]
         name = "overlap under the run's estimated poses (reference)" + sfx
-        record(name, OverlapReference.of_run(run_dir, name, base.overlap_step, base.depth_tol))
+        record(name, OverlapReference(read_tum(run_dir / "trajectory.txt"), name, base.overlap_step, base.depth_tol))
         for seed in seeds[1:]:  # how much the pixel draws and the codebook's initial centres alone move it
             for src in ("random", "auto"):
                 name = {"random": "latent-random", "auto": "latent"}[src]

@@ -149,12 +149,13 @@ def report_icp(args) -> None:
         return np.concatenate(parts)
 
     def fused(q, p):
-        """The loop layer's ``edge_target: fused``: keyframes p - 5W .. p + 5W (at least 30 frames before the
-        query) fused under the estimate, the surface inside the query's view, in the place camera's frame."""
-        from slc2.loop.fusion import fused_surface
+        """The loop layer's ``edge_target: fused``: keyframes (every 5th frame, in step with p) within W of p
+        and ``exclude_recent`` frames before the query, fused under the estimate, the surface inside the
+        query's view, in the place camera's frame."""
+        from slc2.loop.fusion import fuse_window, fused_surface
 
-        window = [j for j in range(p - 5 * args.fused, p + 5 * args.fused + 1, 5)
-                  if 0 <= j < len(est) and (j == p or j <= q - 30)]
+        keyframes = list(range(p % 5, len(est), 5))
+        window = [keyframes[k] for k in fuse_window(keyframes, p // 5, q, args.fused, cfg.exclude_recent)]
         pts = fused_surface([ds[j].depth for j in window], est[window], ds.K, est[q], cfg.fuse_voxel)
         rel = np.linalg.inv(est[p]) @ est[q]
         return pts @ rel[:3, :3].T + rel[:3, 3]
@@ -182,17 +183,19 @@ def report_tsdf(args) -> None:
     import open3d.core as o3c
 
     from slc2.data import open_dataset
+    from slc2.eval.open3d_slam import DEPTH_SCALE as mm
+    from slc2.eval.open3d_slam import rgbd_images
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     ds = open_dataset(args.dataset, scale=args.scale)
     gt, est = ds.poses(), _trajectory(Path(args.run))
-    dev, intr, mm = o3c.Device("CPU:0"), o3c.Tensor(np.asarray(ds.K, np.float64)), 1000.0
+    dev, intr = o3c.Device("CPU:0"), o3c.Tensor(np.asarray(ds.K, np.float64))
     h, w = ds.size
 
     def load(frame, i):
-        depth = np.clip(np.rint(ds[i].depth.astype(np.float64) * mm), 0, 65535).astype(np.uint16)
-        frame.set_data_from_image("depth", o3d.t.geometry.Image(o3c.Tensor(depth)))
-        frame.set_data_from_image("color", o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(ds[i].rgb))))
+        depth, color = rgbd_images(ds[i].depth, ds[i].rgb)
+        frame.set_data_from_image("depth", depth)
+        frame.set_data_from_image("color", color)
 
     print(f"scale {args.scale}, window +-{5 * args.window} frames, voxel {args.voxel} m")
     err = {"estimate": [], "tsdf": []}

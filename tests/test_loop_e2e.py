@@ -49,27 +49,32 @@ def _cfg(tmp_path, extra=None):
     return str(path)
 
 
-def test_slam_with_loops_never_reads_ground_truth(loopseq):
+@pytest.mark.parametrize("edge_target", ["frame", "fused"])
+def test_slam_with_loops_never_reads_ground_truth(loopseq, edge_target):
     import torch
 
     # The SLAM class does not apply the preset's `threads` (run_slam does): one thread, as the cpu preset.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        _run_guarded(loopseq)
+        _run_guarded(loopseq, edge_target)
     finally:
         torch.set_num_threads(threads)
 
 
-def _run_guarded(loopseq):
+def _run_guarded(loopseq, edge_target):
     ds = open_dataset(loopseq, max_frames=40)  # queries at frames 30 and 35 find place frame 0
-    slam = SLAM(SLAMView(NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": {"semantics_source": "geometric"}}),
-                seed=0)
+    loop = {"semantics_source": "geometric", "edge_target": edge_target}
+    slam = SLAM(SLAMView(NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": loop}), seed=0)
     while slam.next_frame < len(ds):
         slam.step()
     s = slam.loops.summary()
-    # the loop layer ran on the guarded dataset: hierarchy, place database, retrieval and validation
+    # the loop layer ran on the guarded dataset: hierarchy, place database, retrieval, validation and the ICP
+    # edge (with the fused target: its keyframe window fused)
     assert s["queries"] > 0 and s["place_frames"] >= 1 and slam.loops.log
+    assert any("icp_fitness" in r for r in slam.loops.log)
+    if edge_target == "fused":
+        assert max(r.get("fused_keyframes", 0) for r in slam.loops.log) >= 2
 
 
 def test_loop_config_keys_are_checked():

@@ -234,7 +234,13 @@ def test_icp_recovers_a_known_transform():
 
 
 def test_fused_surface_of_the_box_is_on_it_and_averages_noise():
-    from slc2.loop.fusion import fused_surface
+    from slc2.geometry.camera import project_points
+    from slc2.loop.fusion import fuse_window, fused_surface
+
+    # The window: within 2 keyframes of the place (position 3), at least 30 frames before the query (frame 40).
+    assert fuse_window([0, 5, 10, 15, 20, 25, 30], 3, 40, 2, 30) == [1, 2, 3]
+    assert fuse_window([0, 5, 10, 15, 20, 25, 30], 3, 100, 2, 30) == [1, 2, 3, 4, 5]
+    assert fuse_window([0, 5, 10], 0, 10, 6, 30) == [0]  # the place itself always
 
     K = np.array([[40.0, 0, 39.5], [0, 40.0, 29.5], [0, 0, 1]])
     poses = np.stack([_se3(5 * k, 10 * k - 20, 0, [0.1 * k - 0.2, 0.05 * k, 0.0]) for k in range(5)])
@@ -248,8 +254,8 @@ def test_fused_surface_of_the_box_is_on_it_and_averages_noise():
     def fuse(depths):
         pts = fused_surface(depths, poses, K, view, voxel=0.01, depth_max=5.0)
         assert len(pts) > 5000
-        u, v = K[0, 0] * pts[:, 0] / pts[:, 2] + K[0, 2], K[1, 1] * pts[:, 1] / pts[:, 2] + K[1, 2]
-        assert (pts[:, 2] > 0).all() and (u > -0.5).all() and (u < 79.5).all() and (v > -0.5).all() and (v < 59.5).all()
+        uv, z = project_points(pts, K)
+        assert (z > 0).all() and (uv > -0.5).all() and (uv[:, 0] < 79.5).all() and (uv[:, 1] < 59.5).all()
         return pts, off_box(pts, view)
 
     # Exact depth: the surface is where the walls are (a half-pixel convention error put it ~1 cm off).

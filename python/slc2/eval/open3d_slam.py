@@ -13,9 +13,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Open3DSLAMOptions", "Open3DSLAMResult", "track_frame_to_model"]
+__all__ = ["DEPTH_SCALE", "Open3DSLAMOptions", "Open3DSLAMResult", "rgbd_images", "track_frame_to_model"]
 
-_SCALE = 1000.0  # depth units per metre handed to Open3D
+DEPTH_SCALE = 1000.0  # depth units per metre handed to Open3D
+
+
+def rgbd_images(depth: np.ndarray, rgb: np.ndarray):
+    """Open3D tensor images ``(depth, color)`` of a frame: depth ``float [H, W]`` metres as uint16 in
+    :data:`DEPTH_SCALE` units, colour ``uint8 [H, W, 3]``."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    # Millimetres in uint16 with uint8 colour, as Open3D's example reads Kinect files (the integration
+    # kernel takes (uint16, uint8) or (float, float) only).
+    mm = np.clip(np.rint(np.asarray(depth, np.float64) * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+    return o3d.t.geometry.Image(o3c.Tensor(mm)), o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
 
 
 @dataclass(frozen=True)
@@ -82,11 +94,7 @@ def track_frame_to_model(frames, K: np.ndarray, options: Open3DSLAMOptions = Ope
             f = next(it)
         except StopIteration:
             break
-        # Millimetres in uint16 with uint8 colour, as Open3D's example reads Kinect files (the integration
-        # kernel takes (uint16, uint8) or (float, float) only).
-        mm = np.clip(np.rint(np.asarray(f.depth, np.float64) * _SCALE), 0, 65535).astype(np.uint16)
-        depth = o3d.t.geometry.Image(o3c.Tensor(mm))
-        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.rgb)))
+        depth, color = rgbd_images(f.depth, f.rgb)
         t1 = time.perf_counter()
         read_seconds += t1 - t0
         if inp is None:
@@ -97,14 +105,14 @@ def track_frame_to_model(frames, K: np.ndarray, options: Open3DSLAMOptions = Ope
         inp.set_data_from_image("color", color)
         if i > 0:
             try:
-                res = model.track_frame_to_model(inp, ray, _SCALE, options.depth_max, options.odometry_distance)
+                res = model.track_frame_to_model(inp, ray, DEPTH_SCALE, options.depth_max, options.odometry_distance)
                 T = T @ res.transformation
             except RuntimeError:  # too few correspondences: keep the last pose, as the example would crash
                 failures.append(i)
         poses.append(T.cpu().numpy().copy())
         model.update_frame_pose(i, T)
-        model.integrate(inp, _SCALE, options.depth_max, options.trunc_multiplier)
-        model.synthesize_model_frame(ray, _SCALE, options.depth_min, options.depth_max, options.trunc_multiplier,
+        model.integrate(inp, DEPTH_SCALE, options.depth_max, options.trunc_multiplier)
+        model.synthesize_model_frame(ray, DEPTH_SCALE, options.depth_min, options.depth_max, options.trunc_multiplier,
                                      False)
         seconds += time.perf_counter() - t1
         if progress is not None:

@@ -18,7 +18,18 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["fused_surface"]
+from ..geometry.camera import project_points, transform_points
+
+__all__ = ["fuse_window", "fused_surface"]
+
+
+def fuse_window(frames: Sequence[int], place: int, query_frame: int, window: int, exclude_recent: int) -> list[int]:
+    """Positions in ``frames`` (the keyframes' frame indices, increasing) to fuse for a loop edge: within
+    ``window`` keyframes of position ``place`` and at least ``exclude_recent`` frames before ``query_frame``
+    (the place's visit, not the query's own approach to it); ``place`` itself always."""
+    last = query_frame - exclude_recent
+    lo, hi = max(0, place - window), min(len(frames) - 1, place + window)
+    return [k for k in range(lo, hi + 1) if k == place or frames[k] <= last]
 
 
 def fused_surface(depths: Sequence[np.ndarray], poses: np.ndarray, K: np.ndarray, view_pose: np.ndarray,
@@ -69,11 +80,8 @@ def fused_surface(depths: Sequence[np.ndarray], poses: np.ndarray, K: np.ndarray
         except RuntimeError:  # Open3D raises instead of returning an empty cloud when no voxel qualifies
             return np.zeros((0, 3))
     world = world[np.lexsort(world.T[::-1])]
-    v = np.linalg.inv(np.asarray(view_pose, np.float64))
-    cam = world @ v[:3, :3].T + v[:3, 3]
-    z = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * cam[:, 0] / z + K[0, 2]
-        r = K[1, 1] * cam[:, 1] / z + K[1, 2]
-    keep = (z > 0) & (z <= depth_max) & (u > -0.5) & (u < w - 0.5) & (r > -0.5) & (r < h - 0.5)
+    cam = transform_points(world, np.linalg.inv(np.asarray(view_pose, np.float64)))
+    uv, z = project_points(cam, K)
+    keep = ((z > 0) & (z <= depth_max) & (uv[:, 0] > -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] > -0.5)
+            & (uv[:, 1] < h - 0.5))
     return cam[keep]

@@ -26,7 +26,7 @@ from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
 )
-from ..loop.fusion import fused_surface
+from ..loop.fusion import fuse_window, fused_surface
 from ..loop.sampling import dominant_azimuth, geometric_labels
 from .keyframes import KeyframeHierarchy
 
@@ -174,7 +174,7 @@ class LoopClosure:
         src = make_view(ft.depth.cpu().numpy(), K, eye).points
         rel = np.linalg.inv(poses[pk]) @ poses[kf]
         if cfg.edge_target == "fused":
-            window = self._fuse_window(slam, pk, rec["query_frame"])
+            window = fuse_window(slam.kf_frames, pk, rec["query_frame"], cfg.fuse_window, cfg.exclude_recent)
             pts = fused_surface([slam.kf_depths[k].numpy() for k in window], poses[window], K, poses[kf],
                                 cfg.fuse_voxel)
             tgt = pts @ rel[:3, :3].T + rel[:3, 3]  # query camera -> place camera
@@ -209,13 +209,6 @@ class LoopClosure:
                     "pgo_update_ms": 1000.0 * t_pgo, "ba_ms": 1000.0 * t_ba, "max_keyframe_shift_m": float(moved.max())})
         self.last_accept = rec["query_frame"]
         return rec
-
-    def _fuse_window(self, slam, pk: int, query_frame: int) -> list[int]:
-        """Keyframes within ``fuse_window`` of the place keyframe ``pk`` and at least ``exclude_recent`` frames
-        before the query (the place's visit, not the query's own approach to it)."""
-        last = query_frame - self.cfg.exclude_recent
-        lo, hi = max(0, pk - self.cfg.fuse_window), min(len(slam.kf_frames) - 1, pk + self.cfg.fuse_window)
-        return [k for k in range(lo, hi + 1) if k == pk or slam.kf_frames[k] <= last]
 
     # ------------------------------------------------------------------ state
     def summary(self) -> dict:
