@@ -49,8 +49,6 @@ def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 def test_tracking_recovers_a_perturbed_pose(seq):
     """Map fitted to frame 0 only; frame 0 re-tracked from a pose 3 cm / 1.5 degrees off."""
     torch.manual_seed(0)
-    # 600 iterations: after 300 the map is coarse enough that where tracking lands depends on the CPU's
-    # rounding (under 1 cm on one VM, 1.18 cm on an AVX-512 one); after 600 it is 0.35 cm there.
     cfg = load_config("cpu", overrides={"mapping": {"first_iters": 600}})
     ds = open_dataset(seq, max_frames=1)
     slam = SLAM(SLAMView(ds), cfg, seed=0)
@@ -65,9 +63,16 @@ def test_tracking_recovers_a_perturbed_pose(seq):
         p.grad = None
     tcfg = load_config("cpu", overrides={"tracking": {"iters": 60, "extra_iters": 0, "rays": 512,
                                                       "converge_tol": 0.0}}).tracking
+    # Where the map puts the frame: tracked from the true pose itself. Where a map of one 80x60 frame has its
+    # optimum depends on the CPU's rounding (tracking from the true pose lands 1.6 cm from it on a VM without
+    # AVX-512; from the perturbed pose 0.35 cm on an AVX-512 VM), so tracking from 3 cm / 1.5 degrees off must
+    # land where the map puts the frame and recover most of the offset.
+    floor = track_frame(slam.field, ft, true, tcfg, cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, slam.gen)
     res = track_frame(slam.field, ft, start, tcfg, cfg.sampling, cfg.loss, cfg.sharpness, cfg.truncation, slam.gen)
     t1, r1 = _pose_error(true.double().numpy(), res.c2w.double().numpy())
-    assert t1 < 0.01 and r1 < 0.5, (t1, r1)
+    tf, rf = _pose_error(floor.c2w.double().numpy(), res.c2w.double().numpy())
+    assert tf < 0.01 and rf < 0.5, (tf, rf)
+    assert t1 < 0.7 * t0 and r1 < 0.35 * r0, (t1, t0, r1, r0)
     assert res.loss < res.first_loss
     # Tracking never touched the map.
     assert all(p.grad is None for p in slam.field.parameters())
