@@ -10,15 +10,34 @@ FAST = {"mapping": {"first_iters": 60, "iters": 5, "map_every": 5, "rays": 512, 
         "field": {"voxel_size": 0.04}}
 
 
-class NoGT:
-    """Wraps a dataset; ``poses()`` and every frame's ``pose`` raise AssertionError naming ``who``.
+class GuardedInfo:
+    """A dataset's ``info`` whose ground-truth fields raise AssertionError naming ``who``: the GT mesh, which
+    poses are invalid, format extras (the synthetic world's ``scene.json``) and, unless ``allow_bounds``
+    (``--align-first-gt``: the run is in the dataset's frame), the scene bounds. Every other field passes."""
 
-    ``allow_first``: frame 0's pose may be read (``--align-first-gt``); ``first_reads`` counts those reads.
+    GT_FIELDS = ("mesh_path", "invalid_poses", "extra", "bounds")
+
+    def __init__(self, info, who: str, allow_bounds: bool):
+        self._info, self._who, self._allow_bounds = info, who, allow_bounds
+
+    def __getattr__(self, name):
+        if name in self.GT_FIELDS and not (name == "bounds" and self._allow_bounds):
+            raise AssertionError(f"{self._who} read info.{name} (ground truth)")
+        return getattr(self._info, name)
+
+
+class NoGT:
+    """Wraps a dataset; ``poses()``, every frame's ``pose`` and the GT fields of ``info`` (:class:`GuardedInfo`)
+    raise AssertionError naming ``who``.
+
+    ``allow_first``: frame 0's pose and the scene bounds may be read (``--align-first-gt``); ``first_reads``
+    counts the pose reads.
     """
 
     def __init__(self, ds, allow_first: bool = False, who: str = "the SLAM"):
         self._ds, self.allow_first, self.first_reads, self.who = ds, allow_first, 0, who
-        self.K, self.size, self.info = ds.K, ds.size, ds.info
+        self.K, self.size = ds.K, ds.size
+        self.info = GuardedInfo(ds.info, who, allow_bounds=allow_first)
 
     def __len__(self):
         return len(self._ds)

@@ -22,7 +22,7 @@ from slc2.eval.datasets import load_keyframes
 from slc2.eval.latent import LatentMethod, latent_source
 from slc2.eval.loops import LoopProtocol, evaluate_loops, evaluation_set_from_frames
 from slc2.slam.frames import SLAMView
-from slc2.slam.run import RunOptions, load_run, run_slam
+from slc2.app.pipeline import RunOptions, load_run, run_slam
 
 FAST = {**BASE_FAST,
         # loop closure on with label-free uniform sampling: its place database must hold the very pixels the
@@ -85,7 +85,7 @@ def test_latent_on_a_run_reads_no_ground_truth(tiny):
     # The codebook came from the method's own place frames, chosen under the estimated poses.
     assert 1 <= len(methods[0].place_positions) < len(frames)
     # Not asserted: better than chance. On this 40-frame, 80x60 loop every candidate lies within 0.2 m and the
-    # descriptors' sampling noise is as large as the differences between them (benchmarks/RESULTS.md, issue 15).
+    # descriptors' sampling noise is as large as the differences between them (benchmarks/history/loop-detection.md, issue 15).
     # Descriptors are unit VLAD vectors, deterministic per frame; a frame still carrying GT is refused.
     d = methods[0].describe(_strip(frames[3]))
     assert d.shape == (8 * slam.field.grid.n_output_dims,)  # codebook_size x code width
@@ -249,8 +249,8 @@ def test_sweep_cell_loops_eval_passes_its_run(tiny, monkeypatch, capsys, frames,
     """A sweep cell's `loops` evaluation gives `slc2 eval loops` the cell's own run (so latent-random and latent
     join) whenever the run covers the protocol's keyframes, i.e. its frames start at 0."""
     from slc2.cli import main as cli_main
-    from slc2.sweep import cell as cellmod
-    from slc2.sweep.spec import Cell, Dataset, RunConfig
+    from slc2.app.sweep import cell as cellmod
+    from slc2.app.sweep.spec import Cell, Dataset, RunConfig
 
     seen = []
 

@@ -284,7 +284,7 @@ def test_cli_loops_on_redkitchen_subset(redkitchen, capsys):
 
 def test_cli_traj_against_dataset_ground_truth(redkitchen, tmp_path, capsys):
     from slc2.data import open_dataset
-    from slc2.eval.trajectory import Trajectory, write_tum
+    from slc2.data.trajectory import Trajectory, write_tum
 
     ds = open_dataset(redkitchen, check="exists")
     poses = ds.poses()[::10]

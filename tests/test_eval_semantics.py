@@ -11,8 +11,8 @@ import pytest
 import yaml
 
 from slc2.data.synth import SynthConfig, synthesize
-from slc2.eval.semantics import confusion_matrix, scores_from_confusion
-from slc2.slam.run import RunOptions, run_slam
+from slc2.eval.semantics import confusion_matrix, heldout_positions, scores_from_confusion
+from slc2.app.pipeline import RunOptions, run_slam
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = {"mapping": {"first_iters": 80, "iters": 5, "rays": 512, "current_rays": 128},
@@ -34,6 +34,15 @@ def test_iou_by_hand():
     assert s2.classes == {"a": 0.5} and s2.miou == 0.5
     with pytest.raises(ValueError, match="pixels"):
         confusion_matrix(np.zeros(3), np.zeros(4), 2)
+
+
+def test_heldout_frames_lie_halfway_between_keyframes():
+    # keyframes 0, 5, 10, 11; frames 0..12 processed, frame 3 skipped
+    ids = [0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11, 12]
+    pos = heldout_positions([0, 5, 10, 11], ids)
+    assert [ids[p] for p in pos] == [2, 7]  # (0+5)//2, (5+10)//2; 10 -> 11 has no frame between
+    assert heldout_positions([0, 6], [0, 1, 2, 4, 5, 6]) == []  # the midpoint 3 was not processed
+    assert heldout_positions([4], [4, 5]) == []
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +68,12 @@ def test_cli_on_a_run(finished_run):
     out = json.loads(r.stdout)
     assert set(out) >= {"miou", "pixel_acc", "classes"} and 0 < out["miou"] <= 1 and out["views"] == 3
     assert out["pixel_acc"] > 0.5  # a short run already renders most labels right
+    # Held-out frames 2 and 7 (halfway between keyframes 0, 5, 10), at their estimated poses: scored apart
+    # from the keyframes SemNet was trained on, so the two sets differ.
+    held = out["heldout"]
+    assert set(held) >= {"miou", "pixel_acc", "classes", "views"} and held["views"] == 2
+    assert 0 < held["miou"] <= 1 and held["pixel_acc"] > 0.3
+    assert held["pixels"] > 0 and held["pixel_acc"] != out["pixel_acc"]
     names = json.loads((seq / "scene.json").read_text()).get("class_names") or []
     assert set(out["classes"]) <= set(names) | {f"class_{i}" for i in range(64)}
     # Default dataset: the one the run recorded.

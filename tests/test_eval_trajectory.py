@@ -8,15 +8,9 @@ import numpy as np
 import pytest
 
 from slc2.cli import main as cli_main
-from slc2.eval.trajectory import (
-    Trajectory,
-    associate,
-    evaluate_trajectory,
-    plot_trajectory,
-    read_tum,
-    umeyama,
-    write_tum,
-)
+from slc2.data.trajectory import Trajectory, associate, read_tum, write_tum
+from slc2.eval.trajectory import evaluate_trajectory, plot_trajectory
+from slc2.geometry.align import umeyama
 from slc2.geometry.se3 import pose_from_tq
 
 

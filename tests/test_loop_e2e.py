@@ -13,7 +13,7 @@ from slc2.data import open_dataset
 from slc2.data.synth import SceneLayout, SynthConfig, build_scene, camera_path, synthesize
 from slc2.slam.config import ConfigError, load_config
 from slc2.slam.frames import SLAMView
-from slc2.slam.run import RunOptions, run_slam
+from slc2.app.pipeline import RunOptions, run_slam
 from slc2.slam.system import SLAM
 
 

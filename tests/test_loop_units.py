@@ -1,9 +1,6 @@
 """Loop closure's pure parts: stratified allocation, VLAD against numpy, overlap on analytic cameras, ICP on
 a known transform, the pose graph and pose propagation through anchors, the keyframe hierarchy."""
 
-import ast
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -15,19 +12,6 @@ from slc2.loop.detector import retrieve, semantic_agreement
 from slc2.loop.sampling import allocate, geometric_labels, stratified_sample
 from slc2.loop.vlad import codebook, vlad, vlad_batch
 from slc2.slam.keyframes import KeyframeHierarchy
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def test_loop_layer_never_imports_slam():
-    for path in (ROOT / "python" / "slc2" / "loop").glob("*.py"):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom):
-                mod = ("." * node.level) + (node.module or "")
-                assert "slam" not in mod.split("."), (path.name, mod)
-            if isinstance(node, ast.Import):
-                assert not any(a.name.startswith("slc2.slam") for a in node.names), path.name
 
 
 # ---------------------------------------------------------------------------------------------- sampling

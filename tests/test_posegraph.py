@@ -89,13 +89,24 @@ def _pose_err(poses7, gt):
 
 
 # ---- SO(3) / SE(3) helpers ----------------------------------------------------------------------------
-def test_lie_matches_numpy_and_is_small_angle_safe():
+def test_quaternion_conversions_match_scipy_and_are_small_angle_safe():
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(3)
     q = rng.normal(size=(50, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    r_np = quat_to_rotmat(q)
-    np.testing.assert_allclose(lie.quat_to_rotmat(torch.as_tensor(q)).numpy(), r_np, atol=1e-12)
-    np.testing.assert_allclose(lie.rotmat_to_quat(torch.as_tensor(r_np)).numpy(), rotmat_to_quat(r_np), atol=1e-10)
+    # near 180 degrees (w ~ 0) each of Shepperd's four branches is taken
+    q = np.concatenate([q, np.eye(4)[:3] + 1e-9, [[0.0, 0.0, 0.0, 1.0]]])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    ref_r = Rotation.from_quat(q).as_matrix()  # scipy stores quaternions (x, y, z, w) too
+    np.testing.assert_allclose(quat_to_rotmat(q), ref_r, atol=1e-12)
+    np.testing.assert_allclose(lie.quat_to_rotmat(torch.as_tensor(q)).numpy(), ref_r, atol=1e-12)
+    ref_q = Rotation.from_matrix(ref_r).as_quat()
+    ref_q *= np.where(ref_q[:, 3:] < 0, -1.0, 1.0)  # slc2's convention: w >= 0
+    np.testing.assert_allclose(rotmat_to_quat(ref_r), ref_q, atol=1e-9)
+    np.testing.assert_allclose(lie.rotmat_to_quat(torch.as_tensor(ref_r)).numpy(), ref_q, atol=1e-9)
+    with pytest.raises(ValueError):
+        quat_to_rotmat(np.zeros(4))
     for scale in (0.0, 1e-12, 1e-6, 1e-3, 1.0, np.pi - 1e-6):
         phi = rng.normal(size=(20, 3))
         phi = phi / np.linalg.norm(phi, axis=1, keepdims=True) * scale
@@ -491,7 +502,7 @@ def test_se2_ceres_residuals_and_jacobians_match_torch():
 
 
 def test_se2_torch_jacobians_match_finite_differences():
-    from slc2.ops.posegraph2d_torch import edge_residuals2d
+    from slc2.ops.posegraph_torch import edge_residuals2d
 
     g, _ = planar_loop(seed=4, n=6)
     x = torch.as_tensor(g.poses)

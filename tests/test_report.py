@@ -23,8 +23,8 @@ from PIL import Image
 from _slam_helpers import FAST
 
 from slc2.data.synth import SynthConfig, synthesize
-from slc2.report import build_report, mesh_preview, render_html
-from slc2.slam.run import RunOptions, run_slam
+from slc2.app.report import build_report, mesh_preview, render_html
+from slc2.app.pipeline import RunOptions, run_slam
 from slc2.slam.views import load_views
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,7 +18,7 @@ from slc2.data.synth import SynthConfig, synthesize
 from slc2.geometry.lie import se3_exp_matrix, skew
 from slc2.slam.config import ConfigError, load_config
 from slc2.slam.frames import SLAMView, to_tensors
-from slc2.slam.run import RunOptions, run_slam
+from slc2.app.pipeline import RunOptions, run_slam
 from slc2.slam.system import SLAM
 from slc2.slam.tracker import track_frame
 
@@ -220,7 +220,7 @@ def test_nan_depth_frame_is_named(seq, tmp_path):
 def test_run_reads_no_ground_truth_before_the_metrics(seq, tmp_path, monkeypatch):
     """The whole `run_slam` path (not only the SLAM class): GT poses are touched only by the metrics."""
     import slc2.data
-    import slc2.slam.run as run_mod
+    import slc2.app.pipeline as run_mod
 
     real_open, real_metrics = slc2.data.open_dataset, run_mod._metrics
     guards = []
@@ -231,9 +231,7 @@ def test_run_reads_no_ground_truth_before_the_metrics(seq, tmp_path, monkeypatch
         return g
 
     def metrics_after_the_loop(ds, *a, **k):
-        ds.poses = ds._ds.poses  # evaluation may read GT now
-        ds.__getitem__ = ds._ds.__getitem__
-        return real_metrics(ds._ds, *a, **k)
+        return real_metrics(ds._ds, *a, **k)  # evaluation may read GT now: it gets the real dataset
 
     monkeypatch.setattr(slc2.data, "open_dataset", guarded_open)
     monkeypatch.setattr(run_mod, "_metrics", metrics_after_the_loop)

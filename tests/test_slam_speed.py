@@ -14,7 +14,7 @@ from slc2.data.synth import SynthConfig, synthesize
 from slc2.slam.config import ConfigError, load_config
 from slc2.slam.frames import SLAMView, to_tensors
 from slc2.slam.profile import OpProfiler
-from slc2.slam.run import RunOptions, run_slam
+from slc2.app.pipeline import RunOptions, run_slam
 from slc2.slam.system import SLAM
 from slc2.slam.tracker import track_frame
 

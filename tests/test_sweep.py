@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 
 from slc2.cli import main  # noqa: E402
-from slc2.sweep.engine import worker_env  # noqa: E402
-from slc2.sweep.spec import SpecError, load_spec  # noqa: E402
-from slc2.sweep.table import render_markdown, summarize  # noqa: E402
+from slc2.app.sweep.engine import worker_env  # noqa: E402
+from slc2.app.sweep.spec import SpecError, load_spec  # noqa: E402
+from slc2.app.sweep.table import render_markdown, summarize  # noqa: E402
 
 # Small enough that a cell takes seconds on a loaded 2-core machine.
 TINY = ("tiny: {preset: cpu, no_loop: true, image_width: 32, mesh.enabled: false, "
@@ -154,7 +154,7 @@ def test_summary_statistics_by_hand():
 
 
 def test_report_renders_a_sweep_summary(tmp_path):
-    from slc2.report import ReportError, build_report
+    from slc2.app.report import ReportError, build_report
 
     cells = [{"dataset": "a", "config": "c", "seed": k, "status": "ok", "metrics": {"ate_rmse_cm": v}}
              for k, v in enumerate((1.0, 2.0, 6.0))]
@@ -278,8 +278,8 @@ def test_ci_installs_the_sweep_extra():
 
 
 def test_resume_reruns_cells_whose_spec_entry_changed(tmp_path):
-    from slc2.sweep.cell import cell_dir, signature
-    from slc2.sweep.engine import pending_cells
+    from slc2.app.sweep.cell import cell_dir, signature
+    from slc2.app.sweep.engine import pending_cells
 
     (tmp_path / "a").mkdir()
     spec = tmp_path / "spec.yaml"
@@ -298,7 +298,7 @@ def test_resume_reruns_cells_whose_spec_entry_changed(tmp_path):
 
 def test_killed_cell_is_recorded_atomically(tmp_path, monkeypatch):
     """A child killed by a signal (the OOM killer, say) gives a complete 'failed' cell naming the signal."""
-    from slc2.sweep import cell as cellmod
+    from slc2.app.sweep import cell as cellmod
 
     (tmp_path / "a").mkdir()
     spec = tmp_path / "spec.yaml"

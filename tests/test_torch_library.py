@@ -3,7 +3,7 @@ through a tracking-style step (rays -> samples -> hash encoding -> loss) matchin
 
 The compile test uses backend="aot_eager": it traces with fake tensors and AOTAutograd exactly as inductor
 does (what the registration has to support), without inductor's C++ code generation, which takes ~45 s on
-2 cores (measured: inductor gives the same loss to 2e-7 relative and the same gradients; benchmarks/RESULTS.md).
+2 cores (measured: inductor gives the same loss to 2e-7 relative and the same gradients; benchmarks/history/kernels.md).
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ def _need_rerun():
 
 def test_record_writes_an_rrd_rerun_reads_back(seq, tmp_path):
     _need_rerun()
-    from slc2.viewer import rrd_entities
+    from slc2.app.viewer import rrd_entities
 
     data, cfg = seq
     rrd = tmp_path / "run.rrd"
@@ -63,7 +63,7 @@ def test_record_writes_an_rrd_rerun_reads_back(seq, tmp_path):
 
 def test_loop_hook_logs_edges_and_place_frames(tmp_path):
     _need_rerun()
-    from slc2.viewer import RerunStream, rrd_entities
+    from slc2.app.viewer import RerunStream, rrd_entities
 
     s = RerunStream(record=tmp_path / "loops.rrd")
     centres = {i: np.array([i * 0.1, 0.0, 0.0]) for i in range(10)}
@@ -89,8 +89,8 @@ def test_without_rerun_the_flags_fail_in_one_line(seq, tmp_path):
 
 
 def test_slam_does_not_import_the_viewer():
-    code = ("import sys, slc2.slam.run, slc2.slam.system, slc2.report; "
-            "print('rerun' in sys.modules, 'slc2.viewer' in sys.modules)")
+    code = ("import sys, slc2.app.pipeline, slc2.slam.system, slc2.app.report; "
+            "print('rerun' in sys.modules, 'slc2.app.viewer' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(ROOT / "python")})
     assert r.stdout.split() == ["False", "False"], r.stderr

@@ -12,13 +12,10 @@ import threading
 import warnings
 
 from ._version import __version__
+from .commands import CLIError
 
 # Order is the order shown in --help.
 COMMANDS = ["demo", "run", "report", "info", "synth", "convert", "eval", "pgo", "sweep"]
-
-
-class CLIError(Exception):
-    """An error meant for the user: printed as one line, exit status 2."""
 
 
 class _Parser(argparse.ArgumentParser):

@@ -11,7 +11,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from ..cli import CLIError
+from . import CLIError
 
 
 def check_range(option: str, value, low=None, high=None, *, low_open: bool = False) -> None:

@@ -30,7 +30,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..cli import CLIError
+    from . import CLIError
     from ..data import DatasetError, open_dataset
     from ..data.folder import write_folder
     from .checks import check_out_dir, check_range

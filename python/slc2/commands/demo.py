@@ -40,7 +40,7 @@ def _log(msg: str, quiet: bool = False) -> None:
 
 
 def _parse_size(text: str) -> tuple[int, int]:
-    from ..cli import CLIError
+    from . import CLIError
 
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -52,7 +52,7 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 def run(args) -> int:
-    from ..cli import CLIError
+    from . import CLIError
     from .checks import check_out_dir
 
     if args.frames < 10:
@@ -68,7 +68,7 @@ def run(args) -> int:
     from .._atomic import atomic_write
     from ..data.synth import SynthConfig, synthesize
     from ..data.synth.writer import GENERATOR_VERSION
-    from ..slam.run import USER_ERRORS, RunOptions, run_slam
+    from ..app.pipeline import USER_ERRORS, RunOptions, run_slam
 
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -91,14 +91,16 @@ def register(sub) -> None:
     sm.add_argument("--every", type=int, default=1, help="score every N-th keyframe (1: all)")
     sm.add_argument("--max-width", type=int, default=160,
                     help="render every ceil(W / N)-th pixel of a keyframe (160: all pixels of the cpu preset)")
-    sm.add_argument("--json", action="store_true", help='print {"miou", "pixel_acc", "classes": {name: iou}, ...}')
+    sm.add_argument("--json", action="store_true",
+                    help='print {"miou", "pixel_acc", "classes": {name: iou}, "pixels", "views", "heldout": {the same '
+                    'on the frames halfway between keyframes}}')
     sm.set_defaults(func=run_semantics)
 
 
 def run_semantics(args) -> int:
     import json
 
-    from ..cli import CLIError
+    from . import CLIError
 
     if args.every < 1 or args.max_width < 1:
         raise CLIError(f"--every and --max-width: must be >= 1, got {args.every} and {args.max_width}")
@@ -108,7 +110,7 @@ def run_semantics(args) -> int:
     if args.dataset is not None and not Path(args.dataset).is_dir():
         raise CLIError(f"{args.dataset}: dataset folder not found")
     from ..eval.semantics import evaluate_run_semantics
-    from ..slam.run import USER_ERRORS, load_run
+    from ..app.pipeline import USER_ERRORS, load_run
 
     try:
         slam, ds = load_run(run_dir, args.dataset)
@@ -120,10 +122,15 @@ def run_semantics(args) -> int:
     if args.json:
         print(json.dumps(scores.to_json()))
     else:
+        held = scores.heldout
         print(f"mIoU {100 * scores.miou:.1f} %, pixel accuracy {100 * scores.pixel_acc:.1f} % over {scores.views} "
               f"keyframes ({scores.pixels} labelled pixels)")
+        if held is not None:
+            print(f"held-out frames (halfway between keyframes): mIoU {100 * held.miou:.1f} %, pixel accuracy "
+                  f"{100 * held.pixel_acc:.1f} % over {held.views} frames ({held.pixels} labelled pixels)")
         for name, iou in scores.classes.items():
-            print(f"  {name:<20s} IoU {100 * iou:5.1f} %")
+            other = "" if held is None or name not in held.classes else f"   held-out {100 * held.classes[name]:5.1f} %"
+            print(f"  {name:<20s} IoU {100 * iou:5.1f} %{other}")
     return 0
 
 
@@ -138,7 +145,7 @@ def _user_errors():
 
 def load_ground_truth(path: str):
     """A TUM file (invalid rows allowed, excluded later) or a dataset folder read with ``open_dataset``."""
-    from ..eval.trajectory import read_tum
+    from ..data.trajectory import read_tum
 
     p = Path(path)
     if p.is_dir():
@@ -156,7 +163,7 @@ FAIL_MATCHED = 0.5
 
 def check_association(r, args) -> None:
     """Warn (stderr) or refuse (CLIError) an association that matched too few estimate poses."""
-    from ..cli import CLIError
+    from . import CLIError
 
     frac = r.matched_fraction
     n = r.pairs + r.excluded + r.unmatched
@@ -169,8 +176,9 @@ def check_association(r, args) -> None:
 
 
 def run_traj(args) -> int:
-    from ..cli import CLIError
-    from ..eval.trajectory import DeltaTooLongError, evaluate_trajectory, plot_trajectory, read_tum
+    from . import CLIError
+    from ..data.trajectory import read_tum
+    from ..eval.trajectory import DeltaTooLongError, evaluate_trajectory, plot_trajectory
     from .checks import check_out_file, check_range
 
     check_range("--delta", args.delta, 1)
@@ -208,7 +216,7 @@ MESH_BYTES_PER_SAMPLE = 600
 
 
 def run_mesh(args) -> int:
-    from ..cli import CLIError
+    from . import CLIError
     from ..eval.mesh import CullConfig, evaluate_mesh
     from .checks import check_memory, check_range
 
@@ -240,15 +248,15 @@ def run_mesh(args) -> int:
 def _loop_run_dir(args):
     """The run the latent methods use: --run, else a finished run of DATASET in --run-out, else a new one
     made there with the cpu preset (CLIError for a folder that is neither)."""
-    from ..cli import CLIError
+    from . import CLIError
 
     if args.run is not None:
         run = Path(args.run)
         if not run.is_dir():
             raise CLIError(f"--run: {run}: run folder not found")
         return run
-    from ..slam.checkpoint import CheckpointError, load_checkpoint
-    from ..slam.run import USER_ERRORS, RunOptions, run_slam
+    from ..app.checkpoint import CheckpointError, load_checkpoint
+    from ..app.pipeline import USER_ERRORS, RunOptions, run_slam
     from .checks import check_out_dir
 
     run = Path(args.run_out) if args.run_out else Path("out/eval-loops") / Path(args.dataset).resolve().name
@@ -278,9 +286,9 @@ def _loop_run_dir(args):
 def _latent_methods(args, names: list[str]) -> list:
     """The latent methods of ``names`` on the run of :func:`_loop_run_dir` (CLIError for a bad run, or a
     semantics source its data cannot give)."""
-    from ..cli import CLIError
+    from . import CLIError
     from ..eval.latent import LatentMethod, latent_source
-    from ..slam.run import USER_ERRORS, load_run
+    from ..app.pipeline import USER_ERRORS, load_run
 
     run = _loop_run_dir(args)
     info = run / "run.json"
@@ -306,11 +314,12 @@ def _latent_methods(args, names: list[str]) -> list:
 
 
 def run_loops(args) -> int:
-    from ..cli import CLIError
+    from . import CLIError
     from .checks import check_range
     from ..eval.baselines import METHOD_NAMES
     from ..eval.latent import LATENT_METHODS
-    from ..eval.loops import LoopProtocol, run_loop_benchmark
+    from ..eval.loop_benchmark import run_loop_benchmark
+    from ..eval.loops import LoopProtocol
 
     if args.method == "all":
         names = METHOD_NAMES + (["latent-random", "latent"] if args.run is not None else [])

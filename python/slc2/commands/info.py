@@ -13,7 +13,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .._backend import report
-    from ..cli import CLIError
+    from . import CLIError
 
     try:
         rep = report()

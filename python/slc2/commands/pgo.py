@@ -54,7 +54,7 @@ def _options(args):
 
 
 def run(args) -> int:
-    from ..cli import CLIError
+    from . import CLIError
     from .checks import check_out_file
 
     if not os.path.isfile(args.input):

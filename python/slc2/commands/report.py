@@ -26,7 +26,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..cli import CLIError
+    from . import CLIError
     from .checks import check_out_dir
 
     run_dir = Path(args.run_dir)
@@ -48,9 +48,9 @@ def run(args) -> int:
 
 
 def make_report(run_dir, out=None):
-    """:func:`slc2.report.build_report` with its errors as one CLI line."""
-    from ..cli import CLIError
-    from ..report import ReportError, build_report
+    """:func:`slc2.app.report.build_report` with its errors as one CLI line."""
+    from . import CLIError
+    from ..app.report import ReportError, build_report
 
     try:
         return build_report(run_dir, out)

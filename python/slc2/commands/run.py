@@ -58,29 +58,21 @@ def register(sub) -> None:
 
 
 def parse_frames(text: str | None) -> tuple[int, int | None]:
-    """``"A:B"`` -> ``(A, B)``; either side may be empty."""
-    from ..cli import CLIError
+    """``--frames A:B`` -> ``(A, B)`` (:func:`slc2.data.frame_range.parse_frame_range`), CLIError naming it."""
+    from ..data.frame_range import parse_frame_range
+    from . import CLIError
 
-    if text is None:
-        return 0, None
-    parts = text.split(":")
-    if len(parts) != 2:
-        raise CLIError(f"--frames: expected A:B (e.g. 0:300), got {text!r}")
     try:
-        a = int(parts[0]) if parts[0] else 0
-        b = int(parts[1]) if parts[1] else None
-    except ValueError:
-        raise CLIError(f"--frames: expected integers A:B, got {text!r}") from None
-    if a < 0 or (b is not None and b <= a):
-        raise CLIError(f"--frames: need 0 <= A < B, got {text!r}")
-    return a, b
+        return parse_frame_range(text)
+    except ValueError as exc:
+        raise CLIError(f"--frames: {exc}") from None
 
 
 def _open_stream(args):
     """The rerun stream of --viewer / --viewer-connect / --record (CLIError naming the flag)."""
     from pathlib import Path
 
-    from ..cli import CLIError
+    from . import CLIError
 
     flag = "--viewer" if args.viewer else "--viewer-connect" if args.viewer_connect else "--record"
     if args.record is not None:
@@ -89,7 +81,7 @@ def _open_stream(args):
             raise CLIError(f"--record: expected a file name ending in .rrd, got {args.record!r}")
         if not (rec.parent if str(rec.parent) else Path(".")).is_dir():
             raise CLIError(f"--record: folder {rec.parent} does not exist")
-    from ..viewer import RerunStream, ViewerError
+    from ..app.viewer import RerunStream, ViewerError
 
     try:
         return RerunStream(spawn=args.viewer, connect=args.viewer_connect, record=args.record)
@@ -101,7 +93,7 @@ def _open_stream(args):
 def run(args) -> int:
     from pathlib import Path
 
-    from ..cli import CLIError
+    from . import CLIError
 
     frames = parse_frames(args.frames)
     if args.threads < 0:
@@ -128,7 +120,7 @@ def run(args) -> int:
         check_out_dir(args.out, "--out", reuse=True)
 
     stream = _open_stream(args) if (args.viewer or args.viewer_connect or args.record) else None
-    from ..slam.run import USER_ERRORS, RunOptions, run_slam
+    from ..app.pipeline import USER_ERRORS, RunOptions, run_slam
 
     opts = RunOptions(
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,

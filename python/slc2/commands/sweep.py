@@ -45,7 +45,7 @@ def register(sub) -> None:
 
 
 def _check(args) -> None:
-    from ..cli import CLIError
+    from . import CLIError
     from .checks import check_range
 
     check_range("--max-parallel", args.max_parallel, 0)
@@ -61,8 +61,8 @@ def _check(args) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from ..cli import CLIError
-    from ..sweep.spec import SpecError, load_spec
+    from . import CLIError
+    from ..app.sweep.spec import SpecError, load_spec
 
     _check(args)
     try:
@@ -72,7 +72,7 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out: {out} is a file, not a folder")
-    from ..sweep.engine import INSTALL_HINT, SweepError, SweepOptions, collect, run_sweep, write_summary
+    from ..app.sweep.engine import INSTALL_HINT, SweepError, SweepOptions, collect, run_sweep, write_summary
 
     if args.summary:
         if not out.is_dir():

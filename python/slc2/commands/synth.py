@@ -6,7 +6,7 @@ import re
 import sys
 import time
 
-from ..cli import CLIError
+from . import CLIError
 from .checks import check_memory, check_out_dir, check_range
 
 

@@ -4,8 +4,13 @@
 >>> f = ds[0]; f.rgb.shape, f.depth.dtype, f.K, f.pose
 """
 
-from .dataset import FrameFiles, RGBDDataset, detect_kind, open_dataset
+from .dataset import FrameFiles, RGBDDataset
 from .errors import DatasetError
 from .frame import DatasetInfo, Frame
+from .open import detect_kind, open_dataset
+from .trajectory import Trajectory, read_tum, write_tum
 
-__all__ = ["DatasetError", "DatasetInfo", "Frame", "FrameFiles", "RGBDDataset", "detect_kind", "open_dataset"]
+__all__ = [
+    "DatasetError", "DatasetInfo", "Frame", "FrameFiles", "RGBDDataset", "Trajectory", "detect_kind", "open_dataset",
+    "read_tum", "write_tum",
+]

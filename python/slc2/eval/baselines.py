@@ -43,7 +43,7 @@ class HSVHistogram:
     Attributes:
         bins: histogram bins for hue, saturation and value (OpenCV ranges H 0-180, S and V 0-256). The
             default 8 x 8 x 8 reproduces the issue's reference figures on 7-Scenes RedKitchen; the recall@1
-            moves by about +-0.05 with other bin counts (benchmarks/RESULTS.md).
+            moves by about +-0.05 with other bin counts (benchmarks/history/loop-detection.md).
     """
 
     bins: tuple[int, int, int] = (8, 8, 8)

@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from .trajectory import Trajectory
+from ..data.trajectory import Trajectory
 
 
 @dataclass

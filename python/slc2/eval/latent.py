@@ -52,7 +52,7 @@ class LatentMethod:
     """Latent-code VLAD retrieval of a finished run (module docstring).
 
     Args:
-        slam: the run's SLAM restored from its final checkpoint (:func:`slc2.slam.run.load_run`).
+        slam: the run's SLAM restored from its final checkpoint (:func:`slc2.app.pipeline.load_run`).
         source: ``auto`` (``rendered`` when the map has SemNet, else ``geometric``), ``rendered``, ``input``,
             ``geometric`` or ``random``.
         name: the method's name in the results.
@@ -65,7 +65,7 @@ class LatentMethod:
             own codes, so its residual sums are ~0 and its intra-normalised VLAD is mostly noise: with a single
             place frame (the default synthetic scene) it lies ~1.41 (orthogonal) from every query, its revisits
             included. ``fresh`` moves that, but a second draw of the same frames gives nearly the same centres;
-            both are measured in benchmarks/RESULTS.md (issue 15).
+            both are measured in benchmarks/history/loop-detection.md (issue 15).
 
     Raises:
         ValueError: a source the run or its data cannot give (``rendered`` without SemNet, ``input`` without

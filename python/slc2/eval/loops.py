@@ -121,12 +121,12 @@ def select_places(views: Sequence[DepthView], threshold: float = 0.3, depth_tol:
 
 def true_matches(query_poses: np.ndarray, place_poses: np.ndarray, dist_m: float, angle_deg: float) -> np.ndarray:
     """``bool [Q, P]``: camera centres within ``dist_m`` and orientations within ``angle_deg`` (rotations
-    projected onto SO(3) first, see :func:`slc2.eval.trajectory.project_to_so3`).
+    projected onto SO(3) first, see :func:`slc2.geometry.align.project_to_so3`).
 
     Args:
         query_poses: ``[Q, 4, 4]`` c2w. place_poses: ``[P, 4, 4]`` c2w.
     """
-    from .trajectory import project_to_so3
+    from ..geometry.align import project_to_so3
 
     query_poses, place_poses = project_to_so3(query_poses), project_to_so3(place_poses)
     d = np.linalg.norm(query_poses[:, None, :3, 3] - place_poses[None, :, :3, 3], axis=-1)
@@ -351,36 +351,3 @@ def evaluate_loops(
             progress(f"{m.name}: F1 {res.f1:.3f}, recall@1 {res.recall_at[0]:.3f} ({time.perf_counter() - t0:.1f} s)")
         out["methods"][m.name] = res.to_json()
     return out
-
-
-def run_loop_benchmark(
-    dataset: str,
-    method_names: Sequence[str],
-    proto: LoopProtocol,
-    vocab_size: int = 2000,
-    seed: int = 0,
-    stride: int = 1,
-    max_frames: int | None = None,
-    progress: Callable[[str], None] | None = None,
-    methods: Sequence[LoopMethod] = (),
-) -> dict:
-    """Read a dataset's keyframes and run :func:`evaluate_loops` with methods named as on the command line,
-    then the ready-made ``methods`` (e.g. :class:`slc2.eval.latent.LatentMethod`). A method with a
-    ``check_frames(keyframes)`` method checks the keyframes (``index``, ``source_index``) before any image is
-    read (the latent methods: that the run estimated every one of them)."""
-    from .baselines import make_method
-    from .datasets import load_keyframes
-
-    methods = [make_method(n, vocab_size=vocab_size, seed=seed) for n in method_names] + list(methods)
-    for m in methods:
-        if hasattr(m, "progress"):
-            m.progress = progress
-    checks = [m.check_frames for m in methods if callable(getattr(m, "check_frames", None))]
-
-    def check(keyframes):
-        for c in checks:
-            c(keyframes)
-
-    frames = load_keyframes(dataset, proto.keyframe_every, stride=stride, max_frames=max_frames, progress=progress,
-                            check=check)
-    return evaluate_loops(frames, methods, proto, progress)

@@ -1,6 +1,11 @@
 """Semantic accuracy of the map: SemNet's rendered labels at the keyframes' estimated poses against the
 dataset's masks (mIoU, per-class IoU, pixel accuracy), as SLC2-SLAM reports it (Ming et al., RA-L 2025).
 
+The keyframes are the frames SemNet was trained on (their pixels fill the ray store), so the same scores are
+also given on held-out frames: the frame halfway between each two consecutive keyframes, rendered at its
+estimated pose. Those frames never enter the ray store; mapping saw at most ``mapping.current_rays`` of their
+pixels, once, while tracking them.
+
 Unknown labels (-1) in the masks are ignored. A class counts in the mean when the masks contain it (a class
 the masks never show has no defined IoU); ``classes`` lists exactly those.
 """
@@ -11,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SemanticScores", "confusion_matrix", "scores_from_confusion", "evaluate_run_semantics"]
+__all__ = ["SemanticScores", "confusion_matrix", "evaluate_run_semantics", "heldout_positions", "scores_from_confusion"]
 
 
 def confusion_matrix(pred: np.ndarray, gt: np.ndarray, n_classes: int) -> np.ndarray:
@@ -35,17 +40,22 @@ def confusion_matrix(pred: np.ndarray, gt: np.ndarray, n_classes: int) -> np.nda
 @dataclass
 class SemanticScores:
     """``miou`` and ``pixel_acc`` in [0, 1]; ``classes``: name -> IoU of every class present in the masks;
-    ``pixels``: the labelled pixels compared; ``views``: how many keyframes."""
+    ``pixels``: the labelled pixels compared; ``views``: how many frames; ``heldout``: the same on held-out
+    frames (see the module doc), where scored."""
 
     miou: float
     pixel_acc: float
     classes: dict[str, float]
     pixels: int
     views: int
+    heldout: "SemanticScores | None" = None
 
     def to_json(self) -> dict:
-        return {"miou": self.miou, "pixel_acc": self.pixel_acc, "classes": dict(self.classes),
-                "pixels": self.pixels, "views": self.views}
+        out = {"miou": self.miou, "pixel_acc": self.pixel_acc, "classes": dict(self.classes),
+               "pixels": self.pixels, "views": self.views}
+        if self.heldout is not None:
+            out["heldout"] = self.heldout.to_json()
+        return out
 
 
 def scores_from_confusion(cm: np.ndarray, class_names: list[str], views: int = 0) -> SemanticScores:
@@ -66,11 +76,25 @@ def scores_from_confusion(cm: np.ndarray, class_names: list[str], views: int = 0
     )
 
 
+def heldout_positions(kf_frames: list[int], frame_ids: list[int]) -> list[int]:
+    """Positions in ``frame_ids`` (the run's processed frames, dataset indices) of the frame halfway between
+    each two consecutive keyframes ``kf_frames``; pairs with no frame between them give none."""
+    pos = {f: i for i, f in enumerate(frame_ids)}
+    keys = set(kf_frames)
+    out = []
+    for a, b in zip(kf_frames[:-1], kf_frames[1:]):
+        mid = (a + b) // 2
+        if mid not in keys and mid in pos:
+            out.append(pos[mid])
+    return out
+
+
 def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) -> SemanticScores:
-    """Render SemNet's labels at every ``every``-th keyframe of a finished run and score them.
+    """Render SemNet's labels at every ``every``-th keyframe of a finished run, and at every ``every``-th
+    held-out frame (:func:`heldout_positions`) at its estimated pose, and score both.
 
     Args:
-        slam: the run's SLAM restored from its checkpoint (:func:`slc2.slam.run.load_run`).
+        slam: the run's SLAM restored from its checkpoint (:func:`slc2.app.pipeline.load_run`).
         dataset: the run's frames with their masks (``slam.view`` hides GT poses, not masks; this is the
             dataset itself, read here only for its labels).
         every: keyframe stride.
@@ -79,7 +103,7 @@ def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) 
     Raises:
         ValueError: the dataset has no masks, or the run's map has no SemNet.
     """
-    from ..slam.views import render_keyframe
+    from ..slam.views import render_at
 
     names = list(dataset.info.class_names)
     if not names:
@@ -87,13 +111,24 @@ def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) 
     if slam.field.sem is None:
         raise ValueError("the run's map has no SemNet (it was made without semantic masks)")
     n = max(len(names), slam.field.cfg.n_classes)
-    cm = np.zeros((n, n + 1), np.int64)
-    keys = list(range(0, len(slam.kf_frames), max(1, int(every))))
-    for k in keys:
-        frame = dataset[slam.kf_frames[k]]
-        if frame.semantics is None:
-            continue
-        _, r = render_keyframe(slam, k, frame, max_width)
-        gt = np.asarray(frame.semantics)[np.ix_(r["rows"], r["cols"])]
-        cm += confusion_matrix(r["labels"], gt, n)
-    return scores_from_confusion(cm, names, views=len(keys))
+    step = max(1, int(every))
+    kf_views = [(slam.kf_frames[k], slam.kf_poses[k]) for k in range(0, len(slam.kf_frames), step)]
+    poses = slam.poses()
+    held = heldout_positions(list(slam.kf_frames), list(slam.frame_ids))[::step]
+    held_views = [(slam.frame_ids[i], poses[i]) for i in held]
+
+    def score(views) -> SemanticScores:
+        cm = np.zeros((n, n + 1), np.int64)
+        for index, c2w in views:
+            frame = dataset[index]
+            if frame.semantics is None:
+                continue
+            _, r = render_at(slam, c2w, frame, max_width)
+            gt = np.asarray(frame.semantics)[np.ix_(r["rows"], r["cols"])]
+            cm += confusion_matrix(r["labels"], gt, n)
+        return scores_from_confusion(cm, names, views=len(views))
+
+    scores = score(kf_views)
+    if held_views:
+        scores.heldout = score(held_views)
+    return scores

@@ -1,7 +1,7 @@
 """Batched SO(3) / SE(3) helpers in torch (differentiable, small-angle safe).
 
-The numpy twins of the conversions (for I/O and tests) are in :mod:`slc2.geometry.se3`; this module is for
-tensors inside optimisers. Conventions (see :mod:`slc2.geometry`): quaternions ``(x, y, z, w)``; a 7-vector
+The quaternion <-> matrix conversions are written here once; :mod:`slc2.geometry.se3` gives numpy arrays
+the same functions (for I/O). This module is for tensors inside optimisers. Conventions (see :mod:`slc2.geometry`): quaternions ``(x, y, z, w)``; a 7-vector
 pose is ``(tx, ty, tz, qx, qy, qz, qw)``; twists are ``(rho, phi)`` with the translation part first, as in
 g2o information matrices and PyPose's ``se3``.
 

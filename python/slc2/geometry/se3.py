@@ -11,51 +11,35 @@ import numpy as np
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Unit quaternions ``[..., 4]`` (x, y, z, w) to rotation matrices ``[..., 3, 3]``.
 
-    The quaternion is normalised first; a zero quaternion raises ``ValueError``.
+    The quaternion is normalised first; a zero quaternion raises ``ValueError``. The formula is
+    :func:`slc2.geometry.lie.quat_to_rotmat`'s (one home), evaluated in float64.
     """
+    from . import lie
+
     q = np.asarray(q, dtype=np.float64)
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n < 1e-12) or not np.all(np.isfinite(n)):
         raise ValueError("quat_to_rotmat: zero-norm or non-finite quaternion")
-    x, y, z, w = np.moveaxis(q / n, -1, 0)
-    r = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return r.reshape(q.shape[:-1] + (3, 3))
+    return _numpy(lie.quat_to_rotmat, q / n)
 
 
 def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
     """Rotation matrices ``[..., 3, 3]`` to unit quaternions ``[..., 4]`` (x, y, z, w) with ``w >= 0``.
 
-    Uses the largest-diagonal branch (Shepperd's method) so it is stable near 180 degrees.
+    Shepperd's largest-pivot branch, stable near 180 degrees: :func:`slc2.geometry.lie.rotmat_to_quat`
+    (one home), evaluated in float64.
     """
-    r = np.asarray(r, dtype=np.float64)
-    flat = r.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for i, m in enumerate(flat):
-        tr = m[0, 0] + m[1, 1] + m[2, 2]
-        k = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))
-        if k == 0:
-            s = 2.0 * np.sqrt(max(tr + 1.0, 1e-300))
-            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-        elif k == 1:
-            s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
-            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-        elif k == 2:
-            s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
-            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-        else:
-            s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
-            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-        q = np.asarray(q)
-        q /= np.linalg.norm(q)
-        out[i] = -q if q[3] < 0 else q
-    return out.reshape(r.shape[:-2] + (4,))
+    from . import lie
+
+    return _numpy(lie.rotmat_to_quat, np.asarray(r, dtype=np.float64))
+
+
+def _numpy(fn, x: np.ndarray) -> np.ndarray:
+    """``fn`` (a torch function of :mod:`slc2.geometry.lie`) on a float64 numpy array, as a numpy array."""
+    import torch
+
+    with torch.no_grad():
+        return fn(torch.from_numpy(np.ascontiguousarray(x))).numpy().copy()
 
 
 def pose_from_tq(t: np.ndarray, q: np.ndarray) -> np.ndarray:

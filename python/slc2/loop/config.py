@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .._checks import at_least, greater_than, one_of, ranged, satisfies, within
+
 __all__ = ["LoopConfig"]
 
 
@@ -41,7 +43,7 @@ class LoopConfig:
             their estimated poses, its surface inside the query's view (:mod:`slc2.loop.fusion`; use with a
             finest ``icp_voxels`` of ``fuse_voxel``). On 7-Scenes ``fused`` edges are closer to the ground
             truth (2.7 against 3.3 cm, offline), but in the SLAM they cost 1.5 s a hypothesis and did not
-            lower ATE (benchmarks/RESULTS.md, "Loop closure", fifth session).
+            lower ATE (benchmarks/history/loop-closure.md, "Loop closure", fifth session).
         fuse_window, fuse_voxel: see ``edge_target``.
         icp_voxels: voxel sizes (m) of the coarse-to-fine point-to-plane ICP; correspondences within 2 voxels.
         icp_iters: ICP iterations per level.
@@ -56,7 +58,7 @@ class LoopConfig:
             gate also has to exceed the ICP edge's own error: on 7-Scenes (Kinect depth at 160x120) pairwise
             ICP disagrees with the ground truth by 1-5 cm, as much as the tracking drift it would correct; at
             3 cm / 1.5 deg 22 loops were closed and ATE rose 4.00 -> 4.90 cm, at 5 cm / 2.5 deg 5 loops and
-            4.08 cm (benchmarks/RESULTS.md, "Loop closure").
+            4.08 cm (benchmarks/history/loop-closure.md, "Loop closure").
         max_loop_m, max_loop_deg: ICP acceptance: the aligned query must lie within this distance and angle
             of the place frame (the loop definition of the SLC2-SLAM protocol, 1 m / 35 deg, applied to the
             *estimated* relative pose; farther pairs can overlap, but are not revisits).
@@ -72,44 +74,45 @@ class LoopConfig:
     """
 
     enabled: bool = True
-    tau_covis: float = 0.45
-    tau_place: float = 0.3
-    depth_tol: float = 0.05
-    overlap_step: int = 2
-    semantics_source: str = "auto"
-    samples: int = 1024
-    min_per_region: int = 16
-    codebook_size: int = 64
-    kmeans_iters: int = 10
-    kmeans_points: int = 20000
-    levels: tuple = ()
-    top_k: int = 3
-    shortlist: int = 10
-    exclude_recent: int = 30
-    max_distance: float = 2.0
-    min_overlap: float = 0.2
-    validate_depth_tol: float = 0.15
-    semantic_radius: float = 0.1
-    min_semantic: float = 0.6
-    edge_target: str = "frame"
-    fuse_window: int = 6
-    fuse_voxel: float = 0.01
-    icp_voxels: tuple = (0.08, 0.04, 0.02)
-    icp_iters: int = 30
-    min_fitness: float = 0.3
-    max_rmse: float = 0.025
-    max_correction_m: float = 0.5
-    max_correction_deg: float = 15.0
-    min_correction_m: float = 0.05
-    max_loop_m: float = 1.0
-    max_loop_deg: float = 35.0
-    min_correction_deg: float = 2.5
-    odom_sigma_t: float = 0.02
-    odom_sigma_r: float = 0.005
-    loop_sigma: float = 0.01
-    robust: str = "huber"
-    robust_scale: float = 5.0
-    backend: str = "auto"
-    ba_iters: int = 10
+    tau_covis: float = ranged(0.45, within("[0, 1]"))
+    tau_place: float = ranged(0.3, within("[0, 1]"))
+    depth_tol: float = ranged(0.05, greater_than(0))
+    overlap_step: int = ranged(2, at_least(1))
+    semantics_source: str = ranged("auto", one_of("auto", "rendered", "input", "geometric", "random"))
+    samples: int = ranged(1024, at_least(1))
+    min_per_region: int = ranged(16, at_least(0))
+    codebook_size: int = ranged(64, at_least(1))
+    kmeans_iters: int = ranged(10, at_least(1))
+    kmeans_points: int = ranged(20000, at_least(1))
+    levels: tuple = ranged((), satisfies(lambda v: all(x >= 0 and x == int(x) for x in v) and len(set(v)) == len(v),
+                                  "distinct level indices >= 0 (empty: all)"))
+    top_k: int = ranged(3, at_least(1))
+    shortlist: int = ranged(10, at_least(1))
+    exclude_recent: int = ranged(30, at_least(0))
+    max_distance: float = ranged(2.0, within("(0, 2]", "unit descriptors"))
+    min_overlap: float = ranged(0.2, within("[0, 1]"))
+    validate_depth_tol: float = ranged(0.15, greater_than(0))
+    semantic_radius: float = ranged(0.1, greater_than(0))
+    min_semantic: float = ranged(0.6, within("[0, 1]"))
+    edge_target: str = ranged("frame", one_of("fused", "frame"))
+    fuse_window: int = ranged(6, at_least(0))
+    fuse_voxel: float = ranged(0.01, greater_than(0))
+    icp_voxels: tuple = ranged((0.08, 0.04, 0.02), satisfies(lambda v: len(v) >= 1 and all(x > 0 for x in v), "a non-empty list of sizes > 0"))
+    icp_iters: int = ranged(30, at_least(1))
+    min_fitness: float = ranged(0.3, within("[0, 1]"))
+    max_rmse: float = ranged(0.025, greater_than(0))
+    max_correction_m: float = ranged(0.5, greater_than(0))
+    max_correction_deg: float = ranged(15.0, within("(0, 180]"))
+    min_correction_m: float = ranged(0.05, at_least(0))
+    max_loop_m: float = ranged(1.0, greater_than(0))
+    max_loop_deg: float = ranged(35.0, within("(0, 180]"))
+    min_correction_deg: float = ranged(2.5, at_least(0))
+    odom_sigma_t: float = ranged(0.02, greater_than(0))
+    odom_sigma_r: float = ranged(0.005, greater_than(0))
+    loop_sigma: float = ranged(0.01, greater_than(0))
+    robust: str = ranged("huber", one_of("huber", "cauchy"))
+    robust_scale: float = ranged(5.0, greater_than(0))
+    backend: str = ranged("auto", one_of("auto", "ceres", "torch", "pypose"))
+    ba_iters: int = ranged(10, at_least(0))
     ba_poses: bool = False
-    cooldown: int = 15
+    cooldown: int = ranged(15, at_least(0))

@@ -154,7 +154,7 @@ def shortlist_and_retrieve(field, db: "PlaceDatabase", query: torch.Tensor, kf_p
     """Top-k places for a query descriptor: a shortlist of ``shortlist`` places by the descriptors cached at
     the last codebook update, whose descriptors are then recomputed from the current map and re-ranked
     (:func:`retrieve`). Recomputing every place at every query costs ~P x M grid reads and VLAD assignments
-    (measured 320 ms for 100 places under load, benchmarks/RESULTS.md); the shortlist bounds it."""
+    (measured 320 ms for 100 places under load, benchmarks/history/loop-closure.md); the shortlist bounds it."""
     if db.cached is None or len(db) == 0:
         return []
     first = retrieve(query, db.cached, db.frames, query_frame, cfg, k=cfg.shortlist)

@@ -4,7 +4,7 @@ One raw Kinect frame is a noisy ICP target. The keyframes around the place frame
 estimated poses (KinectFusion, Newcombe et al., ISMAR 2011; Open3D's ``t.geometry.VoxelBlockGrid``) give a
 denoised surface; its zero-crossing points inside the query's view frustum are the target. On 7-Scenes that
 edge is closer to the ground truth offline (2.7 against 3.3 cm for the raw frame with the same ICP), but in the
-SLAM it did not lower ATE and costs ~1.5 s a hypothesis, so it is not the default (benchmarks/RESULTS.md,
+SLAM it did not lower ATE and costs ~1.5 s a hypothesis, so it is not the default (benchmarks/history/loop-closure.md,
 "Loop closure", fifth session).
 
 Open3D's raycast is not used: its range-map buffer is process state, and consecutive identical calls return

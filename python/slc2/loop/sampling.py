@@ -198,7 +198,7 @@ def geometric_labels(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray, c2w: np.
 
     Colour is off by default: on 7-Scenes (Kinect auto-exposure) the palette class of true pixel
     correspondences agreed only 0.49-0.79 between a frame and its revisit, and the combined label 0.34-0.56,
-    against 0.74-0.83 for orientation x height (benchmarks/RESULTS.md, "7-Scenes RedKitchen with loop closure";
+    against 0.74-0.83 for orientation x height (benchmarks/history/loop-closure.md, "7-Scenes RedKitchen with loop closure";
     ``benchmarks/loop_diagnostics.py labels``).
 
     Args:

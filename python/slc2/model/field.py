@@ -17,6 +17,7 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
+from .._checks import at_least, greater_than, one_of, ranged, within
 from ..ops.hashgrid import HashGrid, HashGridConfig
 
 __all__ = ["FieldConfig", "SceneField", "oneblob", "grid_config_for"]
@@ -36,18 +37,18 @@ class FieldConfig:
         n_classes: SemNet outputs; 0 turns SemNet off.
     """
 
-    n_levels: int = 16
-    features_per_level: int = 2
-    log2_hashmap_size: int = 16
-    base_resolution: int = 16
-    voxel_size: float = 0.02
-    oneblob_bins: int = 16
-    hidden: int = 32
-    geo_feature: int = 15
-    geo_layers: int = 1
-    color_layers: int = 2
-    sem_layers: int = 3
-    n_classes: int = 0
+    n_levels: int = ranged(16, within("[1, 32]"))
+    features_per_level: int = ranged(2, one_of(1, 2, 4, 8))
+    log2_hashmap_size: int = ranged(16, within("[3, 24]"))
+    base_resolution: int = ranged(16, at_least(1))
+    voxel_size: float = ranged(0.02, greater_than(0))
+    oneblob_bins: int = ranged(16, at_least(1))
+    hidden: int = ranged(32, at_least(1))
+    geo_feature: int = ranged(15, at_least(1))
+    geo_layers: int = ranged(1, at_least(0))
+    color_layers: int = ranged(2, at_least(0))
+    sem_layers: int = ranged(3, at_least(0))
+    n_classes: int = ranged(0, at_least(0))
 
 
 def grid_config_for(cfg: FieldConfig, bounds: np.ndarray) -> HashGridConfig:

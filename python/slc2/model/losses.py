@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .._checks import at_least, ranged
+
 __all__ = ["LossWeights", "sdf_losses", "slam_losses"]
 
 
@@ -24,13 +26,13 @@ class LossWeights:
     its configs, the ``paper`` preset's value; 1.0 treats every ray alike).
     """
 
-    rgb: float = 5.0
-    depth: float = 0.1
-    sdf: float = 1000.0
-    fs: float = 10.0
-    sem: float = 10.0
-    smooth: float = 1e-6
-    rgb_missing: float = 1.0
+    rgb: float = ranged(5.0, at_least(0))
+    depth: float = ranged(0.1, at_least(0))
+    sdf: float = ranged(1000.0, at_least(0))
+    fs: float = ranged(10.0, at_least(0))
+    sem: float = ranged(10.0, at_least(0))
+    smooth: float = ranged(1e-6, at_least(0))
+    rgb_missing: float = ranged(1.0, at_least(0))
 
 
 def sdf_losses(sdf: torch.Tensor, t: torch.Tensor, target_depth: torch.Tensor, truncation: float):

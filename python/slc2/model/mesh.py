@@ -33,7 +33,7 @@ allocates for them, and at most ``max(chunk, 2**20)`` int64 indices), plus the m
 culling (about ``12 * V + 24 * F`` bytes with its normals and values). Measured: a 200^3 grid raised the
 peak RSS by 86 MB.
 
-Time (2026-12-15, the project's 2-core CPU VM shared with other jobs, load average 5; benchmarks/RESULTS.md
+Time (2026-12-15, the project's 2-core CPU VM shared with other jobs, load average 5; benchmarks/history/data-and-mesh.md
 "Mesh extraction"): a 200^3 grid (8.0 M vertices) of an analytic sphere SDF in torch takes 0.6-0.9 s without
 views under ``torch.set_num_threads(1)`` (SDF sampling ~0.4 s, marching cubes ~0.16 s) and 2.5-4.5 s with 2
 threads, where torch's threads contend with the other jobs; culling to 20 views adds 1.0-1.4 s.

@@ -20,7 +20,7 @@ on loop edges when ``robust`` is set, the identity otherwise.
 
 Planar graphs (g2o ``VERTEX_SE2`` / ``EDGE_SE2``; poses ``[N, 3]`` = x, y, theta) use g2o's SE(2) error
 ``e = [R_z^T (R_i^T (p_j - p_i) - p_z) ; wrap(theta_j - theta_i - theta_z)]`` with ``[M, 3, 3]`` information,
-solved in 3 parameters per pose by every backend (see :mod:`slc2.ops.posegraph2d_torch`). Embedding them in
+solved in 3 parameters per pose by every backend (see :func:`slc2.ops.posegraph_torch.edge_residuals2d`). Embedding them in
 SE(3) was not chosen: its rotation error ``2 sin(theta/2)`` is not ``theta``, so it would move the optimum.
 """
 
@@ -320,7 +320,7 @@ class PoseGraph:
         p = self.poses if poses is None else _poses7(poses, "poses")
         p, z = torch.as_tensor(p), torch.as_tensor(self.measurements)
         if self.planar:
-            from .posegraph2d_torch import edge_residuals2d as residual_fn
+            from .posegraph_torch import edge_residuals2d as residual_fn
         else:
             from .posegraph_torch import edge_residuals as residual_fn
 
@@ -425,14 +425,14 @@ class SolverOptions:
             defaults except ``function_tolerance`` (Ceres: 1e-6), lowered so that flat directions are solved:
             at 1e-6 parking-garage stopped 0.2 m RMS short of the minimum that GTSAM and torch reach.
         threads: Ceres threads (None: ``os.cpu_count()``).
-        jacobian: Ceres residual Jacobians, ``"analytic"`` (faster, see benchmarks/RESULTS.md) or ``"autodiff"``.
+        jacobian: Ceres residual Jacobians, ``"analytic"`` (faster, see benchmarks/history/posegraph.md) or ``"autodiff"``.
         sparse_library: Ceres sparse Cholesky, ``"auto"`` (SuiteSparse, else Eigen), ``"suitesparse"``, ``"eigen"``.
         strategy: Ceres' trust-region strategy, ``"levenberg_marquardt"`` or ``"dogleg"``.
         initial_trust_region_radius: Ceres' first radius (the torch backend starts at damping 1 / radius).
             Ceres' default 1e4 damps the first steps heavily; 1e11 starts near Gauss-Newton, as GTSAM's LM
             does (its initial lambda 1e-5), and takes 2-15x fewer iterations on the standard graphs (1e12 was
             as fast on the 3-D ones but 5x slower on MIT). A far-off start may then settle in a worse minimum
-            (torus3D: 26375 vs 22556 at 1e4, benchmarks/RESULTS.md): pass 1e4 for such graphs.
+            (torus3D: 26375 vs 22556 at 1e4, benchmarks/history/posegraph.md): pass 1e4 for such graphs.
         extrapolated_stop: Ceres also stops after an accepted step once the next decrease, extrapolated from
             the last two (``d_k^2 / d_(k-1)``), is below ``function_tolerance * cost``. Ceres' own test needs a
             candidate step it then discards, one linear solve per run (sphere2500: 7 solves instead of 6, at
@@ -440,7 +440,7 @@ class SolverOptions:
         initialization: start of the solve. ``"chordal"``: the free nodes' poses are replaced by the chordal
             estimate (rotations, then translations, by sparse linear least squares; ``slc2.ops.posegraph_init``)
             before Levenberg-Marquardt, which then needs fewer iterations and often reaches a lower minimum
-            (sphere2500 6 -> 3 iterations; MIT and torus3D far lower costs; benchmarks/RESULTS.md).
+            (sphere2500 6 -> 3 iterations; MIT and torus3D far lower costs; benchmarks/history/posegraph.md).
             ``"none"``: start from the graph's poses. ``"auto"`` (default): chordal, except when a robust loss is
             set and the graph has loop edges: a linear solve cannot down-weight a wrong loop edge, so such graphs
             (the SLAM's loop closing) start from their current estimate.
@@ -684,7 +684,7 @@ def _solve_pypose_impl(graph, fixed, max_iters, robust, robust_scale, opts) -> P
     groups = [(k, g) for k, g in enumerate(groups) if g.numel()]
 
     if graph.planar:
-        from .posegraph2d_torch import edge_residuals2d
+        from .posegraph_torch import edge_residuals2d
 
         # PyPose has no SE(2) group: (x, y, theta) is a plain parameter, updated additively (the residual
         # wraps the angle), the parameterisation of the other planar backends.

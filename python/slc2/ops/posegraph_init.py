@@ -15,7 +15,7 @@ techniques for 3D SLAM: a survey on rotation estimation and its use in pose grap
 Weights are isotropic summaries of the edge information: ``w_ij`` the mean diagonal of its rotation block,
 ``v_ij`` that of its translation block. The start this gives does not depend on the initial poses of the free
 nodes, which is what removes the slow first steps of Levenberg-Marquardt from an odometry start whose rotations
-have drifted (sphere2500: 6 -> 3 iterations, benchmarks/RESULTS.md).
+have drifted (sphere2500: 6 -> 3 iterations, benchmarks/history/posegraph.md).
 """
 
 from __future__ import annotations

@@ -46,6 +46,7 @@ from typing import Any, NamedTuple
 import torch
 
 from .. import _backend
+from .._checks import at_least, greater_than, ranged, satisfies
 from . import _dispatch
 from ..geometry.camera import intrinsics_params
 from . import _torch_ref
@@ -74,12 +75,13 @@ class DepthSampling:
         perturb: jitter every sample inside its stratum (training) instead of the stratum centre.
     """
 
-    n_uniform: int = 32
-    n_surface: int = 11
-    near: float = 0.0
-    far: float = 5.0
-    surface_range: float = 0.1
-    perturb: bool = False
+    n_uniform: int = ranged(32, at_least(0))
+    n_surface: int = ranged(11, at_least(0))
+    near: float = ranged(0.0, at_least(0))
+    far: float = ranged(5.0, greater_than(0))
+    surface_range: float = ranged(0.1, at_least(0))
+    perturb: bool = ranged(False, satisfies(
+        lambda v: v is False, "false (mapping jitters its samples with the run's seeds; tracking never)"))
 
     def __post_init__(self) -> None:
         _check_sampling(self.n_uniform, self.n_surface, self.near, self.far, self.surface_range)

@@ -12,7 +12,7 @@ values *and* their moments (dense Adam would keep moving them with the decaying 
 Implementations: the native CPU kernel (``_native.hashgrid_adam_rows``) and the torch twin
 :func:`adam_rows_torch` (dense ``torch.where`` over the mask: no host sync, used on CUDA, for the torch
 backend, and as the parity reference). Which one is faster than ``torch.optim.Adam(fused=True)`` on real
-mapping batches is measured by ``benchmarks/bench_hashgrid.py`` (``adam`` cases; benchmarks/RESULTS.md).
+mapping batches is measured by ``benchmarks/bench_hashgrid.py`` (``adam`` cases; benchmarks/history/kernels.md).
 """
 
 from __future__ import annotations

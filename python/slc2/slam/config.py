@@ -1,7 +1,7 @@
 """Typed SLAM configuration, loaded from a shipped YAML preset and optionally a user YAML file.
 
 Every key is validated: an unknown key or a value of the wrong type or range raises :class:`ConfigError`
-naming the dotted key (``tracking.iters``). The resolved configuration is written to ``config.yaml`` of a run.
+naming the dotted key (``tracking.iters``). A field's range is declared with the field (:func:`slc2._checks.ranged`). The resolved configuration is written to ``config.yaml`` of a run.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from pathlib import Path
 
 import yaml
 
+from .._checks import at_least, check_of, greater_than, one_of, ranged, within
 from ..loop.config import LoopConfig
 from ..model.field import FieldConfig
 from ..model.losses import LossWeights
@@ -52,17 +53,17 @@ class TrackingConfig:
             plane, which leaves the pose free along it); the rest uniform. 0 = all uniform (Co-SLAM).
     """
 
-    iters: int = 10
-    extra_iters: int = 0
-    high_loss_factor: float = 1.5
-    rays: int = 1024
-    border: int = 20
-    lr_rot: float = 1e-3
-    lr_trans: float = 1e-3
-    n_uniform: int = -1
-    converge_tol: float = 0.0
-    converge_window: int = 3
-    edge_fraction: float = 0.0
+    iters: int = ranged(10, at_least(0))
+    extra_iters: int = ranged(0, at_least(0))
+    high_loss_factor: float = ranged(1.5, at_least(1))
+    rays: int = ranged(1024, at_least(1))
+    border: int = ranged(20, at_least(0))
+    lr_rot: float = ranged(1e-3, greater_than(0))
+    lr_trans: float = ranged(1e-3, greater_than(0))
+    n_uniform: int = ranged(-1, at_least(-1, "-1: sampling.n_uniform"))
+    converge_tol: float = ranged(0.0, within("[0, 1)"))
+    converge_window: int = ranged(3, at_least(1))
+    edge_fraction: float = ranged(0.0, within("[0, 1]"))
 
 
 @dataclass(frozen=True)
@@ -91,22 +92,22 @@ class MappingConfig:
             untouched rows keep their moments) or ``dense`` (``torch.optim.Adam`` on the whole table, Co-SLAM's).
     """
 
-    first_iters: int = 200
-    iters: int = 10
-    map_every: int = 5
-    keyframe_every: int = 5
-    rays: int = 2048
-    current_rays: int = 512
-    store_fraction: float = 0.05
-    store_max_rays: int = 0
+    first_iters: int = ranged(200, at_least(1))
+    iters: int = ranged(10, at_least(0))
+    map_every: int = ranged(5, at_least(1))
+    keyframe_every: int = ranged(5, at_least(1))
+    rays: int = ranged(2048, at_least(1))
+    current_rays: int = ranged(512, at_least(0))
+    store_fraction: float = ranged(0.05, within("(0, 1]"))
+    store_max_rays: int = ranged(0, at_least(0))
     optimize_poses: bool = True
-    pose_every: int = 1
-    lr_grid: float = 1e-2
-    lr_decoder: float = 1e-2
-    lr_pose: float = 1e-3
-    frame_poses: str = "anchor"
-    smooth_points: int = 256
-    table_optimizer: str = "dense"
+    pose_every: int = ranged(1, at_least(1))
+    lr_grid: float = ranged(1e-2, greater_than(0))
+    lr_decoder: float = ranged(1e-2, greater_than(0))
+    lr_pose: float = ranged(1e-3, greater_than(0))
+    frame_poses: str = ranged("anchor", one_of("anchor", "interpolate"))
+    smooth_points: int = ranged(256, at_least(0))
+    table_optimizer: str = ranged("dense", one_of("touched", "dense"))
 
 
 @dataclass(frozen=True)
@@ -121,17 +122,17 @@ class BoundsConfig:
             first frame sees; the grid is hashed, so a larger box costs resolution only at coarse levels).
     """
 
-    source: str = "auto"
+    source: str = ranged("auto", one_of("auto", "dataset", "config", "estimate"))
     min: tuple = ()
     max: tuple = ()
-    margin: float = 2.5
+    margin: float = ranged(2.5, at_least(0))
 
 
 @dataclass(frozen=True)
 class MeshConfig:
     """Mesh extraction at the end of a run."""
 
-    voxel_size: float = 0.04
+    voxel_size: float = ranged(0.04, greater_than(0))
     enabled: bool = True
 
 
@@ -148,15 +149,15 @@ class SLAMConfig:
         checkpoint_every: frames between checkpoints (0: only at the end).
         threads: torch CPU threads (0: torch's default). The ``cpu`` preset uses 1: on 2 cores the tiny
             per-iteration ops gain nothing from a second thread, and lose up to 10x when another process
-            competes for the cores (measured in benchmarks/RESULTS.md).
+            competes for the cores (measured in benchmarks/history/slam.md).
     """
 
-    scale: float = 1.0
-    image_width: int = 0
-    truncation: float = 0.1
-    sharpness: float = 0.1
-    checkpoint_every: int = 100
-    threads: int = 0
+    scale: float = ranged(1.0, within("(0, 1]"))
+    image_width: int = ranged(0, at_least(0))
+    truncation: float = ranged(0.1, greater_than(0))
+    sharpness: float = ranged(0.1, greater_than(0))
+    checkpoint_every: int = ranged(100, at_least(0))
+    threads: int = ranged(0, at_least(0))
     field: FieldConfig = _field(default_factory=FieldConfig)
     sampling: DepthSampling = _field(default_factory=DepthSampling)
     loss: LossWeights = _field(default_factory=LossWeights)
@@ -165,90 +166,6 @@ class SLAMConfig:
     bounds: BoundsConfig = _field(default_factory=BoundsConfig)
     mesh: MeshConfig = _field(default_factory=MeshConfig)
     loop: LoopConfig = _field(default_factory=LoopConfig)
-
-
-# Keys whose range is checked beyond their type: (predicate, description).
-_RANGES = {
-    "scale": (lambda v: 0 < v <= 1, "in (0, 1]"),
-    "image_width": (lambda v: v >= 0, ">= 0"),
-    "truncation": (lambda v: v > 0, "> 0"),
-    "sharpness": (lambda v: v > 0, "> 0"),
-    "checkpoint_every": (lambda v: v >= 0, ">= 0"),
-    "threads": (lambda v: v >= 0, ">= 0"),
-    "tracking.high_loss_factor": (lambda v: v >= 1, ">= 1"),
-    "tracking.iters": (lambda v: v >= 0, ">= 0"),
-    "tracking.extra_iters": (lambda v: v >= 0, ">= 0"),
-    "tracking.rays": (lambda v: v >= 1, ">= 1"),
-    "tracking.border": (lambda v: v >= 0, ">= 0"),
-    "tracking.n_uniform": (lambda v: v >= -1, ">= -1 (-1: sampling.n_uniform)"),
-    "tracking.converge_tol": (lambda v: 0 <= v < 1, "in [0, 1)"),
-    "tracking.converge_window": (lambda v: v >= 1, ">= 1"),
-    "tracking.edge_fraction": (lambda v: 0 <= v <= 1, "in [0, 1]"),
-    "mapping.first_iters": (lambda v: v >= 1, ">= 1"),
-    "mapping.iters": (lambda v: v >= 0, ">= 0"),
-    "mapping.map_every": (lambda v: v >= 1, ">= 1"),
-    "mapping.keyframe_every": (lambda v: v >= 1, ">= 1"),
-    "mapping.rays": (lambda v: v >= 1, ">= 1"),
-    "mapping.current_rays": (lambda v: v >= 0, ">= 0"),
-    "mapping.store_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
-    "mapping.store_max_rays": (lambda v: v >= 0, ">= 0"),
-    "mapping.smooth_points": (lambda v: v >= 0, ">= 0"),
-    "mapping.pose_every": (lambda v: v >= 1, ">= 1"),
-    "mapping.table_optimizer": (lambda v: v in ("touched", "dense"), "touched or dense"),
-    "mapping.frame_poses": (lambda v: v in ("anchor", "interpolate"), "anchor or interpolate"),
-    "sampling.n_uniform": (lambda v: v >= 0, ">= 0"),
-    "sampling.n_surface": (lambda v: v >= 0, ">= 0"),
-    "sampling.near": (lambda v: v >= 0, ">= 0"),
-    "sampling.far": (lambda v: v > 0, "> 0"),
-    "sampling.surface_range": (lambda v: v >= 0, ">= 0"),
-    "sampling.perturb": (lambda v: v is False, "false (mapping jitters its samples with the run's seeds; tracking never)"),
-    "bounds.source": (lambda v: v in ("auto", "dataset", "config", "estimate"), "auto, dataset, config or estimate"),
-    "bounds.margin": (lambda v: v >= 0, ">= 0"),
-    "mesh.voxel_size": (lambda v: v > 0, "> 0"),
-    "field.voxel_size": (lambda v: v > 0, "> 0"),
-    "field.n_classes": (lambda v: v >= 0, ">= 0"),
-    "field.n_levels": (lambda v: 1 <= v <= 32, "in [1, 32]"),
-    "field.features_per_level": (lambda v: v in (1, 2, 4, 8), "1, 2, 4 or 8"),
-    "field.log2_hashmap_size": (lambda v: 3 <= v <= 24, "in [3, 24]"),
-    "field.base_resolution": (lambda v: v >= 1, ">= 1"),
-    "field.oneblob_bins": (lambda v: v >= 1, ">= 1"),
-    "field.hidden": (lambda v: v >= 1, ">= 1"),
-    "field.geo_feature": (lambda v: v >= 1, ">= 1"),
-    "field.geo_layers": (lambda v: v >= 0, ">= 0"),
-    "field.color_layers": (lambda v: v >= 0, ">= 0"),
-    "field.sem_layers": (lambda v: v >= 0, ">= 0"),
-    "tracking.lr_rot": (lambda v: v > 0, "> 0"),
-    "tracking.lr_trans": (lambda v: v > 0, "> 0"),
-    "mapping.lr_grid": (lambda v: v > 0, "> 0"),
-    "mapping.lr_decoder": (lambda v: v > 0, "> 0"),
-    "mapping.lr_pose": (lambda v: v > 0, "> 0"),
-    **{f"loss.{k}": (lambda v: v >= 0, ">= 0") for k in ("rgb", "depth", "sdf", "fs", "sem", "smooth", "rgb_missing")},
-    # loop closure (slc2.loop.config.LoopConfig)
-    **{f"loop.{k}": (lambda v: 0 <= v <= 1, "in [0, 1]")
-       for k in ("tau_covis", "tau_place", "min_overlap", "min_semantic", "min_fitness")},
-    **{f"loop.{k}": (lambda v: v >= 0, ">= 0") for k in ("min_correction_m", "min_correction_deg")},
-    **{f"loop.{k}": (lambda v: v > 0, "> 0")
-       for k in ("depth_tol", "validate_depth_tol", "semantic_radius", "max_rmse", "max_correction_m",
-                 "odom_sigma_t", "odom_sigma_r", "loop_sigma", "robust_scale")},
-    **{f"loop.{k}": (lambda v: v >= 1, ">= 1")
-       for k in ("overlap_step", "samples", "codebook_size", "kmeans_iters", "kmeans_points", "top_k",
-                 "shortlist", "icp_iters")},
-    **{f"loop.{k}": (lambda v: v >= 0, ">= 0")
-       for k in ("min_per_region", "exclude_recent", "ba_iters", "cooldown", "fuse_window")},
-    "loop.max_correction_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
-    "loop.max_loop_deg": (lambda v: 0 < v <= 180, "in (0, 180]"),
-    "loop.max_loop_m": (lambda v: v > 0, "> 0"),
-    "loop.max_distance": (lambda v: 0 < v <= 2, "in (0, 2] (unit descriptors)"),
-    "loop.semantics_source": (lambda v: v in ("auto", "rendered", "input", "geometric", "random"),
-                              "auto, rendered, input, geometric or random"),
-    "loop.robust": (lambda v: v in ("huber", "cauchy"), "huber or cauchy"),
-    "loop.backend": (lambda v: v in ("auto", "ceres", "torch", "pypose"), "auto, ceres, torch or pypose"),
-    "loop.icp_voxels": (lambda v: len(v) >= 1 and all(x > 0 for x in v), "a non-empty list of sizes > 0"),
-    "loop.edge_target": (lambda v: v in ("fused", "frame"), "fused or frame"),
-    "loop.fuse_voxel": (lambda v: v > 0, "> 0"),
-    "loop.levels": (lambda v: all(x >= 0 and x == int(x) for x in v) and len(set(v)) == len(v),
-                    "distinct level indices >= 0 (empty: all)"),
-}
 
 
 def _coerce(key: str, value, typ):
@@ -295,8 +212,9 @@ def _build(cls, data: dict, prefix: str, base=None):
             values[f.name] = _build(typ, data.get(f.name, {}), key + ".", current)
         elif f.name in data:
             v = _coerce(key, data[f.name], typ)
-            if key in _RANGES and not _RANGES[key][0](v):
-                raise ConfigError(f"{key}: must be {_RANGES[key][1]}, got {data[f.name]!r}")
+            check = check_of(f)
+            if check is not None and not check.ok(v):
+                raise ConfigError(f"{key}: must be {check.text}, got {data[f.name]!r}")
             values[f.name] = v
         elif current is not None:
             values[f.name] = current

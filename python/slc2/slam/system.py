@@ -133,7 +133,7 @@ class SLAM:
         bcfg = self.cfg.bounds
         src = bcfg.source
         if src == "auto":
-            src = "dataset" if (self.view.bounds is not None and self.view.align_first_gt) else "estimate"
+            src = "dataset" if (self.view.align_first_gt and self.view.bounds is not None) else "estimate"
         if src == "dataset":
             if self.view.bounds is None:
                 raise ConfigError("bounds.source: 'dataset' but the dataset has no bounds")

@@ -73,13 +73,19 @@ def pick_keyframes(n_keyframes: int, count: int) -> list[int]:
 
 
 def render_keyframe(slam, k: int, frame, max_width: int = 160) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Keyframe ``k`` of a run rendered at its estimated pose, guided by ``frame``'s depth (depth beyond
+    """Keyframe ``k`` of a run rendered at its estimated pose (:func:`render_at`)."""
+    return render_at(slam, slam.kf_poses[k], frame, max_width)
+
+
+def render_at(slam, c2w, frame, max_width: int = 160) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A run's map rendered at pose ``c2w [4, 4]``, guided by ``frame``'s depth (depth beyond
     ``sampling.far`` counts as invalid, as the SLAM saw it); returns ``(that depth, render_view's dict)``."""
     cfg = slam.cfg
     depth = np.asarray(frame.depth, np.float32)
     depth = np.where(depth > cfg.sampling.far, np.float32(0), depth)
-    return depth, render_view(slam.field, slam.K, slam.kf_poses[k], depth, cfg.sampling, cfg.sharpness,
-                              cfg.truncation, max_width=max_width)
+    c2w = torch.as_tensor(np.asarray(c2w, np.float32)) if not torch.is_tensor(c2w) else c2w
+    return depth, render_view(slam.field, slam.K, c2w, depth, cfg.sampling, cfg.sharpness, cfg.truncation,
+                              max_width=max_width)
 
 
 def keyframe_views(slam, count: int = 4, max_width: int = 160) -> dict[str, np.ndarray]:

@@ -18,7 +18,7 @@ walks several laps. Too few frames for even the smallest loop (0.5 m) end before
 so at the default rates the reverse lap is complete from about 200 frames on, and shorter sequences end during
 the turnaround or the reverse lap.
 
-Measured (``benchmarks/bench_synth_motion.py``, figures in ``benchmarks/RESULTS.md``; 2 rooms, 300 frames, the
+Measured (``benchmarks/bench_synth_motion.py``, figures in ``benchmarks/history/data-and-mesh.md``; 2 rooms, 300 frames, the
 defaults speed 0.015 m and turn rate 1.5 degrees per frame):
 
 - default: a 3.9 m loop in the middle of the first room (x 1.25-2.75 m, y 1.41-2.19 m); translation 1.5 cm

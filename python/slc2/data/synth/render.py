@@ -10,10 +10,12 @@ supersampling (``ssaa``) averages colour over a grid of sub-pixel rays instead (
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..._checks import check_of, ranged, within
 from .scene import Scene
 
 
@@ -31,25 +33,21 @@ class SensorNoise:
             range of its 16-bit depth files.
     """
 
-    depth_sigma: float = 0.0
-    holes: float = 0.0
-    grazing_deg: float = 0.0
-    color_sigma: float = 0.0
+    depth_sigma: float = ranged(0.0, within("[0, 10]"))
+    # above 0.5 most of the image is dropped (the blobs overlap: holes=2 drops about 78 %)
+    holes: float = ranged(0.0, within("[0, 0.5]"))
+    grazing_deg: float = ranged(0.0, within("[0, 90]"))
+    color_sigma: float = ranged(0.0, within("[0, 64]"))
+    # bounded by the depth file format instead (see SynthConfig.validate)
     max_depth: float = 10.0
 
 
-#: Accepted range of each noise key (max_depth is bounded by the depth file format, see SynthConfig.validate).
-#: ``holes`` above 0.5 would drop most of the image (the blobs overlap: holes=2 drops about 78 %).
-NOISE_RANGES = {"depth_sigma": (0.0, 10.0), "holes": (0.0, 0.5), "grazing_deg": (0.0, 90.0),
-                "color_sigma": (0.0, 64.0)}
-
-
 def noise_problem(noise: SensorNoise) -> str | None:
-    """``"holes must be in [0, 0.5], got 2"`` for the first key out of :data:`NOISE_RANGES`, else None."""
-    for key, (lo, hi) in NOISE_RANGES.items():
-        v = getattr(noise, key)
-        if not lo <= v <= hi:
-            return f"{key} must be in [{lo:g}, {hi:g}], got {v:g}"
+    """``"holes must be in [0, 0.5], got 2"`` for the first field out of its declared range, else None."""
+    for f in dataclasses.fields(noise):
+        check, v = check_of(f), getattr(noise, f.name)
+        if check is not None and not check.ok(v):
+            return f"{f.name} must be {check.text}, got {v:g}"
     return None
 
 

@@ -11,7 +11,7 @@ field: {n_levels: 16, features_per_level: 2, log2_hashmap_size: 16, voxel_size: 
 sampling: {n_uniform: 12, n_surface: 11, near: 0.0, far: 5.0, surface_range: 0.1}
 loss: {rgb: 5.0, depth: 0.1, sdf: 1000.0, fs: 10.0, sem: 10.0, smooth: 1.0e-6}
 # Tracking stops once the best loss fell by less than 1 % over 3 iterations (7.7 instead of 15 iterations a
-# frame: 0:300 of 7-Scenes 2.49 cm vs 2.63 cm, synthetic 1.55 cm vs 1.42 cm; benchmarks/RESULTS.md, issue 13).
+# frame: 0:300 of 7-Scenes 2.49 cm vs 2.63 cm, synthetic 1.55 cm vs 1.42 cm; benchmarks/history/slam.md, issue 13).
 # Three quarters of the tracking rays are drawn where colour or depth changes (on a table top uniform rays see a
 # plane that leaves the pose free along it): 7-Scenes 4.00 -> 3.61 cm, synthetic 1.55 -> 1.36 cm (issue 13).
 tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3,

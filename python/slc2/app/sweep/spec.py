@@ -13,6 +13,8 @@ from pathlib import Path
 
 import yaml
 
+from ...data.frame_range import parse_frame_range
+
 __all__ = ["SpecError", "Cell", "Dataset", "RunConfig", "Spec", "load_spec", "parse_spec", "EVALS"]
 
 #: Evaluations a cell can run after the SLAM (``slc2 eval <name>``; mesh metrics come from the run itself).
@@ -96,11 +98,12 @@ def _seeds(value, where: str) -> tuple[int, ...]:
 
 
 def _frames(value, where: str) -> str:
-    if not isinstance(value, str) or not re.fullmatch(r"\d*:\d*", value):
+    if not isinstance(value, str):
         raise SpecError(f"{where}: expected \"A:B\" (e.g. \"0:300\"), got {value!r}")
-    a, b = value.split(":")
-    if b and int(b) <= int(a or 0):
-        raise SpecError(f"{where}: need A < B, got {value!r}")
+    try:
+        parse_frame_range(value)
+    except ValueError as exc:
+        raise SpecError(f"{where}: {exc}") from None
     return value
 
 
@@ -177,7 +180,7 @@ def _config(name, body, check_config) -> RunConfig:
 
 
 def _check_slam_config(preset: str, overrides: dict) -> None:
-    from ..slam.config import load_config
+    from ...slam.config import load_config
 
     load_config(preset, overrides=overrides or None)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write
+from .._atomic import atomic_write
 
 __all__ = ["ReportError", "build_report", "render_html", "mesh_preview", "png_data_uri"]
 
@@ -74,7 +74,7 @@ def colorize_depth(depth: np.ndarray, vmax: float) -> np.ndarray:
 
 def colorize_labels(labels: np.ndarray) -> np.ndarray:
     """``int [H, W]`` class ids to ``uint8 [H, W, 3]`` with the semantic mesh's palette (-1 grey)."""
-    from .model.mesh import label_colors
+    from ..model.mesh import label_colors
 
     lab = np.asarray(labels).astype(np.int64)
     return label_colors(lab.ravel()).reshape(*lab.shape, 3)
@@ -197,7 +197,7 @@ def mesh_preview(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | N
 def _read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
     import open3d as o3d
 
-    from .eval.mesh import native_output_silenced
+    from ..eval.mesh import native_output_silenced
 
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), native_output_silenced():
         m = o3d.io.read_triangle_mesh(str(path))
@@ -258,7 +258,7 @@ def semantic_miou(views: dict[str, np.ndarray]) -> float | None:
     """Mean IoU (%) over the classes in the input labels of all views, or None without labels."""
     if "labels_input" not in views:
         return None
-    from .eval.semantics import confusion_matrix, scores_from_confusion
+    from ..eval.semantics import confusion_matrix, scores_from_confusion
 
     li, lo = views["labels_input"], views["labels_render"]
     n = int(max(li.max(initial=-1), lo.max(initial=-1))) + 1
@@ -300,7 +300,7 @@ _LOOP_KEYS = ("query_frame", "place_frame")
 
 def _thumbnail_source(run: dict):
     """A function frame index -> uint8 thumbnail, from the run's dataset; None if it cannot be opened."""
-    from .data import DatasetError, open_dataset
+    from ..data import DatasetError, open_dataset
 
     path = run.get("dataset")
     if not path or not Path(path).is_dir():
@@ -376,7 +376,7 @@ def _read_poses(path: Path) -> np.ndarray | None:
     """c2w ``[N, 4, 4]`` from a TUM file, or None."""
     if not path.is_file():
         return None
-    from .eval.trajectory import read_tum
+    from ..data.trajectory import read_tum
 
     try:
         return read_tum(path).poses
@@ -415,7 +415,7 @@ def render_html(run_dir: str | Path) -> str:
     # metrics
     views = None
     if (run_dir / "views.npz").is_file():
-        from .slam.views import load_views
+        from ..slam.views import load_views
 
         try:
             views = load_views(run_dir / "views.npz")

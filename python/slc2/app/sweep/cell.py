@@ -6,7 +6,7 @@ is written, so a crash at any point leaves either a complete cell (status ``ok``
 same command a user would (``python -m slc2 run ...``), with its stdout/stderr in the cell folder; a child
 killed by a signal or exiting non-zero makes a ``failed`` cell whose ``error`` is the child's last stderr line.
 
-Nothing here imports Ray: :mod:`slc2.sweep.engine` wraps :func:`run_cell` as a Ray task.
+Nothing here imports Ray: :mod:`slc2.app.sweep.engine` wraps :func:`run_cell` as a Ray task.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ from pathlib import Path
 
 import yaml
 
-from .._atomic import atomic_write
+from ..._atomic import atomic_write
+from ...data.frame_range import parse_frame_range
 from .spec import Cell
 
 __all__ = ["run_cell", "record_failure", "read_status", "cell_dir", "flatten_metrics", "signature", "STATUS"]
@@ -190,10 +191,10 @@ def _evaluate(cell: Cell, evals: tuple[str, ...], folder: Path, env: dict) -> tu
             notes.append("mesh: no mesh metrics (the dataset has no ground-truth mesh, or the mesh is disabled)")
     if "loops" in evals:
         args = ["eval", "loops", cell.dataset.path, "--seed", str(cell.seed)]
-        a, b = cell.dataset.frames.split(":") if cell.dataset.frames else ("", "")
-        from_start = not a or int(a) == 0
-        if b and from_start:
-            args += ["--max-frames", b]
+        a, b = parse_frame_range(cell.dataset.frames or None)
+        from_start = a == 0
+        if b is not None and from_start:
+            args += ["--max-frames", str(b)]
         if from_start:  # the run covers every protocol keyframe: the latent methods join (latent-random, latent)
             args += ["--run", str(folder)]
         res, err = _slc2_json(args, folder, env)

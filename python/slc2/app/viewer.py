@@ -1,6 +1,6 @@
 """The optional live or recorded 3-D view of a run, streamed with rerun-sdk (``pip install 'slc2[viewer]'``).
 
-:class:`RerunStream` is an observer of :func:`slc2.slam.run.run_slam` (``RunOptions.observer``): after every
+:class:`RerunStream` is an observer of :func:`slc2.app.pipeline.run_slam` (``RunOptions.observer``): after every
 frame it logs, on the ``frame`` timeline (dataset frame index),
 
 * ``world/camera`` (the current pose, ``Transform3D`` camera-to-world) with ``world/camera/image`` (``Pinhole``,
@@ -194,7 +194,7 @@ class RerunStream:
             return
         import torch
 
-        from .slam.views import render_view
+        from ..slam.views import render_view
 
         t = time.perf_counter()
         cfg = slam.cfg
@@ -210,7 +210,7 @@ class RerunStream:
     def _mesh_checkpoint(self, slam) -> None:
         import torch
 
-        from .model.mesh import extract_mesh
+        from ..model.mesh import extract_mesh
 
         t = time.perf_counter()
         field = slam.field

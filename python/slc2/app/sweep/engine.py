@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .._atomic import atomic_write
+from ..._atomic import atomic_write
 from .cell import read_status, record_failure, run_cell, signature
 from .spec import Cell, Spec
 from .table import render_markdown, summarize

@@ -1,6 +1,6 @@
 """Loop-closure outputs of a run folder: ``loops.json``, ``place_frames.txt`` and ``loops.png``.
 
-Written after the SLAM has finished (``slam/run.py``), atomically (temp name, then rename). ``loops.png`` shows
+Written after the SLAM has finished (``app/pipeline.py``), atomically (temp name, then rename). ``loops.png`` shows
 the estimate top-down with the accepted loop edges, and the ground truth where the dataset has it (read here,
 after the run, like the metrics; the estimate is drawn aligned to it by the SE(3) fit of the ATE).
 """
@@ -64,7 +64,7 @@ def write_loop_outputs(out: Path, slam, ds, ids: list[int], poses: np.ndarray) -
     except (AttributeError, NotImplementedError):
         gt_all = None
     if gt_all is not None and np.isfinite(gt_all).all() and len(ids) >= 3:
-        from ..eval.trajectory import umeyama
+        from ..geometry.align import umeyama
 
         rot, t, _ = umeyama(pos, gt_all[:, :3, 3])
         pos = pos @ rot.T + t

@@ -4,7 +4,7 @@ Folder contents (every file written under a temp name, then renamed, so an inter
 files only): ``config.yaml`` (resolved configuration), ``checkpoint.pt`` (every ``checkpoint_every`` frames
 and at the end; ``--resume`` continues from it), and at the end ``trajectory.txt`` (TUM), ``keyframes.txt``,
 ``mesh.ply`` / ``mesh_semantic.ply``, ``trajectory.png``, ``run.json``, with loop closure ``loops.json``,
-``place_frames.txt`` and ``loops.png`` (``slam/loop_outputs.py``), with ground truth ``metrics.json``, and with
+``place_frames.txt`` and ``loops.png`` (``app/loop_outputs.py``), with ground truth ``metrics.json``, and with
 ``--profile`` ``profile.json`` (:mod:`slc2.slam.profile`).
 
 Ground truth is read only here, after the SLAM has finished, for ``metrics.json`` and the plot.
@@ -26,13 +26,13 @@ import yaml
 
 from .._atomic import atomic_path, atomic_write
 from ..data.errors import DatasetError
-from ..eval.trajectory import Trajectory, write_tum
+from ..data.trajectory import Trajectory, write_tum
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .config import ConfigError, SLAMConfig, config_to_dict, load_config
-from .frames import FrameError, SLAMView
+from ..slam.config import ConfigError, SLAMConfig, config_to_dict, load_config
+from ..slam.frames import FrameError, SLAMView
 from .loop_outputs import LOOP_OUTPUTS, write_loop_outputs
-from .profile import OpProfiler
-from .system import SLAM
+from ..slam.profile import OpProfiler
+from ..slam.system import SLAM
 
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "load_run", "RunError"]
 
@@ -68,7 +68,7 @@ class RunOptions:
         profile: write ``profile.json`` (per phase and per op; :mod:`slc2.slam.profile`).
         command: the command line that started the run (recorded in run.json for the report).
         observer: optional object with ``frame(slam, record)`` (after every frame) and ``finish(slam, out)``
-            methods, e.g. :class:`slc2.viewer.RerunStream`; its ``report()`` dict goes into run.json
+            methods, e.g. :class:`slc2.app.viewer.RerunStream`; its ``report()`` dict goes into run.json
             ``viewer``. The SLAM does not depend on it.
         views: keyframes rendered against their input into ``views.npz`` (0: none).
         loop: loop closure (False: ``--no-loop``, i.e. ``loop.enabled: false``).
@@ -386,7 +386,7 @@ def run_slam(opts: RunOptions) -> dict:
     loops = write_loop_outputs(out, slam, ds, ids, poses)  # loops.json, place_frames.txt, loops.png
     phases["loop_outputs"] = time.perf_counter() - t
     if opts.views:
-        from .views import keyframe_views, save_views
+        from ..slam.views import keyframe_views, save_views
 
         t = time.perf_counter()
         save_views(out / "views.npz", keyframe_views(slam, opts.views))
