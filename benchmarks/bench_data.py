@@ -3,22 +3,24 @@ of the 7-Scenes reader (full size and ``scale=0.5``).
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_data.py [--dataset PATH] [--json PATH] [--frames N]
+    PYTHONPATH=python python benchmarks/bench_data.py [--dataset PATH] [--json PATH (benchmarks/results/bench_data.json)]
+        [--frames N]
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from slc2.data import open_dataset
-from slc2.data.synth import SynthConfig, synthesize
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
+
+from slc2.data import open_dataset  # noqa: E402
+from slc2.data.synth import SynthConfig, synthesize  # noqa: E402
 
 
 def bench_synth(frames: int) -> dict:
@@ -50,20 +52,14 @@ def bench_read(path: Path, n: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", default=str(Path(__file__).resolve().parents[2] / "shared/data/7scenes-redkitchen"))
-    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--json", default=result_path("bench_data"), help="write the results here (benchmarks/results/bench_data.json)")
     ap.add_argument("--frames", type=int, default=300, help="synthetic frames (default: the CLI default)")
     args = ap.parse_args()
-    res = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}",
-        "synth_default": bench_synth(args.frames),
-    }
+    meta = run_metadata("data")
+    res = {"synth_default": bench_synth(args.frames)}
     if Path(args.dataset).is_dir():
         res["read_7scenes"] = bench_read(Path(args.dataset), 100)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
+    print(json.dumps(write_result(args.json, meta, res), indent=2))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ Cases (16 levels x 2 features, base resolution 16, finest 2048: InstantNGP's / C
 Every case alternates its implementations inside each repeat (benchmarks/_timing.py), so the ratios come
 from one run under the same load; times are best-of-N wall ms (medians in ``median_ms``).
 
-    python benchmarks/bench_hashgrid.py [--quick] [--json PATH]
+    python benchmarks/bench_hashgrid.py [--quick] [--json PATH (benchmarks/results/bench_hashgrid.json)]
 
 JSON ``summary``: ``cpu_speedup_fwd_bwd`` (2^18 points, table 2^16), ``cpu_speedup_fwd_bwd_2e19`` (table
 2^19), ``tracking_ms`` / ``mapping_ms`` ``{"cpu", "torch"}`` with ``tracking_speedup`` / ``mapping_speedup``,
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import time_interleaved  # noqa: E402
+from _timing import result_path, run_metadata, time_interleaved, write_result  # noqa: E402
 
 from slc2 import _backend  # noqa: E402
 from slc2.ops import raysample as rs  # noqa: E402
@@ -231,10 +230,12 @@ def adam_case(log2_table: int, reps: int) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (a few minutes on 2 busy cores)")
-    ap.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH (atomically)")
+    ap.add_argument("--json", metavar="PATH", default=result_path("bench_hashgrid"),
+                    help="write the results here, atomically (benchmarks/results/bench_hashgrid.json)")
     ap.add_argument("--device", choices=("cpu", "cuda", "all"), default="all",
                     help="cpu: the CPU cases only; cuda: the GPU large case only (benchmarks/gpu.sh); all: both")
     args = ap.parse_args(argv)
+    meta = run_metadata("hashgrid")
 
     impls = [b for b in _backend.available("hashgrid") if b in ("torch", "cpu")]
     if "cpu" not in impls:
@@ -242,7 +243,6 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     reps = (dict(twin=2, native=4, small_twin=5, small=15, adam=10) if args.quick
             else dict(twin=3, native=9, small_twin=11, small=41, adam=30))
-    load_start = os.getloadavg()
     gen = torch.Generator().manual_seed(0)
     cases, errs, tracking, mapping, adam = [], {}, {}, {}, {}
     summary: dict = {}
@@ -280,22 +280,15 @@ def main(argv: list[str] | None = None) -> int:
         summary["adam_cpu_ms"] = {f"2^{t}": {k: adam[t][f"{k}_cpu"] for k in ("table_adam", "fused_adam")}
                                   for t in (16, 19)}
     config = dict(n_levels=16, features_per_level=2, base_resolution=16, finest_resolution=2048,
-                  torch_threads=torch.get_num_threads(), kernel_threads=_backend.num_threads(),
-                  load_avg_start=[round(v, 2) for v in load_start],
-                  load_avg_end=[round(v, 2) for v in os.getloadavg()])
-    report = {"name": "hashgrid", "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "quick": args.quick,
-              "config": config, "cases": cases, "tracking": tracking,
+                  torch_threads=torch.get_num_threads(), kernel_threads=_backend.num_threads())
+    report = {"quick": args.quick, "config": config, "cases": cases, "tracking": tracking,
               "mapping": {f"2^{t}": v for t, v in mapping.items()}, "adam": {f"2^{t}": v for t, v in adam.items()},
               "summary": summary}
     for c in cases:
         print(f"{c['impl']:10s} large 2^{c['log2_table']}: fwd+bwd {c['fwd_bwd_ms']:9.2f} ms")
     print(json.dumps(summary, indent=2))
-    print(f"load average: start {config['load_avg_start']}, end {config['load_avg_end']}")
-    if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(report, fh, indent=2)
-        os.replace(tmp, args.json)
+    out = write_result(args.json, meta, report)
+    print(f"load average: start {out['load_before']}, end {out['load_after']}")
     return 0
 
 

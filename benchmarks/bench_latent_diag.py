@@ -5,13 +5,12 @@ the distances among the others.
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_latent_diag.py DATASET RUN_DIR [--json PATH]
+    PYTHONPATH=python python benchmarks/bench_latent_diag.py DATASET RUN_DIR [--json PATH (benchmarks/results/bench_latent_diag.json)]
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import sys
 from pathlib import Path
@@ -19,11 +18,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from slc2.eval.datasets import load_keyframes
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
+
+from slc2.eval.datasets import load_keyframes  # noqa: E402
 from slc2.eval.latent import LatentMethod
 from slc2.eval.loops import strip_ground_truth
 from slc2.loop.detector import transform
-from slc2.slam.run import load_run
+from slc2.app.pipeline import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,16 +34,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
     ap.add_argument("run", type=Path)
-    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_latent_diag.json")
+    ap.add_argument("--json", type=Path, default=result_path("bench_latent_diag"),
+                    help="write the results here (benchmarks/results/bench_latent_diag.json; the committed ones are "
+                         "named by sequence: bench_latent_diag_7scenes.json, bench_latent_diag_synth.json)")
     args = ap.parse_args()
+    meta = run_metadata("latent_diag")
     frames = load_keyframes(args.dataset, 5)
     gt = np.stack([f.pose for f in frames])
     stripped = [strip_ground_truth(f) for f in frames]
     slam, _ = load_run(args.run, str(args.dataset))
     trunc = float(slam.cfg.truncation)
-    out = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-           "load": open("/proc/loadavg").read().split()[:3], "command": " ".join(sys.argv),
-           "dataset": str(args.dataset), "run": str(args.run)}
+    out = {"dataset": str(args.dataset), "run": str(args.run)}
     for pixels in ("same", "fresh"):
         m = LatentMethod(slam, source="random", codebook_pixels=pixels)
         m.fit(stripped)
@@ -63,8 +66,7 @@ def main() -> None:
     out["surface_offset_m"] = {"frame0": float(off[0]), "others_mean": float(off[1:].mean()),
                                "others_min": float(off[1:].min()), "others_max": float(off[1:].max()),
                                "per_keyframe": dict(zip([int(f.index) for f in frames], off.round(5).tolist()))}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=2))
+    out = write_result(args.json, meta, out)
     print(json.dumps({k: v for k, v in out.items() if k != "surface_offset_m"}, indent=1))
     print(json.dumps({k: v for k, v in out["surface_offset_m"].items() if k != "per_keyframe"}))
 

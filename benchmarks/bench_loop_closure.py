@@ -10,17 +10,15 @@ whole SLAM.)
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_loop_closure.py --json out.json [--scenes synth twin 7scenes]
+    PYTHONPATH=python python benchmarks/bench_loop_closure.py [--json PATH (benchmarks/results/bench_loop_closure.json)]
+        [--scenes synth twin 7scenes]
         [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -28,6 +26,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SEVEN = ROOT.parent / "shared" / "data" / "7scenes-redkitchen"
@@ -48,7 +49,7 @@ def _false_loops(loops: list[dict], gt: np.ndarray, max_m: float = 1.0, max_deg:
 
 def run_pair(name: str, dataset: Path, work: Path, frames=(0, None), reuse: bool = False) -> dict:
     from slc2.data import open_dataset
-    from slc2.slam.run import RunOptions, run_slam
+    from slc2.app.pipeline import RunOptions, run_slam
 
     res = {"scene": name, "dataset": str(dataset), "frames": list(frames)}
     for mode in ("no_loop", "loop"):
@@ -141,7 +142,8 @@ def micro(n_places: int = 100, reps: int = 20) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--json", default=result_path("bench_loop_closure"),
+                    help="write the results here (benchmarks/results/bench_loop_closure.json)")
     ap.add_argument("--scenes", nargs="+", default=["synth", "twin", "7scenes"], choices=["synth", "twin", "7scenes"])
     ap.add_argument("--quick", action="store_true", help="short sequences (synth 150 frames, twin 300, 7-Scenes 200:1000)")
     ap.add_argument("--work", default=None, help="folder for the scenes and runs (default: a temp folder)")
@@ -153,8 +155,8 @@ def main(argv=None) -> int:
 
     work = Path(args.work or tempfile.mkdtemp(prefix="bench_loops_"))
     work.mkdir(parents=True, exist_ok=True)
-    out = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "load": os.getloadavg(),
-           "command": " ".join(sys.argv), "micro": None if args.no_micro else micro(), "scenes": {}}
+    meta = run_metadata("loop_closure")
+    out = {"micro": None if args.no_micro else micro(), "scenes": {}}
     print(f"[bench] micro: {out['micro']}", file=sys.stderr)
     for name in args.scenes:
         if name == "synth":
@@ -182,10 +184,7 @@ def main(argv=None) -> int:
         summ["detect_ms_100_places"] = out["micro"]["detect_ms_median"]
         summ["pgo_update_ms_40_nodes"] = out["micro"]["pgo_update_ms_median"]
     out["summary"] = summ
-    out["load_after"] = os.getloadavg()
-    text = json.dumps(out, indent=2)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
+    write_result(args.json, meta, out)
     print(json.dumps({"summary": summ}, indent=2))
     return 0
 

@@ -17,7 +17,8 @@ ORB-BoW can be repeated with more k-means seeds (``--seeds``) to show how much t
 Usage::
 
     PYTHONPATH=python python benchmarks/bench_loops.py [--only 7scenes|synth] [--run-7scenes [NAME=]DIR ...]
-        [--run-synth [NAME=]DIR ...] [--work DIR] [--json PATH] [--seeds 0 1 2] [--ablate]
+        [--run-synth [NAME=]DIR ...] [--work DIR] [--json PATH (benchmarks/results/bench_loops_latent.json)]
+        [--seeds 0 1 2] [--ablate]
         [--synth-place-overlap 0.6 ...]
 """
 
@@ -25,19 +26,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
-import os
-import platform
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from slc2.eval.baselines import make_method
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
+
+from slc2.eval.baselines import make_method  # noqa: E402
 from slc2.eval.datasets import load_keyframes
 from slc2.eval.loops import (
     LoopProtocol,
@@ -49,7 +49,7 @@ from slc2.eval.loops import (
     split_frames,
     strip_ground_truth,
 )
-from slc2.eval.trajectory import read_tum, trajectory_from_frames
+from slc2.data.trajectory import read_tum, trajectory_from_frames
 from slc2.geometry.overlap import frame_overlap, make_view
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,13 +66,6 @@ ABLATIONS = [("codebook_size", 16), ("codebook_size", 256), ("samples", 256), ("
 
 def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-def _uptime() -> str:
-    try:
-        return " ".join(open("/proc/loadavg").read().split()[:3])
-    except OSError:
-        return "n/a"
 
 
 def ensure_run(dataset: Path, out: Path) -> Path:
@@ -156,7 +149,7 @@ def bench_sequence(dataset: Path, runs: dict[str, Path], seeds: list[int], vocab
                    place_overlap: float = 0.3) -> dict:
     """Every method on one sequence, both criteria (places at ``place_overlap``; the paper's 0.3 by default)."""
     from slc2.eval.latent import LatentMethod
-    from slc2.slam.run import load_run
+    from slc2.app.pipeline import load_run
 
     t_all = time.perf_counter()
     base = LoopProtocol(place_overlap=place_overlap)
@@ -273,8 +266,9 @@ def main() -> None:
     ap.add_argument("--run-7scenes", nargs="+", metavar="[NAME=]DIR", help="finished cpu runs of --dataset")
     ap.add_argument("--run-synth", nargs="+", metavar="[NAME=]DIR", help="finished cpu runs of the synthetic scene")
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "bench_loops", help="scene and runs made here")
-    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "bench_loops_latent.json",
-                    help="(issue 7's baseline-only figures are in bench_loops.json, from this script's first version)")
+    ap.add_argument("--json", type=Path, default=result_path("bench_loops_latent"),
+                    help="write the results here (benchmarks/results/bench_loops_latent.json; issue 7's "
+                         "baseline-only figures are in bench_loops.json, from this script's first version)")
     ap.add_argument("--vocab", type=int, default=2000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
                     help="ORB-BoW k-means seeds (first: table); the latent methods get rows for the others")
@@ -284,14 +278,9 @@ def main() -> None:
     args = ap.parse_args()
     parts = args.only or ["7scenes", "synth"]
 
+    meta = run_metadata("loops")
     result = {
-        "benchmark": "loops",
-        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} "
-                   f"{platform.python_version()}",
-        "load_before": _uptime(),
         "protocol": dataclasses.asdict(LoopProtocol()) | {"vocab": args.vocab},
-        "command": " ".join(sys.argv),
         "sequences": {},
         "reference": REFERENCE,
     }
@@ -314,13 +303,7 @@ def main() -> None:
         for po in args.synth_place_overlap:
             result["sequences"][f"synth place_overlap={po:g}"] = bench_sequence(scene, runs, args.seeds, args.vocab,
                                                                                 False, place_overlap=po)
-    result["load_after"] = _uptime()
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.json.parent, prefix=args.json.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(result, f, indent=2)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, args.json)
+    result = write_result(args.json, meta, result)
 
     for seq, r in result["sequences"].items():
         t = r["tables"]["paper_1m_35deg"]

@@ -16,12 +16,12 @@ under slc2's cost (``slc2_cost``, ``gtsam_cost``); ``gtsam_error`` is GTSAM's ow
 (chordal) start; ``slc2_no_init`` is the same solve from the file's poses, in the same alternation. Both GTSAM
 and slc2 receive the file's poses.
 
-    python benchmarks/bench_posegraph.py [--quick] [--json PATH] [--data DIR] [--no-gtsam | --only-gtsam]
+    python benchmarks/bench_posegraph.py [--quick] [--json PATH (benchmarks/results/bench_posegraph.json)] [--data DIR] [--no-gtsam | --only-gtsam]
                                          [--gtsam-graphs A,B] [--initial-radius R]
 
 ``--quick``: one repeat per case (PyPose still runs once on smallGrid3D, ~1 minute). JSON::
 
-    {"name": "posegraph", "config": {...},
+    {"benchmark": "posegraph", "date", "commit", "command", "machine", "load_before", "config": {...},
      "cases": [{"graph", "nodes", "edges", "backend", "seconds", "solver_seconds", "cpu_seconds",
                 "iterations", "initial_cost", "final_cost", "termination"} | {"graph", "backend", "skipped"}],
      "summary": {"ceres_vs_torch_speedup": torch / ceres seconds on parking-garage,
@@ -44,14 +44,15 @@ import dataclasses
 import importlib.util
 import json
 import os
-import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-from slc2 import _backend
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
+
+from slc2 import _backend  # noqa: E402
 from slc2.ops.posegraph import PoseGraph, SolverOptions, optimize, pypose_memory_mb
 
 GRAPHS = ("smallGrid3D", "parking-garage", "sphere2500", "MIT", "CSAIL", "city10000")
@@ -223,7 +224,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gtsam-graphs", default=",".join(GTSAM_GRAPHS),
                     help="comma-separated graphs of the GTSAM comparison (e.g. torus3D, ~1 minute per run)")
     ap.add_argument("--initial-radius", type=float, default=None, help="slc2's initial trust-region radius")
-    ap.add_argument("--json", metavar="PATH", help="write the results here (atomically)")
+    ap.add_argument("--json", metavar="PATH", default=result_path("bench_posegraph"),
+                    help="write the results here, atomically (benchmarks/results/bench_posegraph.json)")
     ap.add_argument("--data", metavar="DIR", default=os.environ.get("SLC2_SHARED_DATA") and
                     str(Path(os.environ["SLC2_SHARED_DATA"]) / "posegraph") or str(ROOT.parent / "shared/data/posegraph"))
     args = ap.parse_args(argv)
@@ -232,7 +234,7 @@ def main(argv=None) -> int:
     if not data.is_dir():
         print(f"bench_posegraph: data folder not found: {data}", file=sys.stderr)
         return 2
-    load_start = os.getloadavg()
+    meta = run_metadata("posegraph")
     avail = _backend.available("posegraph")
     backends = [b for b in ("ceres", "ceres_autodiff", "torch", "pypose") if b.split("_")[0] in avail]
     reps = 1 if args.quick else 3
@@ -284,37 +286,20 @@ def main(argv=None) -> int:
         summary["vs_gtsam"] = vs_gtsam(data, reps, opts, [g for g in args.gtsam_graphs.split(",") if g])
     elif not args.no_gtsam:
         log("vs gtsam skipped: gtsam is not installed (pip install .[bench])")
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    out = {
-        "name": "posegraph",
-        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+    result = {
         "config": {
             "quick": args.quick,
             "repeats": reps,
             "tolerances": {k: getattr(opts, k) for k in ("function_tolerance", "gradient_tolerance", "parameter_tolerance")},
             "initial_trust_region_radius": opts.initial_trust_region_radius,
             "threads": os.cpu_count(),
-            "machine": platform.machine(),
-            "cpu_count": os.cpu_count(),
-            "load_average_start": load_start,
-            "load_average_end": load,
             "available": avail,
         },
         "cases": cases,
         "summary": summary,
     }
-    text = json.dumps(out, indent=2)
+    write_result(args.json, meta, result)
     print(json.dumps(summary, indent=2))
-    if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text + "\n")
-        os.replace(tmp, path)
     return 0
 
 

@@ -24,25 +24,21 @@ operation (``cuda_*`` likewise where a GPU is used).
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_raysample.py [--quick] [--json PATH]
+    PYTHONPATH=python python benchmarks/bench_raysample.py [--quick] [--json PATH (benchmarks/results/bench_raysample.json)]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import time_interleaved  # noqa: E402
+from _timing import result_path, run_metadata, time_interleaved, write_result  # noqa: E402
 
 from slc2 import _backend
 from slc2.geometry.se3 import quat_to_rotmat
@@ -164,11 +160,7 @@ def bench(quick: bool) -> dict:
             summary[f"{be}_ms_65536"] = c["ms"][be]
             summary[f"torch_ms_65536_{be}"] = c["ms"]["torch"]
     return {
-        "benchmark": "raysample",
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "machine": {
-            "platform": platform.platform(),
-            "cpu_count": os.cpu_count(),
+        "runtime": {
             "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(),
             "cuda_device": torch.cuda.get_device_name(0) if "cuda" in native else None,
@@ -184,16 +176,11 @@ def bench(quick: bool) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats (a smoke run, e.g. from benchmarks/gpu.sh)")
-    ap.add_argument("--json", type=Path, help="write the results here (atomically)")
+    ap.add_argument("--json", type=Path, default=result_path("bench_raysample"),
+                    help="write the results here, atomically (benchmarks/results/bench_raysample.json)")
     args = ap.parse_args(argv)
-    result = bench(args.quick)
-    text = json.dumps(result, indent=2)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.json.parent, prefix=args.json.name, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, args.json)
+    meta = run_metadata("raysample")
+    result = write_result(args.json, meta, bench(args.quick))
     print(json.dumps(result["summary"], indent=2))
     return 0
 

@@ -8,22 +8,24 @@ a full run (mesh, ``views.npz``: its ``views`` phase) and the time of ``slc2 rep
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_seeing.py [--frames 60] [--size 160x120] [--pairs 2] [--json PATH]
+    PYTHONPATH=python python benchmarks/bench_seeing.py [--frames 60] [--size 160x120] [--pairs 2]
+        [--json PATH (benchmarks/results/bench_seeing.json)]
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
 
 
 def _load() -> str:
@@ -49,11 +51,11 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--pairs", type=int, default=2, help="plain/recorded run pairs (2)")
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=result_path("bench_seeing"),
+                    help="write the results here (benchmarks/results/bench_seeing.json)")
     args = ap.parse_args()
-    res = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "machine": platform.platform(), "cpus": os.cpu_count(), "frames": args.frames, "size": args.size,
-           "load_before": _load()}
+    meta = run_metadata("seeing")
+    res = {"frames": args.frames, "size": args.size}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _slc2("synth", "--out", str(tmp / "seq"), "--frames", str(args.frames), "--size", args.size, "--quiet")
@@ -77,11 +79,8 @@ def main() -> int:
             "views_seconds": full["phases"]["views"]["seconds"],
             "report_seconds_with_process_start": t_report, "report_mb": (tmp / "r.html").stat().st_size / 1e6,
             "mesh_faces": (full.get("mesh") or {}).get("faces"),
-            "load_after": _load(),
         })
-    print(json.dumps(res, indent=2))
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    print(json.dumps(write_result(args.json, meta, res), indent=2))
     return 0
 
 

@@ -8,7 +8,7 @@ per-phase milliseconds per frame.
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_slam.py [--quick] [--json PATH]
+    PYTHONPATH=python python benchmarks/bench_slam.py [--quick] [--json PATH (benchmarks/results/bench_slam.json)]
         [--only synth|7scenes|open3d|scaling ...] [--preset cpu] [--seeds 0 1 ...] [--out DIR] [--extra ARG ...]
 
 Parts: ``synth`` (default synthetic scene, 300 frames), ``7scenes`` (1000 frames), ``open3d`` (Open3D's
@@ -23,13 +23,14 @@ seeds, benchmarks/RESULTS.md); ``results.NAME`` stays the first seed's run, ``re
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SEVEN = ROOT.parent / "shared" / "data" / "7scenes-redkitchen"
@@ -82,7 +83,8 @@ def run_open3d(dataset: Path, frames: str | None, width: int) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="60 synthetic / 100 7-Scenes frames (smoke run)")
-    ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    ap.add_argument("--json", metavar="PATH", default=result_path("bench_slam"),
+                    help="write the results here (benchmarks/results/bench_slam.json; git keeps its history)")
     ap.add_argument("--only", choices=["synth", "7scenes", "open3d", "scaling"], action="append",
                     help="run only these parts (repeatable; default: all four)")
     ap.add_argument("--preset", default="cpu", help="SLAM preset (cpu)")
@@ -90,6 +92,7 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_slam"), help="work folder (out/bench_slam)")
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="further `slc2 run` arguments")
     args = ap.parse_args()
+    meta = run_metadata("slam")
     parts = set(args.only or ["synth", "7scenes", "open3d", "scaling"])
     work = Path(args.out)
     work.mkdir(parents=True, exist_ok=True)
@@ -138,13 +141,8 @@ def main() -> int:
     if "scaling" in results:
         summary["scaling"] = {w: {"fps": r["fps"], "peak_rss_mb": r["peak_rss_mb"], "ate_cm": r["ate_cm"]}
                               for w, r in results["scaling"].items()}
-    out = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "quick": args.quick,
-           "results": results, "summary": summary}
-    text = json.dumps(out, indent=2)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    print(text)
+    out = write_result(args.json, meta, {"quick": args.quick, "results": results, "summary": summary})
+    print(json.dumps(out, indent=2))
     return 0
 
 

@@ -10,15 +10,15 @@ each child's interpreter start-up), and the sweep's wall time minus the sum of i
 Usage::
 
     OMP_NUM_THREADS=1 PYTHONPATH=python python benchmarks/bench_sweep.py [--quick] [--rounds 2] [--long] [--json PATH]
+
+``--json`` defaults to benchmarks/results/sweep_long.json with ``--long``, else benchmarks/results/sweep_overhead.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -27,6 +27,9 @@ import time
 from pathlib import Path
 
 import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 REDKITCHEN = ROOT.parent / "shared" / "data" / "7scenes-redkitchen"
@@ -148,11 +151,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2,
                     help="overhead rounds (2), alternating the order sequential / sweeps to cancel load drift")
     ap.add_argument("--no-overhead", action="store_true", help="skip the overhead measurement")
-    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--json", default=None,
+                    help="write the results here (benchmarks/results/sweep_long.json with --long, else "
+                         "benchmarks/results/sweep_overhead.json)")
     args = ap.parse_args()
-    res = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-           "command": " ".join([Path(sys.executable).name, *sys.argv])}
+    if args.json is None:
+        args.json = str(result_path("sweep_long" if args.long else "sweep_overhead"))
+    meta = run_metadata("sweep")
+    res: dict = {}
     work = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         if not args.no_overhead:
@@ -162,10 +168,7 @@ def main() -> None:
             res["long"] = long_sweep(work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    text = json.dumps(res, indent=2)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    print(text)
+    print(json.dumps(write_result(args.json, meta, res), indent=2))
 
 
 if __name__ == "__main__":

@@ -8,23 +8,25 @@ ground truth (1000 frames at 30 Hz), when present.
 
 Usage::
 
-    PYTHONPATH=python python benchmarks/bench_synth_motion.py [--frames 300] [--rooms 2] [--json PATH]
+    PYTHONPATH=python python benchmarks/bench_synth_motion.py [--frames 300] [--rooms 2]
+        [--json PATH (benchmarks/results/bench_synth_motion.json)]
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from slc2.data.synth import SceneLayout, camera_path
-from slc2.data.synth.path import FAST, HANDHELD
-from slc2.geometry import rotation_angle_deg
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _timing import result_path, run_metadata, write_result  # noqa: E402
+
+from slc2.data.synth import SceneLayout, camera_path  # noqa: E402
+from slc2.data.synth.path import FAST, HANDHELD  # noqa: E402
+from slc2.geometry import rotation_angle_deg  # noqa: E402
 
 
 def describe(p: np.ndarray) -> dict:
@@ -53,8 +55,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--rooms", type=int, default=2)
     ap.add_argument("--dataset", default=str(Path(__file__).resolve().parents[2] / "shared/data/7scenes-redkitchen"))
-    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--json", default=result_path("bench_synth_motion"),
+                    help="write the results here (benchmarks/results/bench_synth_motion.json)")
     args = ap.parse_args()
+    meta = run_metadata("synth_motion")
     lay = SceneLayout(rooms=args.rooms)
     runs = {
         "default": dict(HANDHELD),
@@ -62,21 +66,14 @@ def main() -> None:
         "--fast": dict(FAST),
         "--fast --second-pass": dict(FAST, second_pass=True),
     }
-    res = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}",
-        "rooms": args.rooms,
-    }
+    res = {"rooms": args.rooms}
     for name, kw in runs.items():
         res[name] = describe(camera_path(lay, args.frames, **kw))
     ref = Path(args.dataset)
     if (ref / "frame-000000.pose.txt").is_file():
         poses = np.stack([np.loadtxt(f) for f in sorted(ref.glob("frame-*.pose.txt"))])
         res["7scenes-redkitchen"] = describe(poses)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
+    print(json.dumps(write_result(args.json, meta, res), indent=2))
 
 
 if __name__ == "__main__":

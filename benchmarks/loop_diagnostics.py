@@ -228,7 +228,7 @@ def report_runs(args) -> None:
     from bench_loop_closure import _false_loops
 
     from slc2.data import open_dataset
-    from slc2.eval.trajectory import umeyama
+    from slc2.geometry.align import umeyama
 
     gt = open_dataset(args.dataset).poses()
     g = gt[:, :3, 3]

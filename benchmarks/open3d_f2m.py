@@ -28,7 +28,8 @@ def main() -> int:
 
     from slc2.data import open_dataset
     from slc2.eval.open3d_slam import Open3DSLAMOptions, track_frame_to_model
-    from slc2.eval.trajectory import Trajectory, evaluate_trajectory, write_tum
+    from slc2.data.trajectory import Trajectory, write_tum
+    from slc2.eval.trajectory import evaluate_trajectory
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     start, stop = 0, None

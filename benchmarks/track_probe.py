@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     from loop_diagnostics import _trajectory, rpe
 
     from slc2.slam.frames import to_tensors
-    from slc2.slam.run import load_run
+    from slc2.app.pipeline import load_run
     from slc2.slam.tracker import track_frame
 
     torch.set_num_threads(1)
