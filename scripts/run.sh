@@ -4,7 +4,8 @@
 #
 #   bash scripts/run.sh setup          install only
 #   bash scripts/run.sh demo [ARGS]    install, then `slc2 demo` on the built-in synthetic scene
-#   bash scripts/run.sh test [ARGS]    install (with the sweep extra, Ray), then the test suite (ARGS go to pytest)
+#   bash scripts/run.sh test [ARGS]    install (with the sweep extra, Ray), then the test suite (ARGS go to pytest;
+#                                      -m "not slow" is the unit tier; SLC2_TEST_WORKERS, default 2, the processes)
 #
 # Environment: PYTHON (interpreter for the venv, default python3), SLC2_CUDA (AUTO/ON/OFF; OFF by default
 # where no NVIDIA driver is present, since CUDA kernels without a GPU only cost build time; the test suite
@@ -87,6 +88,8 @@ case "$job" in
       log "installing the sweep extra (ray>=2.9) for the tests"
       pipi "ray>=2.9"
     fi
-    exec "$VPY" -m pytest -q -ra tests "$@" ;;
+    # Two test files at a time (pytest-xdist, one per core; a file's tests share one process and its module
+    # fixtures): the SLAM runs are single-threaded, so this halves the suite's time on 2 cores.
+    exec "$VPY" -m pytest -q -ra -n "${SLC2_TEST_WORKERS:-2}" --dist loadfile tests "$@" ;;
   *) log "unknown job '$job' (setup, demo, test)"; exit 2 ;;
 esac

@@ -9,6 +9,11 @@ FAST = {"mapping": {"first_iters": 60, "iters": 5, "map_every": 5, "rays": 512, 
         "tracking": {"iters": 10, "extra_iters": 8, "rays": 192}, "mesh": {"voxel_size": 0.08},
         "field": {"voxel_size": 0.04}}
 
+# For tests of a run's rules and files (exit codes, folders, resume), not of its accuracy: the least work that
+# still tracks, maps and takes keyframes with the cpu preset's method.
+RULES = {**FAST, "mapping": {**FAST["mapping"], "first_iters": 10, "iters": 2},
+         "tracking": {"iters": 3, "extra_iters": 0, "rays": 128}}
+
 
 class GuardedInfo:
     """A dataset's ``info`` whose ground-truth fields raise AssertionError naming ``who``: the GT mesh, which

@@ -14,6 +14,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# CMake configures and builds: the full tier only (the unit tier runs no CMake).
+pytestmark = pytest.mark.slow
+
 
 def _pybind11_dir() -> str:
     return subprocess.check_output([sys.executable, "-m", "pybind11", "--cmakedir"], text=True).strip()
@@ -83,7 +86,6 @@ def test_ceres_forced_on_but_missing_fails_clearly(tmp_path):
     assert "SLC2_CERES=ON but Ceres/Eigen were not found" in out.stderr
 
 
-@pytest.mark.slow
 def test_module_without_ceres_builds_and_reports_it(tmp_path):
     """A machine without libceres-dev still gets the CPU kernels; `slc2 info` says the pose graph lacks Ceres."""
     build = tmp_path / "b"
@@ -116,7 +118,6 @@ def _nvcc() -> str | None:
     return None
 
 
-@pytest.mark.slow
 @pytest.mark.skipif(_nvcc() is None, reason="no nvcc on this machine: the CUDA kernels cannot be compile-checked")
 def test_cuda_kernels_compile(tmp_path):
     """Compile-only: every CUDA kernel builds for one architecture (no GPU is needed to compile)."""

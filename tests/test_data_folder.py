@@ -146,7 +146,9 @@ def test_bad_recordings_fail_in_one_line(tmp_path, case, needle):
     out = tmp_path / "out"
     runs = [("convert", str(root), "--out", str(out))]
     if case in ("missing_key", "depth_8bit"):  # the same reader behind `slc2 run` (at open, at the frame)
-        runs.append(("run", str(root), "--out", str(tmp_path / "run"), "--quiet"))
+        budget = tmp_path / "budget.yaml"  # frame 0 is mapped before frame 1 is read: map it briefly
+        budget.write_text("mapping: {first_iters: 5}\n")
+        runs.append(("run", str(root), "--out", str(tmp_path / "run"), "--quiet", "--config", str(budget)))
     for args in runs:
         r = _cli(*args)
         lines = r.stderr.strip().splitlines()

@@ -7,7 +7,10 @@ import os
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_demo_runs_and_reports(tmp_path):
     out = tmp_path / "demo"
     cmd = [sys.executable, "-m", "slc2", "demo", "--out", str(out), "--frames", "12", "--size", "80x60", "--json",
@@ -17,7 +20,11 @@ def test_demo_runs_and_reports(tmp_path):
     rep = json.loads(run.stdout)
     assert rep == json.loads((out / "demo.json").read_text())
     assert rep["frames"] == 12 and rep["fps"] > 0
-    assert rep["ate_rmse_cm"] is not None and rep["ate_rmse_cm"] < 20
+    # Recorded 1.93 cm (12 frames at 80x60, cpu preset, seed 0; 2026-12-21, AMD EPYC without AVX-512): 2x that.
+    # The camera barely moves in 12 frames, so this checks the pipeline (units, alignment, a map that holds),
+    # not tracking quality (2 tracking iterations a frame gave 0.88 cm; without the SDF loss the demo fails):
+    # that is test_slam.py's end-to-end run (unaligned error) and benchmarks/bench_slam.py.
+    assert rep["ate_rmse_cm"] is not None and rep["ate_rmse_cm"] < 4.0, rep
     for name in ("trajectory.txt", "mesh.ply", "run.json", "metrics.json"):
         assert (out / "run" / name).is_file()
     again = subprocess.run(cmd[:-2], capture_output=True, text=True, env=dict(os.environ), timeout=900)

@@ -64,6 +64,7 @@ def tiny(tmp_path_factory):
     return {"seq": seq, "run": base / "run", "nomask": nomask, "run_nomask": base / "run-nomask"}
 
 
+@pytest.mark.slow
 def test_latent_on_a_run_reads_no_ground_truth(tiny):
     slam, ds = load_run(tiny["run"])
     # the protocol builds its set from GT; the method's side must never touch it
@@ -95,6 +96,7 @@ def test_latent_on_a_run_reads_no_ground_truth(tiny):
         methods[0].describe(frames[3])
 
 
+@pytest.mark.slow
 def test_latent_uses_the_loop_layers_sampler_and_the_estimated_poses(tiny):
     import torch
 
@@ -128,6 +130,7 @@ def _strip(f):
     return dataclasses.replace(f, pose=None)
 
 
+@pytest.mark.slow
 def test_latent_scores_follow_the_estimated_poses_only(tiny):
     """The same run, GT poses of the protocol's frames replaced by garbage after the evaluation set is built:
     the method's scores do not change (it never reads them)."""
@@ -165,6 +168,7 @@ def _cli(*args, cwd=None):
                           text=True, env=env, cwd=cwd, timeout=600)
 
 
+@pytest.mark.slow
 def test_cli_latent_methods_json(tiny):
     r = _cli(tiny["seq"], "--run", tiny["run"], "--method", "random,hsv,latent-random,latent,latent-geometric",
              "--json", *PROTO)
@@ -184,12 +188,14 @@ def test_cli_latent_methods_json(tiny):
         {k: want[k] for k in ("precision", "recall", "f1", "recall_at")}
 
 
+@pytest.mark.slow
 def test_cli_all_includes_latent_only_with_a_run(tiny):
     r = _cli(tiny["seq"], "--run", tiny["run"], "--method", "all", "--vocab", "50", "--json", *PROTO)
     assert r.returncode == 0, r.stderr
     assert list(json.loads(r.stdout)["methods"]) == ["random", "hsv", "orb-bow", "latent-random", "latent"]
 
 
+@pytest.mark.slow
 def test_cli_latent_errors(tiny, tmp_path, capsys):
     from slc2.cli import main as cli_main
 
@@ -219,6 +225,7 @@ def test_cli_latent_errors(tiny, tmp_path, capsys):
         assert len(err.strip().splitlines()) == 1, (args, err)
 
 
+@pytest.mark.slow
 def test_cli_latent_without_run_makes_one_then_reuses_it(tiny, tmp_path):
     data = tiny["nomask"]
     out = tmp_path / "own-run"
@@ -244,6 +251,7 @@ def test_cli_latent_without_run_makes_one_then_reuses_it(tiny, tmp_path):
     assert (tmp_path / "other" / "x.txt").read_text() == "mine"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("frames, with_run", [(None, True), ("0:40", True), ("5:40", False)])
 def test_sweep_cell_loops_eval_passes_its_run(tiny, monkeypatch, capsys, frames, with_run):
     """A sweep cell's `loops` evaluation gives `slc2 eval loops` the cell's own run (so latent-random and latent

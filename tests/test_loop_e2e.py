@@ -49,6 +49,7 @@ def _cfg(tmp_path, extra=None):
     return str(path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("edge_target", ["frame", "fused"])
 def test_slam_with_loops_never_reads_ground_truth(loopseq, edge_target):
     import torch
@@ -87,6 +88,7 @@ def test_loop_config_keys_are_checked():
     assert load_config("paper").loop.samples == 1024 and load_config("cpu").loop.ba_iters == 10
 
 
+@pytest.mark.slow
 def test_loop_closure_end_to_end(loopseq, tmp_path):
     common = dict(dataset=str(loopseq), config=_cfg(tmp_path), quiet=True, mesh=False)
     off = run_slam(RunOptions(out=str(tmp_path / "off"), loop=False, **common))
@@ -112,6 +114,7 @@ def test_loop_closure_end_to_end(loopseq, tmp_path):
     assert len(places) == on["loops"]["place_frames"] >= 1
 
 
+@pytest.mark.slow
 def test_fused_edge_target_registers_against_the_place_keyframes(loopseq, tmp_path):
     cfg = _cfg(tmp_path, {"edge_target": "fused", "fuse_voxel": 0.02})
     run_slam(RunOptions(dataset=str(loopseq), out=str(tmp_path / "fused"), config=cfg, quiet=True, mesh=False))
@@ -129,6 +132,7 @@ def test_fused_edge_target_registers_against_the_place_keyframes(loopseq, tmp_pa
             assert np.linalg.norm(rel[:3, 3]) < 1.0
 
 
+@pytest.mark.slow
 def test_resume_through_loops_gives_the_same_trajectory(loopseq, tmp_path, monkeypatch):
     """A run cut after a loop was closed, resumed from its checkpoint, ends bit for bit like the uncut run
     (the loop state, hierarchy and place database are in the checkpoint)."""

@@ -60,6 +60,7 @@ def test_open3d_frame_to_model_tracks_a_synthetic_sequence(seq):
     assert out["ate_cm"] < 4.2, out
 
 
+@pytest.mark.slow
 def test_open3d_baseline_is_not_a_constant(seq):
     """The ATE bound above separates a tracking baseline from a broken one: the same frames with the last 25
     reversed (a jump of 25 frames, then motion backwards) leave frame-to-model ICP without the small motion it

@@ -68,6 +68,7 @@ def _images(page: str) -> list[Image.Image]:
     return out
 
 
+@pytest.mark.slow
 def test_views_compare_the_render_with_the_input(run_dir):
     v = load_views(run_dir / "views.npz")
     n = len(v["frames"])
@@ -84,6 +85,7 @@ def test_views_compare_the_render_with_the_input(run_dir):
     assert (v["labels_input"] == v["labels_render"])[v["labels_input"] >= 0].mean() > 0.5
 
 
+@pytest.mark.slow
 def test_report_is_self_contained_and_complete(run_dir):
     page = render_html(run_dir)
     for needle in ("slc2 run", "ate_rmse_cm", "mesh.accuracy_cm", "frames/s", "Timings", "track",
@@ -99,6 +101,7 @@ def test_report_is_self_contained_and_complete(run_dir):
         assert a.shape[0] > 8 and a.shape[1] > 8 and a.std() > 1.0  # not blank
 
 
+@pytest.mark.slow
 def test_loop_table_with_thumbnails(run_dir, tmp_path):
     d = tmp_path / "run"
     shutil.copytree(run_dir, d)
@@ -148,6 +151,7 @@ def _cli(*args):
     return subprocess.run([sys.executable, "-m", "slc2", *args], capture_output=True, text=True, env=env)
 
 
+@pytest.mark.slow
 def test_cli_report_and_its_errors(run_dir, tmp_path):
     out = tmp_path / "r.html"
     r = _cli("report", str(run_dir), "--out", str(out))
@@ -166,6 +170,7 @@ def test_cli_report_and_its_errors(run_dir, tmp_path):
     assert not any((tmp_path / "empty").iterdir())
 
 
+@pytest.mark.slow
 def test_run_writes_the_report_unless_no_report(run_dir, tmp_path):
     # The README's path for one's own data: a recording in the folder layout (here converted), run, report.
     src = json.loads((run_dir / "run.json").read_text())["dataset"]
@@ -215,6 +220,7 @@ def _browser(exe: str, *args: str) -> subprocess.CompletedProcess:
         return subprocess.run(cmd, capture_output=True, text=True, timeout=180)
 
 
+@pytest.mark.slow
 def test_report_in_a_real_browser(run_dir, tmp_path):
     exe = _chromium()
     report = build_report(run_dir, tmp_path / "report.html")

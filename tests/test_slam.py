@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from _slam_helpers import FAST, NoGT
+from _slam_helpers import FAST, RULES, NoGT
 
 from slc2.data import open_dataset
 from slc2.data.synth import SynthConfig, synthesize
@@ -46,6 +46,7 @@ def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(d[:3, 3])), ang
 
 
+@pytest.mark.slow
 def test_tracking_recovers_a_perturbed_pose(seq):
     """Map fitted to frame 0 only; frame 0 re-tracked from a pose 3 cm / 1.5 degrees off."""
     torch.manual_seed(0)
@@ -78,6 +79,7 @@ def test_tracking_recovers_a_perturbed_pose(seq):
     assert all(p.grad is None for p in slam.field.parameters())
 
 
+@pytest.mark.slow
 def test_run_end_to_end(seq, tmp_path):
     out = tmp_path / "run"
     cfgfile = tmp_path / "fast.yaml"
@@ -98,9 +100,12 @@ def test_run_end_to_end(seq, tmp_path):
     assert 0.0 <= run["out_of_bounds_fraction"] < 0.1
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 30
-    assert m["ate_rmse_cm"] < 8.0, m  # 30 frames at 80x60 with a reduced budget; a lost track is metres off
-    # Started at GT frame 0: the unaligned error stays small too.
-    assert m["ate_rmse_cm_unaligned"] < 15.0, m
+    # Recorded on this run (2026-12-21, AMD EPYC without AVX-512), seeds 0 / 1 / 2: ATE 5.97 / 4.35 / 5.80 cm,
+    # unaligned (started at GT frame 0) 7.39 / 5.22 / 8.01 cm. The camera moves slowly over 30 frames, so the
+    # aligned ATE hardly tells tracking from none (2 tracking iterations a frame: 4.54 cm); the unaligned error
+    # does (18.3 cm), and a map without its SDF loss is off in both (42 / 70 cm). Bounds: 1.5x the worst seed.
+    assert m["ate_rmse_cm"] < 9.0, m
+    assert m["ate_rmse_cm_unaligned"] < 12.0, m
     lines = [l for l in (out / "trajectory.txt").read_text().splitlines() if not l.startswith("#")]
     assert len(lines) == 30
     stamps = np.array([float(l.split()[0]) for l in lines])
@@ -113,14 +118,16 @@ def test_run_end_to_end(seq, tmp_path):
     lo, hi = np.array(run["bounds"])
     assert (v >= lo - 0.1).all() and (v <= hi + 0.1).all()
     assert mesh.has_vertex_colors()
-    assert "mesh" in m and m["mesh"]["completion_ratio_pct"] > 0
+    # Recorded 26.2 % of the GT surface within 5 cm, accuracy 8.1 cm (seed 0): half and twice that.
+    assert "mesh" in m and m["mesh"]["completion_ratio_pct"] > 13.0 and m["mesh"]["accuracy_cm"] < 16.0, m["mesh"]
 
 
 @pytest.mark.parametrize("align_first", [False, True])
 def test_slam_never_reads_ground_truth(seq, align_first):
     ds = open_dataset(seq, max_frames=12)
     guarded = NoGT(ds, allow_first=align_first)
-    slam = SLAM(SLAMView(guarded, align_first_gt=align_first), load_config("cpu", overrides=FAST), seed=0)
+    # The least budget: GT access does not depend on it, every stage (tracking, BA, keyframes, loops) still runs.
+    slam = SLAM(SLAMView(guarded, align_first_gt=align_first), load_config("cpu", overrides=RULES), seed=0)
     while slam.next_frame < len(ds):
         slam.step()
     assert slam.poses().shape == (12, 4, 4)
@@ -135,7 +142,8 @@ def test_resume_gives_the_same_trajectory_bit_for_bit(seq, tmp_path, monkeypatch
     import yaml
 
     cfgfile = tmp_path / "c.yaml"
-    cfgfile.write_text(yaml.safe_dump({**FAST, "checkpoint_every": 10}))
+    # Bit-exactness does not depend on the budget: the least one (tracking, BA every 5th frame, keyframes).
+    cfgfile.write_text(yaml.safe_dump({**RULES, "checkpoint_every": 10}))
     common = dict(dataset=str(seq), config=str(cfgfile), quiet=True, frames=(0, 20), mesh=False)
     run_slam(RunOptions(out=str(tmp_path / "full"), **common))
 
@@ -231,35 +239,54 @@ def test_run_reads_no_ground_truth_before_the_metrics(seq, tmp_path, monkeypatch
         return g
 
     def metrics_after_the_loop(ds, *a, **k):
-        return real_metrics(ds._ds, *a, **k)  # evaluation may read GT now: it gets the real dataset
+        # The SLAM has finished: from here on (metrics, then the loop plot's GT overlay) GT may be read.
+        ds.poses = ds._ds.poses
+        return real_metrics(ds._ds, *a, **k)
 
     monkeypatch.setattr(slc2.data, "open_dataset", guarded_open)
     monkeypatch.setattr(run_mod, "_metrics", metrics_after_the_loop)
     import yaml
 
-    cfgfile = tmp_path / "fast.yaml"
-    cfgfile.write_text(yaml.safe_dump(FAST))
+    cfgfile = tmp_path / "rules.yaml"
+    cfgfile.write_text(yaml.safe_dump(RULES))
     rep = run_slam(RunOptions(dataset=str(seq), out=str(tmp_path / "r"), config=str(cfgfile), quiet=True,
                               frames=(0, 10), mesh=False))
     assert guards and rep["frames"] == 10 and rep["bounds_source"] == "estimate"
     assert rep["metrics"]["frames"] == 10
 
 
-def test_short_runs_overwrite_and_resume_rules(seq, tmp_path):
+def test_short_runs_overwrite_and_resume_rules(seq, tmp_path, capsys):
+    """In-process through `slc2.cli.main` (the same parser, checks and exit statuses as the command; the
+    subprocess tests above cover the tracebacks and the process's exit)."""
+    import yaml
+
+    from slc2.cli import main
+
+    def cli(*args) -> tuple[int, str]:
+        threads = torch.get_num_threads()  # the preset sets torch's threads for the run
+        try:
+            code = main(list(args))
+        finally:
+            torch.set_num_threads(threads)
+        return code, capsys.readouterr().err
+
     out = tmp_path / "o"
+    fast = tmp_path / "rules.yaml"  # the rules do not depend on the budget: the least one keeps this test short
+    fast.write_text(yaml.safe_dump(RULES))
     # Two frames: too few for an ATE; the run still completes with run.json and no metrics.
-    r = _cli("run", str(seq), "--frames", "0:2", "--out", str(out), "--quiet", "--no-mesh")
-    assert r.returncode == 0, r.stderr
+    code, err = cli("run", str(seq), "--frames", "0:2", "--out", str(out), "--quiet", "--no-mesh", "--config", str(fast))
+    assert code == 0, err
     assert (out / "run.json").is_file() and not (out / "metrics.json").exists()
     # A finished run cannot be resumed; flags that would change it are refused with --resume.
-    r = _cli("run", str(seq), "--resume", str(out))
-    assert r.returncode == 2 and "complete" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = _cli("run", str(seq), "--resume", str(out), "--frames", "0:5")
-    assert r.returncode == 2 and "--frames" in r.stderr
+    code, err = cli("run", str(seq), "--resume", str(out))
+    assert code == 2 and "complete" in err and len(err.strip().splitlines()) == 1, err
+    code, err = cli("run", str(seq), "--resume", str(out), "--frames", "0:5")
+    assert code == 2 and "--frames" in err, err
     # --overwrite clears every output of the earlier run (no stale mesh beside a mesh-less run).
     (out / "mesh.ply").write_text("stale")
-    r = _cli("run", str(seq), "--frames", "0:3", "--out", str(out), "--overwrite", "--quiet", "--no-mesh")
-    assert r.returncode == 0, r.stderr
+    code, err = cli("run", str(seq), "--frames", "0:3", "--out", str(out), "--overwrite", "--quiet", "--no-mesh",
+                    "--config", str(fast))
+    assert code == 0, err
     assert not (out / "mesh.ply").exists()
     assert json.loads((out / "run.json").read_text())["frames"] == 3
 

@@ -50,6 +50,7 @@ def test_profiler_charges_backward_to_the_forward_scope():
     assert any(o["op"] == "aten::mm" for o in rep["top_ops"])
 
 
+@pytest.mark.slow
 def test_run_profile_writes_profile_json(seq, tmp_path):
     import yaml
 

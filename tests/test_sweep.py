@@ -184,6 +184,7 @@ def full_sweep(scenes, tmp_path_factory):
     return out, r
 
 
+@pytest.mark.slow
 def test_sweep_table_matches_the_cells(full_sweep):
     out, r = full_sweep
     assert r.returncode == 1, r.stderr  # a failed cell: exit status 1, the others complete
@@ -213,6 +214,7 @@ def test_sweep_table_matches_the_cells(full_sweep):
     assert not list(out.rglob(".*.partial"))
 
 
+@pytest.mark.slow
 def test_failed_cell_records_its_error(full_sweep):
     out, _ = full_sweep
     st = json.loads((out / "corrupt" / "tiny" / "seed-0" / "status.json").read_text())
@@ -220,6 +222,7 @@ def test_failed_cell_records_its_error(full_sweep):
     assert st["error"] in (out / "corrupt" / "tiny" / "seed-0" / "stderr.txt").read_text()
 
 
+@pytest.mark.slow
 def test_earlier_sweep_needs_resume_and_summary_rebuilds(full_sweep, scenes, capsys):
     out, _ = full_sweep
     spec = scenes / "full.yaml"
@@ -231,9 +234,10 @@ def test_earlier_sweep_needs_resume_and_summary_rebuilds(full_sweep, scenes, cap
     assert json.loads((out / "summary.json").read_text()) == before
 
 
+@pytest.mark.slow
 def test_resume_after_kill_runs_only_missing_cells(scenes, full_sweep, tmp_path):
     out = tmp_path / "out"
-    spec = _spec(scenes, "[a, b]", "resume.yaml")
+    spec = _spec(scenes, "[a]", "resume.yaml")  # two cells: one finishes, the stop lands in the other
     cmd = [sys.executable, "-m", "slc2", "sweep", str(spec), "--out", str(out), "--num-cpus", "2",
            "--max-parallel", "1"]
     # A background job starts with SIGTERM's default handler: slc2 turns it into a clean stop.
@@ -250,7 +254,7 @@ def test_resume_after_kill_runs_only_missing_cells(scenes, full_sweep, tmp_path)
     assert proc.returncode != 0, err
     done = {p.parent.relative_to(out).as_posix(): json.loads(p.read_text())["started"]
             for p in out.glob("*/tiny/seed-*/status.json")}
-    assert 1 <= len(done) < 4, (done, err)
+    assert len(done) == 1, (done, err)
     time.sleep(2)  # a child left running would show up as a new cell folder now
     assert {p.parent.relative_to(out).as_posix() for p in out.glob("*/tiny/seed-*/status.json")} == set(done)
 
@@ -259,15 +263,14 @@ def test_resume_after_kill_runs_only_missing_cells(scenes, full_sweep, tmp_path)
     assert f"({len(done)} from before)" in r.stderr
     for rel, started in done.items():  # the complete cells were not run again
         assert json.loads((out / rel / "status.json").read_text())["started"] == started
-    assert len(list(out.glob("*/tiny/seed-*/status.json"))) == 4 and not list(out.rglob(".*.partial"))
+    assert len(list(out.glob("*/tiny/seed-*/status.json"))) == 2 and not list(out.rglob(".*.partial"))
     # Same summary as the uninterrupted sweep (one-thread CPU runs are deterministic; fps and memory aside).
     resumed = json.loads((out / "summary.json").read_text())
     first = json.loads((full_sweep[0] / "summary.json").read_text())
-    for d in ("a", "b"):
-        for m in EXACT:
-            assert resumed["table"][d]["tiny"][m] == pytest.approx(first["table"][d]["tiny"][m], rel=1e-9)
+    for m in EXACT:
+        assert resumed["table"]["a"]["tiny"][m] == pytest.approx(first["table"]["a"]["tiny"][m], rel=1e-9)
     assert [(c["dataset"], c["seed"], c["status"]) for c in resumed["cells"]] == [
-        (c["dataset"], c["seed"], c["status"]) for c in first["cells"] if c["dataset"] != "corrupt"]
+        (c["dataset"], c["seed"], c["status"]) for c in first["cells"] if c["dataset"] == "a"]
 
 
 def test_ci_installs_the_sweep_extra():
@@ -314,6 +317,7 @@ def test_killed_cell_is_recorded_atomically(tmp_path, monkeypatch):
     assert not list((tmp_path / "out").rglob(".*.partial"))
 
 
+@pytest.mark.slow
 def test_unreachable_address_is_one_line(tmp_path, capsys):
     import socket
 

@@ -85,3 +85,27 @@ def test_hashgrid_module_compiles_with_the_functional_path():
     compiled = torch.compile(lambda xx: grid(xx).square().sum(), fullgraph=True, backend="aot_eager")
     compiled(x).backward()
     torch.testing.assert_close(grid.params.grad, eager, rtol=0, atol=0)
+
+
+def test_constant_results_are_marked_as_dynamo_marks_them():
+    """slc2.ops._dispatch.constant_result marks functions without importing torch._dynamo (start-up time);
+    the mark must be the one dynamo's own decorator sets, or traced code would re-run the host-side lookups.
+    A slc2 command's import leaves torch._dynamo unloaded."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys, slc2.app.pipeline, slc2.ops.hashgrid as h, slc2.ops._dispatch as d\n"
+            "def g():\n    return 1\n"
+            "print(json.dumps(['torch._dynamo' in sys.modules, h._cfg_levels._dynamo_marked_constant,\n"
+            "    d.resolve._dynamo_marked_constant, sorted(vars(d.constant_result(g)).items())]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    loaded, cfg_levels, resolve, ours = json.loads(r.stdout)
+    assert (loaded, cfg_levels, resolve) == (False, True, True)
+    import torch._dynamo
+
+    def f():
+        return 1
+
+    assert sorted(vars(torch._dynamo.assume_constant_result(f)).items()) == [tuple(kv) for kv in ours]

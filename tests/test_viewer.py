@@ -40,6 +40,7 @@ def _need_rerun():
     pytest.importorskip("rerun", reason="rerun-sdk not installed (pip install 'slc2[viewer]'; CI installs it)")
 
 
+@pytest.mark.slow
 def test_record_writes_an_rrd_rerun_reads_back(seq, tmp_path):
     _need_rerun()
     from slc2.app.viewer import rrd_entities

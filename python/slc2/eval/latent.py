@@ -25,7 +25,6 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
-import torch
 
 __all__ = ["LatentMethod", "LATENT_METHODS", "latent_source", "run_frame_positions"]
 
@@ -91,6 +90,8 @@ class LatentMethod:
             raise ValueError(f"codebook_pixels must be 'fresh' or 'same', got {codebook_pixels!r}")
         self.codebook_pixels = codebook_pixels
         self.seed = int(slam.seed if seed is None else seed)
+        import torch  # here, not at the top: `slc2 eval loops` checks its options before torch loads
+
         self._poses = torch.from_numpy(slam.poses()).float()  # [N, 4, 4] estimated c2w of every run frame
         self._pos: dict[int, int] | None = None
         self._frames: dict[int, object] = {}  # run position -> FrameTensors (read once, in fit)
@@ -103,7 +104,7 @@ class LatentMethod:
 
             self._up, self._azimuth0 = label_axes(slam.kf_depths[0].numpy(), slam.view.K,
                                                   slam.kf_poses[0].double().numpy())
-        self.centres: torch.Tensor | None = None
+        self.centres: "torch.Tensor | None" = None
         self.place_positions: list[int] = []
 
     # ------------------------------------------------------------------ frames of the run

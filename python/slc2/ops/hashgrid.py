@@ -203,7 +203,7 @@ def level_params(params: torch.Tensor, cfg: HashGridConfig, level: int) -> torch
 # ---- dispatch -------------------------------------------------------------------------------------------
 
 
-@torch.compiler.assume_constant_result
+@_dispatch.constant_result
 def _cfg_levels(cfg: HashGridConfig) -> tuple:
     """``(n_entries, scale, resolution, offset, size)`` of ``cfg`` as Python tuples: computed with numpy, so
     traced code takes it as a constant (:func:`level_layout` is cached)."""
