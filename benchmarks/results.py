@@ -404,6 +404,22 @@ def sweep_table(overhead: dict | None, long: dict | None) -> list[str]:
     return table(["figure", "measured", "target < 10 %"], rows)
 
 
+def tests_table(d: dict) -> list[str]:
+    """test_suite.json: both tiers' wall time as CI runs them (bench_tests.py), targets full < 12 and unit < 3 min."""
+    where = "a fresh clone" if d.get("fresh_clone") else "the working checkout"
+    rows = []
+    for tier, name in (("full", "full suite (`bash scripts/run.sh test`, CI's)"),
+                       ("unit", "unit tier (`bash scripts/run.sh test -m \"not slow\"`)")):
+        t = d["tiers"].get(tier)
+        if t is None:
+            continue
+        secs = t.get("pytest_seconds", t["wall_seconds"])
+        counts = ", ".join(f"{t[k]} {k}" for k in ("passed", "failed", "skipped") if t.get(k))
+        rows.append([f"{name}, in {where}", f"{secs / 60:.1f} min ({counts})",
+                     f"< {t['target_seconds'] // 60} min: {verdict(t['met'])}"])
+    return table(["tier", "measured", "target"], rows)
+
+
 # ---------------------------------------------------------------------------------------------- assembly
 # (title, the JSON files it reads, the function that makes its table)
 TABLES = [
@@ -416,6 +432,7 @@ TABLES = [
      ["bench_data.json", "bench_synth_motion.json", "bench_mesh_floor.json"], data_table),
     ("Seeing a run", ["bench_seeing.json"], seeing_table),
     ("Sweeps on Ray", ["sweep_overhead.json", "sweep_long.json"], sweep_table),
+    ("Test suite", ["test_suite.json"], tests_table),
 ]
 
 

@@ -20,7 +20,7 @@ import pytest
 import yaml
 from PIL import Image
 
-from _slam_helpers import FAST
+from _slam_helpers import FAST, RULES
 
 from slc2.data.synth import SynthConfig, synthesize
 from slc2.app.report import build_report, mesh_preview, render_html
@@ -177,8 +177,8 @@ def test_run_writes_the_report_unless_no_report(run_dir, tmp_path):
     seq = str(tmp_path / "own")
     r = _cli("convert", src, "--out", seq, "--frames", "0:6", "--quiet")
     assert r.returncode == 0, r.stderr
-    cfg = tmp_path / "fast.yaml"
-    cfg.write_text(yaml.safe_dump(FAST))
+    cfg = tmp_path / "rules.yaml"  # which files a run writes does not depend on its budget
+    cfg.write_text(yaml.safe_dump(RULES))
     for flag, want in (([], True), (["--no-report"], False)):
         out = tmp_path / ("a" if want else "b")
         r = _cli("run", seq, "--out", str(out), "--config", str(cfg), "--no-mesh", "--quiet", *flag)

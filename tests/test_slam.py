@@ -50,7 +50,9 @@ def _pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 def test_tracking_recovers_a_perturbed_pose(seq):
     """Map fitted to frame 0 only; frame 0 re-tracked from a pose 3 cm / 1.5 degrees off."""
     torch.manual_seed(0)
-    cfg = load_config("cpu", overrides={"mapping": {"first_iters": 600}})
+    # 300 mapping iterations (was 600: the same checks, measured here with wider margins at 300: floor 0.22 cm /
+    # 0.07 deg, recovered to 1.15 cm / 0.24 deg of 2.9 cm / 1.45 deg; at 600 0.41 cm / 0.08, 1.43 cm / 0.30 deg).
+    cfg = load_config("cpu", overrides={"mapping": {"first_iters": 300}})
     ds = open_dataset(seq, max_frames=1)
     slam = SLAM(SLAMView(ds), cfg, seed=0)
     slam.step()

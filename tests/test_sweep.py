@@ -179,7 +179,8 @@ def _cell_metrics(cell: Path) -> dict:
 @pytest.fixture(scope="module")
 def full_sweep(scenes, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "out"
-    spec = _spec(scenes, "[a, b, {path: corrupt, seeds: [0]}]", "full.yaml")
+    # Two seeds of a (the mean and std by hand), one of b (the average over datasets), one failing cell.
+    spec = _spec(scenes, "[a, {path: b, seeds: [0]}, {path: corrupt, seeds: [0]}]", "full.yaml")
     r = _sweep(spec, out)
     return out, r
 
@@ -188,22 +189,25 @@ def full_sweep(scenes, tmp_path_factory):
 def test_sweep_table_matches_the_cells(full_sweep):
     out, r = full_sweep
     assert r.returncode == 1, r.stderr  # a failed cell: exit status 1, the others complete
-    assert "4 of 5 cells ok, 1 failed" in r.stdout
-    assert "cells: 4/5 done, 0 running, 1 failed" in r.stderr  # progress lines
+    assert "3 of 4 cells ok, 1 failed" in r.stdout
+    assert "cells: 3/4 done, 0 running, 1 failed" in r.stderr  # progress lines
     s = json.loads((out / "summary.json").read_text())
     assert sorted((c["dataset"], c["seed"], c["status"]) for c in s["cells"]) == [
-        ("a", 0, "ok"), ("a", 1, "ok"), ("b", 0, "ok"), ("b", 1, "ok"), ("corrupt", 0, "failed")]
+        ("a", 0, "ok"), ("a", 1, "ok"), ("b", 0, "ok"), ("corrupt", 0, "failed")]
     assert set(s["table"]) == {"a", "b"} and set(s["table"]["a"]) == {"tiny"}
-    for d in ("a", "b"):
-        cells = [_cell_metrics(out / d / "tiny" / f"seed-{k}") for k in (0, 1)]
+    for d, seeds in (("a", (0, 1)), ("b", (0,))):
+        cells = [_cell_metrics(out / d / "tiny" / f"seed-{k}") for k in seeds]
         assert all(c["threads"] == 1 for c in cells)  # the cell's CPU share
         for metric in ("ate_rmse_cm", "fps"):
             vals = [c[metric] for c in cells]
             got = s["table"][d]["tiny"][metric]
-            assert got["n"] == 2
+            assert got["n"] == len(seeds)
             assert got["mean"] == pytest.approx(statistics.mean(vals), rel=1e-12)
-            assert got["std"] == pytest.approx(statistics.stdev(vals), rel=1e-9)
-        for k in (0, 1):
+            if len(seeds) > 1:
+                assert got["std"] == pytest.approx(statistics.stdev(vals), rel=1e-9)
+            else:
+                assert got["std"] is None  # no sample std of one seed
+        for k in seeds:
             cell = out / d / "tiny" / f"seed-{k}"
             assert (cell / "stdout.txt").is_file() and "slc2 run" in (cell / "stderr.txt").read_text()
     avg = s["average"]["tiny"]["ate_rmse_cm"]
