@@ -27,12 +27,12 @@ import yaml
 from .._atomic import atomic_path, atomic_write
 from ..data.errors import DatasetError
 from ..data.trajectory import Trajectory, write_tum
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ..slam.config import ConfigError, SLAMConfig, config_to_dict, load_config
 from ..slam.frames import FrameError, SLAMView
-from .loop_outputs import LOOP_OUTPUTS, write_loop_outputs
 from ..slam.profile import OpProfiler
 from ..slam.system import SLAM
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .loop_outputs import LOOP_OUTPUTS, write_loop_outputs
 
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "load_run", "RunError"]
 
