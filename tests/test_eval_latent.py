@@ -85,8 +85,8 @@ def test_latent_on_a_run_reads_no_ground_truth(tiny):
         assert m["ms_per_query"] > 0
     # The codebook came from the method's own place frames, chosen under the estimated poses.
     assert 1 <= len(methods[0].place_positions) < len(frames)
-    # Not asserted: better than chance. On this 40-frame, 80x60 loop every candidate lies within 0.2 m and the
-    # descriptors' sampling noise is as large as the differences between them (benchmarks/history/loop-detection.md, issue 15).
+    # Better than chance is asserted on two places below (test_latent_beats_chance_on_two_rooms): this loop has
+    # one place, so chance scores 1.0 here.
     # Descriptors are unit VLAD vectors, deterministic per frame; a frame still carrying GT is refused.
     d = methods[0].describe(_strip(frames[3]))
     assert d.shape == (8 * slam.field.grid.n_output_dims,)  # codebook_size x code width
@@ -277,3 +277,43 @@ def test_sweep_cell_loops_eval_passes_its_run(tiny, monkeypatch, capsys, frames,
     names = set(metrics["loops"])
     assert names == ({"random", "hsv", "orb-bow", "latent-random", "latent"} if with_run else {"random", "hsv", "orb-bow"})
     assert all(set(v) == {"f1", "recall_at_1", "precision", "recall"} for v in metrics["loops"].values())
+
+
+@pytest.fixture(scope="module")
+def two_rooms(tmp_path_factory):
+    """120 frames through two rooms and back (a second pass looking the other way; 80x60), its fast run with
+    loop closure on and SemNet, and the protocol's evaluation set: 2 places, 22 queries, 8 with a true place."""
+    import torch
+
+    base = tmp_path_factory.mktemp("latent2")
+    seq = synthesize(base / "seq", SynthConfig(seed=2, frames=120, width=80, height=60, rooms=2, second_pass=True))
+    cfg = base / "fast.yaml"
+    cfg.write_text(yaml.safe_dump({**FAST, "loop": {**FAST["loop"], "semantics_source": "auto"}}))
+    threads = torch.get_num_threads()
+    try:
+        run_slam(RunOptions(dataset=str(seq), out=str(base / "run"), config=str(cfg), quiet=True, mesh=False,
+                            views=0))
+    finally:
+        torch.set_num_threads(threads)
+    return seq, base / "run"
+
+
+@pytest.mark.slow
+def test_latent_beats_chance_on_two_rooms(two_rooms):
+    """The map's codes find the right place: recorded F1 1.000 and recall@1 1.000 for latent (SLAM seeds 0
+    and 1; latent-random 0.857 / 0.933) against chance's F1 0.300 and recall@1 0.5625 (2026-12-21). Whether
+    semantic guidance beats uniform sampling is measured over seeds in bench_loops.py, not asserted here."""
+    from slc2.eval.loops import expected_random_metrics
+
+    seq, run = two_rooms
+    slam, ds = load_run(run)
+    slam.view = SLAMView(NoGT(ds, who="the latent method"))
+    frames = load_keyframes(seq, 5)
+    proto = LoopProtocol(keyframe_every=5, exclude_window=20, true_dist_m=0.5, true_angle_deg=35)
+    es = evaluation_set_from_frames(frames, proto)
+    assert es.truth.shape[1] == 2 and es.positives.sum() >= 5  # places to tell apart, and revisits of them
+    chance = expected_random_metrics(es)
+    got = evaluate_loops(frames, [LatentMethod(slam, source="auto")], proto)["methods"]["latent"]
+    assert got["f1"] >= 0.8 and got["f1"] > chance.f1 + 0.3, (got, chance)
+    assert got["recall_at"][0] >= 0.8 and got["recall_at"][0] > chance.recall_at[0] + 0.2, (got, chance)
+
