@@ -105,8 +105,9 @@ def test_run_end_to_end(seq, tmp_path):
     # Recorded on this run (2026-12-21, AMD EPYC without AVX-512), seeds 0 / 1 / 2: ATE 5.97 / 4.35 / 5.80 cm,
     # unaligned (started at GT frame 0) 7.39 / 5.22 / 8.01 cm. The camera moves slowly over 30 frames, so the
     # aligned ATE hardly tells tracking from none (2 tracking iterations a frame: 4.54 cm); the unaligned error
-    # does (18.3 cm), and a map without its SDF loss is off in both (42 / 70 cm). Bounds: 1.5x the worst seed.
-    assert m["ate_rmse_cm"] < 9.0, m
+    # does (18.3 cm), and a map without its SDF loss is off in both (42 / 70 cm). Bounds: the unaligned error at
+    # 1.5x the worst seed; the aligned one kept at its earlier 8 cm (1.34x the worst seed).
+    assert m["ate_rmse_cm"] < 8.0, m
     assert m["ate_rmse_cm_unaligned"] < 12.0, m
     lines = [l for l in (out / "trajectory.txt").read_text().splitlines() if not l.startswith("#")]
     assert len(lines) == 30
