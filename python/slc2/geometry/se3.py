@@ -39,7 +39,7 @@ def _numpy(fn, x: np.ndarray) -> np.ndarray:
     import torch
 
     with torch.no_grad():
-        return fn(torch.from_numpy(np.ascontiguousarray(x))).numpy().copy()
+        return fn(torch.from_numpy(np.ascontiguousarray(x))).numpy()  # fn returns a new tensor: no aliasing
 
 
 def pose_from_tq(t: np.ndarray, q: np.ndarray) -> np.ndarray:
