@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import sys
 import time
+from dataclasses import replace
 
 from . import CLIError
 from .checks import check_memory, check_out_dir, check_range
@@ -18,17 +19,27 @@ def register(sub) -> None:
         "the Replica layout (results/, traj.txt) plus semantic/, mesh.ply and scene.json.",
     )
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--scenario", default="default", choices=["default", "multiroom", "multiroom-twin"],
+                   help="a named benchmark world (README, 'Benchmark scenarios'): default (2 rooms, a loop in the "
+                   "first, no noise, 300 frames), multiroom (3 differently furnished rooms, a 1977-frame tour that "
+                   "leaves its start and comes back, the realistic sensor, revisits.json) or multiroom-twin (the "
+                   "same through identical rooms); --seed, --size, --noise and --frames apply on top "
+                   "(--frames N: the tour's first N frames)")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes; default 0)")
-    p.add_argument("--rooms", type=int, default=2, help="number of rooms joined by doorways (default 2)")
-    p.add_argument("--frames", type=int, default=300, help="number of frames (default 300)")
-    p.add_argument("--layout", default="default", choices=["default", "twin"],
+    p.add_argument("--rooms", type=int, default=None,
+                   help="number of rooms joined by doorways (default 2; not with a multiroom scenario)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="number of frames (default 300, or a scenario's whole tour)")
+    p.add_argument("--layout", default=None, choices=["default", "twin"],
                    help="default: rooms furnished differently; twin: every room an identical copy of the first "
                    "(furniture, materials, textures) and the camera walks the whole row, room after room, at the "
                    "speed that fits --frames (the hardest case for false loop closures; needs --rooms >= 2)")
     p.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
-    p.add_argument("--noise", default="none",
-                   help="sensor noise: a preset (none, light, kinect) or key=value pairs among depth_sigma, "
-                   "holes, grazing_deg, color_sigma, max_depth, e.g. 'depth_sigma=1,holes=0.01' (default none)")
+    p.add_argument("--noise", default=None,
+                   help="sensor noise: a preset (none, light, kinect, realistic) or key=value pairs among "
+                   "depth_sigma, holes, grazing_deg, color_sigma, max_depth, depth_step, edge_holes, motion_blur, "
+                   "exposure, e.g. 'depth_sigma=1,holes=0.01' (default none; realistic in the multiroom "
+                   "scenarios; README's 'Sensor model' gives each parameter's source)")
     p.add_argument("--second-pass", action="store_true",
                    help="walk the loop, turn around smoothly, and walk it back looking the other way")
     p.add_argument("--speed", type=float, default=None,
@@ -112,16 +123,35 @@ def run(args) -> int:
     if width < 8 or height < 8:
         raise CLIError(f"--size: width and height must be >= 8, got {width}x{height}")
     check_range("--seed", args.seed, 0)
-    check_range("--rooms", args.rooms, 1)
-    check_range("--frames", args.frames, 2)
+    if args.rooms is not None:
+        check_range("--rooms", args.rooms, 1)
+    if args.frames is not None:
+        check_range("--frames", args.frames, 2)
     check_range("--ssaa", args.ssaa, 1)
-    if args.layout == "twin" and args.rooms < 2:
-        raise CLIError(f"--layout twin: needs --rooms >= 2, got {args.rooms}")
     from ..data.synth import SceneLayout
+    from ..data.synth.scenarios import scenario_config
 
-    cfg = SynthConfig(layout=SceneLayout(twin=args.layout == "twin"), seed=args.seed, rooms=args.rooms, frames=args.frames, width=width,
-                      height=height, noise=parse_noise(args.noise), second_pass=args.second_pass,
-                      ssaa=args.ssaa, **motion)
+    if args.scenario != "default":
+        for opt, given in (("--rooms", args.rooms is not None), ("--layout", args.layout is not None),
+                           ("--second-pass", args.second_pass)):
+            if given:
+                raise CLIError(f"{opt}: the {args.scenario} scenario sets its own rooms and path; leave {opt} out "
+                               "or use --scenario default")
+        base = scenario_config(args.scenario, **motion)  # the whole tour at these motion caps
+        if args.frames is not None and args.frames > base.frames:
+            raise CLIError(f"--frames: the {args.scenario} tour is {base.frames} frames long (--frames N takes "
+                           f"its first N), got {args.frames}")
+        cfg = replace(base, seed=args.seed, width=width, height=height, ssaa=args.ssaa,
+                      frames=base.frames if args.frames is None else args.frames,
+                      noise=base.noise if args.noise is None else parse_noise(args.noise))
+    else:
+        rooms = 2 if args.rooms is None else args.rooms
+        if args.layout == "twin" and rooms < 2:
+            raise CLIError(f"--layout twin: needs --rooms >= 2, got {rooms}")
+        cfg = SynthConfig(layout=SceneLayout(twin=args.layout == "twin"), seed=args.seed, rooms=rooms,
+                          frames=300 if args.frames is None else args.frames, width=width, height=height,
+                          noise=parse_noise("none" if args.noise is None else args.noise),
+                          second_pass=args.second_pass, ssaa=args.ssaa, **motion)
     try:
         cfg.validate()
     except ValueError as exc:

@@ -23,7 +23,8 @@ from .scene import Scene
 class SensorNoise:
     """Optional sensor effects (all off by default).
 
-    Attributes:
+    Attributes (the figures each comes from are in README's "Sensor model"; ``benchmarks/bench_sensor.py`` checks
+    them against 7-Scenes' Kinect frames):
         depth_sigma: scale of the axial depth noise ``sigma(z) = depth_sigma * (0.0012 + 0.0019 (z - 0.4)^2)``
             metres (the Kinect model of Nguyen et al., 3DIMPVT 2012; 1 = Kinect-like).
         holes: fraction of pixels dropped in small blobs (depth 0).
@@ -31,6 +32,14 @@ class SensorNoise:
         color_sigma: std of additive Gaussian colour noise, in 0..255 units.
         max_depth: farther hits read as 0 (no measurement); :func:`synthesize` needs it in ``(0, 10]`` m, the
             range of its 16-bit depth files.
+        depth_step: disparity quantisation: depth comes in steps of ``depth_step * z^2`` metres (Kinect v1:
+            2.85e-3, Khoshelham & Elberink, Sensors 2012: 7 cm at 5 m; 0 = off).
+        edge_holes: probability that a pixel beside a depth jump (the far side, within 2 px: the projector's
+            shadow and the matching window's dropout at occluding edges) reads 0.
+        motion_blur: exposure time as a fraction of the frame interval: the colour image averages the views
+            along the last ``motion_blur`` of the motion from the previous frame (0 = a still shutter).
+        exposure: room-to-room exposure change: each room has a gain in ``1 +- exposure`` (uniform), eased in
+            over 0.5 m either side of a doorway, as auto-exposure adapts to a room's light.
     """
 
     depth_sigma: float = ranged(0.0, within("[0, 10]"))
@@ -40,6 +49,10 @@ class SensorNoise:
     color_sigma: float = ranged(0.0, within("[0, 64]"))
     # bounded by the depth file format instead (see SynthConfig.validate)
     max_depth: float = 10.0
+    depth_step: float = ranged(0.0, within("[0, 0.05]"))
+    edge_holes: float = ranged(0.0, within("[0, 1]"))
+    motion_blur: float = ranged(0.0, within("[0, 1]"))
+    exposure: float = ranged(0.0, within("[0, 0.5]"))
 
 
 def noise_problem(noise: SensorNoise) -> str | None:
@@ -55,6 +68,9 @@ PRESETS = {
     "none": SensorNoise(),
     "light": SensorNoise(depth_sigma=0.5, holes=0.005, grazing_deg=85.0, color_sigma=1.5),
     "kinect": SensorNoise(depth_sigma=1.0, holes=0.02, grazing_deg=80.0, color_sigma=3.0),
+    # The benchmark scenarios' sensor: every effect on, each at the figure README's "Sensor model" gives.
+    "realistic": SensorNoise(depth_sigma=0.6, holes=0.08, grazing_deg=78.0, color_sigma=1.0, max_depth=4.5,
+                             depth_step=2.85e-3, edge_holes=0.6, motion_blur=0.5, exposure=0.12),
 }
 
 
@@ -158,13 +174,16 @@ class Renderer:
         col[hit] = albedo * light[:, None]
         return col
 
-    def render(self, c2w: np.ndarray, noise: SensorNoise | None = None, rng: np.random.Generator | None = None):
+    def render(self, c2w: np.ndarray, noise: SensorNoise | None = None, rng: np.random.Generator | None = None,
+               prev_c2w: np.ndarray | None = None, gain: float = 1.0):
         """One view.
 
         Args:
             c2w: ``[4, 4]`` camera-to-world (OpenCV axes).
             noise: sensor effects (None: exact).
             rng: random source for the noise (required when noise is on).
+            prev_c2w: the previous frame's pose, for ``noise.motion_blur`` (None: no blur).
+            gain: exposure gain of this frame's colour (see ``noise.exposure``).
 
         Returns:
             ``(rgb uint8 [H, W, 3], depth float32 [H, W] metres (0 = none), semantics int32 [H, W] (-1 = none))``.
@@ -182,6 +201,10 @@ class Renderer:
             col = col.reshape(self.h, s, self.w, s, 3).mean(axis=(1, 3))
         else:
             col = self._shade(c2w, t, prim, d)
+        if noise is not None and noise.motion_blur > 0 and prev_c2w is not None:
+            col = self._motion_blur(col, depth, np.asarray(prev_c2w, np.float64), c2w, noise.motion_blur)
+        if gain != 1.0:
+            col = col * np.float32(gain)
         if self.blur_sigma > 0:  # lens blur: softens the aliasing of one ray per pixel, as real optics do
             import cv2
 
@@ -191,12 +214,65 @@ class Renderer:
             if rng is None:
                 raise ValueError("render: noise needs an rng")
             depth = _apply_depth_noise(depth, t, prim, d, self._normals, noise, rng)
+            if noise.depth_step > 0:
+                depth = _quantise(depth, noise.depth_step)
+            if noise.edge_holes > 0:
+                depth = _drop_edges(depth, np.where(hit, t, 0.0), noise.edge_holes, rng)
             if noise.color_sigma > 0:
                 rgb = rgb + rng.normal(0.0, noise.color_sigma, rgb.shape)
         if noise is not None and noise.max_depth > 0:
             depth[depth > noise.max_depth] = 0.0
         rgb = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
         return rgb, depth, sem
+
+
+    def _motion_blur(self, col: np.ndarray, depth: np.ndarray, prev: np.ndarray, cur: np.ndarray,
+                     fraction: float, samples: int = 4) -> np.ndarray:
+        """``col [H, W, 3]`` averaged with the views at ``samples - 1`` poses earlier in the exposure (the last
+        ``fraction`` of the way from ``prev`` to ``cur``; rotation along the geodesic, translation linear). Each earlier view is the current image warped by the current depth (``[H, W]``, 0 = none:
+        3 m assumed), which is exact away from occlusion edges and costs a remap instead of a ray cast."""
+        import cv2
+
+        from ...geometry.se3 import invert_pose
+
+        # geodesic: prev rotated by a fraction of the relative rotation's axis-angle (cv2.Rodrigues is
+        # OpenCV's SO(3) exp/log; the torch-backed geometry.lie costs 13 ms a call here)
+        rvec = cv2.Rodrigues(prev[:3, :3].T @ cur[:3, :3])[0]
+        pts = self._dirs * np.where(depth > 0, depth, 3.0)[..., None]  # [H, W, 3] camera frame
+        w2c = invert_pose(cur)
+        acc = col.astype(np.float32).copy()
+        for j in range(1, samples):
+            a = 1.0 - fraction * j / (samples - 1)  # 1 = the current pose, 1 - fraction = the exposure's start
+            pose = np.eye(4)
+            pose[:3, :3] = prev[:3, :3] @ cv2.Rodrigues(a * rvec)[0]
+            pose[:3, 3] = prev[:3, 3] + a * (cur[:3, 3] - prev[:3, 3])
+            rel = w2c @ pose  # the earlier camera's frame -> the current camera's frame
+            xc = pts @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
+            z = np.maximum(xc[..., 2], 1e-3)
+            mx = (self.K[0, 0] * xc[..., 0] / z + self.K[0, 2]).astype(np.float32)
+            my = (self.K[1, 1] * xc[..., 1] / z + self.K[1, 2]).astype(np.float32)
+            acc += cv2.remap(col, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return acc / samples
+
+
+def _quantise(depth: np.ndarray, step: float) -> np.ndarray:
+    """Depth in disparity steps: ``1 / z`` rounded to multiples of ``step`` (so steps of ``step * z^2`` in z)."""
+    out = depth.copy()
+    ok = out > 0
+    out[ok] = 1.0 / (np.maximum(np.rint(1.0 / (out[ok] * step)), 1.0) * step)
+    return out.astype(np.float32)
+
+
+def _drop_edges(depth: np.ndarray, exact: np.ndarray, p: float, rng) -> np.ndarray:
+    """Drop, with probability ``p``, the pixels within 2 px on the far side of a depth jump > 10 % of z."""
+    import cv2
+
+    near = cv2.erode(np.where(exact > 0, exact, 1e3).astype(np.float32), np.ones((5, 5), np.uint8))
+    far_side = (exact > 0) & (exact - near > 0.1 * exact)
+    drop = far_side & (rng.random(depth.shape) < p)
+    out = depth.copy()
+    out[drop] = 0.0
+    return out
 
 
 def _apply_depth_noise(depth, t, prim, d, normals, noise: SensorNoise, rng) -> np.ndarray:

@@ -53,6 +53,9 @@ class SceneLayout:
     door_width: float = 1.2
     door_height: float = 2.1
     twin: bool = False
+    #: how many of the furniture templates the rooms cycle through (2: today's default worlds; 3: every room
+    #: of a 3-room row furnished differently)
+    templates: int = 2
 
 
 @dataclass
@@ -300,6 +303,7 @@ FURNITURE = {  # name: (builder, width along the wall, depth into the room)
 _TEMPLATES = [
     (["sofa", "lamp", "plant"], ["dining", "shelf"]),
     (["bed", "lamp", "cabinet"], ["shelf", "cabinet", "plant"]),
+    (["dining", "plant", "lamp"], ["cabinet", "shelf", "shelf"]),
 ]
 
 
@@ -352,6 +356,8 @@ def build_scene(seed: int, layout: SceneLayout | None = None, texels: int = 256)
     lay = layout or SceneLayout()
     if lay.rooms < 1:
         raise ValueError("need at least one room")
+    if not 1 <= lay.templates <= len(_TEMPLATES):
+        raise ValueError(f"templates must be in [1, {len(_TEMPLATES)}], got {lay.templates}")
     rng = np.random.default_rng(seed)
     b = _Builder(rng, texels)
     L, W, H, th = lay.length, lay.width, lay.height, lay.wall_thickness
@@ -389,7 +395,7 @@ def build_scene(seed: int, layout: SceneLayout | None = None, texels: int = 256)
             rng = np.random.default_rng([seed, 2])
             b.rng = rng
         # furniture along the long walls (template alternates by room; order and gaps are random)
-        south, north = _TEMPLATES[0 if lay.twin else r % len(_TEMPLATES)]
+        south, north = _TEMPLATES[0 if lay.twin else r % min(lay.templates, len(_TEMPLATES))]
         south, north = list(rng.permutation(south)), list(rng.permutation(north))
         _place_along(b, _WallFrame([x0, 0.0, 0.0], [1, 0, 0], [0, 1, 0]), L, south, mats, r)
         _place_along(b, _WallFrame([x0 + L, W, 0.0], [-1, 0, 0], [0, -1, 0]), L, north, mats, r)

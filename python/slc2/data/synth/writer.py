@@ -25,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ...geometry.overlap import frame_overlap, make_view
 from ..imageio import write_color_jpg, write_depth_png, write_labels_png
 from .path import HANDHELD, camera_path
+from .tour import tour_path
 from .render import PRESETS, Renderer, SensorNoise, noise_problem
 from .scene import CLASS_NAMES, SceneLayout, build_scene
 
@@ -52,6 +54,10 @@ class SynthConfig:
         blur_sigma: lens blur of the colour images, pixels (0 = none).
         jpeg_quality: JPEG quality of the colour images.
         layout: room sizes (``rooms`` overrides ``layout.rooms``).
+        tour_rings, tour_lanes: non-empty: the camera walks :func:`.tour.tour_path` (these rings, in order)
+            instead of the loop of :mod:`.path`, and ``frames`` (at most the tour's length) takes its first
+            frames. Set by the benchmark scenarios (:mod:`.scenarios`).
+        scenario: the scenario's name, recorded in ``scene.json`` ("" for none).
     """
 
     seed: int = 0
@@ -68,6 +74,9 @@ class SynthConfig:
     blur_sigma: float = 0.5
     jpeg_quality: int = 95
     layout: SceneLayout = field(default_factory=SceneLayout)
+    tour_rings: tuple = ()
+    tour_lanes: tuple = ()
+    scenario: str = ""
 
     def resolved_noise(self) -> SensorNoise:
         if isinstance(self.noise, SensorNoise):
@@ -99,6 +108,12 @@ class SynthConfig:
             raise ValueError(f"noise max_depth must be in (0, {top:g}] m (16-bit depth at {DEPTH_SCALE} units "
                              f"per metre), got {max_depth}")
 
+        if self.tour_rings:
+            n = len(scene_and_path(self, scene=False)[1])
+            if self.frames > n:
+                raise ValueError(f"frames must be <= {n} (the length of the {self.scenario or 'tour'} walk), "
+                                 f"got {self.frames}")
+
     def intrinsics(self) -> np.ndarray:
         fx = 0.5 * self.width / np.tan(np.radians(self.hfov_deg) / 2)
         return np.array([[fx, 0.0, (self.width - 1) / 2], [0.0, fx, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
@@ -111,6 +126,34 @@ class SynthConfig:
 _MEM_FIXED, _MEM_PER_ROOM, _MEM_PER_RAY, _MEM_PER_FRAME = 250e6, 40e6, 320.0, 1e3
 #: Disk per frame and pixel: 1.96 bytes measured (colour JPEG + depth PNG + labels PNG, kinect noise, 320x240).
 _DISK_PER_PIXEL = 2.5
+
+
+def scene_and_path(cfg: SynthConfig, scene: bool = True):
+    """``(Scene or None, poses float64 [F, 4, 4])`` of ``cfg``: the world and the camera's whole walk (a tour
+    is returned in full; :func:`synthesize` writes its first ``cfg.frames`` frames)."""
+    layout = SceneLayout(**{**asdict(cfg.layout), "rooms": cfg.rooms})
+    if cfg.tour_rings:
+        poses = tour_path(layout, list(cfg.tour_rings), list(cfg.tour_lanes), speed=cfg.speed,
+                          turn_rate_deg=cfg.turn_rate_deg)
+    else:
+        poses = camera_path(layout, cfg.frames, second_pass=cfg.second_pass, speed=cfg.speed,
+                            turn_rate_deg=cfg.turn_rate_deg)
+    return (build_scene(cfg.seed, layout) if scene else None), poses
+
+
+def exposure_gains(cfg: SynthConfig, layout: SceneLayout, poses: np.ndarray) -> np.ndarray:
+    """``float64 [F]`` colour gain of each frame: each room's gain (``1 +- noise.exposure``, seeded), eased
+    in over 0.5 m either side of each doorway by the camera's x (all ones when ``exposure`` is 0)."""
+    ex = cfg.resolved_noise().exposure
+    if ex <= 0:
+        return np.ones(len(poses))
+    room_gain = 1.0 + ex * np.random.default_rng([cfg.seed, 3]).uniform(-1.0, 1.0, layout.rooms)
+    x = poses[:, 0, 3]
+    g = np.full(len(poses), room_gain[0])
+    for r in range(1, layout.rooms):
+        u = np.clip((x - (r * layout.length - 0.5)) / 1.0, 0.0, 1.0)
+        g += (room_gain[r] - room_gain[r - 1]) * u * u * (3 - 2 * u)
+    return g
 
 
 def estimate_memory_bytes(cfg: SynthConfig) -> float:
@@ -255,15 +298,23 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
     remove_stale_temps(out)
     tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(out, "tmp", os.getpid()), dir=out.parent))
     try:
-        scene = build_scene(cfg.seed, layout)
-        poses = camera_path(layout, cfg.frames, second_pass=cfg.second_pass, speed=cfg.speed,
-                            turn_rate_deg=cfg.turn_rate_deg)
+        scene, poses = scene_and_path(cfg)
+        poses = poses[:cfg.frames]
+        gains = exposure_gains(cfg, layout, poses)
         renderer = Renderer(scene, K, cfg.width, cfg.height, ssaa=cfg.ssaa, blur_sigma=cfg.blur_sigma)
         (tmp / "results").mkdir()
         (tmp / "semantic").mkdir()
         noise_rng = np.random.default_rng([cfg.seed, 1])
+        views = []
         for i, pose in enumerate(poses):
-            rgb, depth, sem = renderer.render(pose, noise, noise_rng)
+            rgb, depth, sem = renderer.render(pose, noise, noise_rng, prev_c2w=poses[i - 1] if i else None,
+                                              gain=float(gains[i]))
+            if cfg.tour_rings and i % REVISIT_STEP == 0:
+                # half resolution (pixel centres stay at integer coordinates: K halves exactly)
+                # exact depth within the sensor's range: the surfaces the camera can see from there
+                half = np.diag([0.5, 0.5, 1.0]) @ K
+                exact = renderer.render(pose)[1][::2, ::2]
+                views.append(make_view(np.where(exact <= noise.max_depth, exact, 0.0), half, pose, step=2))
             write_color_jpg(tmp / "results" / f"frame{i:06d}.jpg", rgb, cfg.jpeg_quality)
             write_depth_png(tmp / "results" / f"depth{i:06d}.png", depth, DEPTH_SCALE)
             write_labels_png(tmp / "semantic" / f"semantic{i:06d}.png", sem)
@@ -272,6 +323,8 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
             for p in poses:
                 fh.write(" ".join(f"{x:.10e}" for x in p.reshape(-1)) + "\n")
         write_ply(tmp / "mesh.ply", *interior_mesh(scene))
+        if cfg.tour_rings:
+            (tmp / "revisits.json").write_text(json.dumps(revisits(views, REVISIT_STEP), indent=1) + "\n")
         meta = {
             "format": "slc2-synth",
             "class_names": CLASS_NAMES,
@@ -284,6 +337,7 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
             "rooms": [{"min": [r * layout.length, 0.0, 0.0], "max": [(r + 1) * layout.length, layout.width,
                                                                       layout.height]} for r in range(layout.rooms)],
             "objects": scene.objects,
+            "scenario": cfg.scenario,
             "generator": {"name": "slc2.data.synth", "version": GENERATOR_VERSION,
                           "config": {**asdict(cfg), "noise": asdict(noise), "layout": asdict(layout)}},
         }
@@ -299,6 +353,32 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
                 break
         raise
     return out
+
+
+#: Keyframe spacing of the revisit list, the most frames apart a revisit can be called "the same place" from
+#: (:data:`REVISIT_MIN_LAG`) and the overlap it needs (the loop-closure validation's measure and threshold).
+REVISIT_STEP, REVISIT_MIN_LAG, REVISIT_MIN_OVERLAP = 5, 300, 0.3
+
+
+def revisits(views: list, step: int, min_lag: int = REVISIT_MIN_LAG, min_overlap: float = REVISIT_MIN_OVERLAP) -> dict:
+    """The true revisits among keyframe-spaced exact-depth views (``views[k]`` is frame ``k * step``): every
+    pair more than ``min_lag`` frames apart whose GT depth overlap (:func:`slc2.geometry.overlap.frame_overlap`)
+    is at least ``min_overlap``: ``{"pairs": [[i, j, overlap], ...], "step", "min_lag", "min_overlap"}``."""
+    pos = np.array([v.c2w[:3, 3] for v in views])
+    fwd = np.array([v.c2w[:3, 2] for v in views])
+    pairs = []
+    for b in range(len(views)):
+        for a in range(b):
+            if (b - a) * step <= min_lag:
+                break
+            # cheap tests first: two views 5 m apart or facing apart by > 100 degrees share no surface here
+            if np.linalg.norm(pos[a] - pos[b]) > 5.0 or fwd[a] @ fwd[b] < -0.17:
+                continue
+            o = frame_overlap(views[a], views[b])
+            if o >= min_overlap:
+                pairs.append([a * step, b * step, round(o, 4)])
+    pairs.sort()
+    return {"pairs": pairs, "step": step, "min_lag": min_lag, "min_overlap": min_overlap}
 
 
 def _swap_in(tmp: Path, out: Path) -> None:

@@ -1,0 +1,49 @@
+"""Named, reproducible benchmark worlds for ``slc2 synth --scenario NAME``.
+
+- ``default``: today's default scene (2 rooms, the loop of :mod:`.path`, no sensor noise, 300 frames): the
+  tests and the demo.
+- ``multiroom``: a drift benchmark with ScanNet's structure. Three rooms in a row (4 x 3.6 m each, joined by
+  1.2 m doorways; a living room, a bedroom and a dining room, each furnished from its own template), the
+  realistic sensor (``--noise realistic``: README's "Sensor model") and a 1977-frame tour
+  (:mod:`.tour`): from the first room's west end, out to the far end of the third room and back (ring 1, 8.6 m
+  out), then out to the first doorway and back (ring 2, 4.4 m). The camera leaves the start's surfaces for most
+  of the walk and comes back three times: ring 2's eastward leg revisits ring 1's after ~1280 frames, ring 2's
+  westward leg revisits ring 1's after ~690 frames, and the tour's last frames revisit its first after
+  ~1970. ``revisits.json`` lists every GT revisit pair.
+- ``multiroom-twin``: the same tour through three identical rooms (the same furniture, placement, materials
+  and textures in each; the end walls and doorways alone tell them apart): for false loops.
+
+``--seed``, ``--size``, ``--noise`` and ``--frames`` (the tour's first N frames) apply on top of a scenario.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from .scene import SceneLayout
+from .writer import SynthConfig
+
+#: ring east ends (m) and lane half-widths (m) of the multi-room tour, in walking order
+_RINGS, _LANES = (8.6, 4.4), (0.4, 0.3)
+
+SCENARIOS = {
+    "default": SynthConfig(scenario="default"),
+    "multiroom": SynthConfig(rooms=3, layout=SceneLayout(rooms=3, templates=3), noise="realistic",
+                             tour_rings=_RINGS, tour_lanes=_LANES, scenario="multiroom"),
+    "multiroom-twin": SynthConfig(rooms=3, layout=SceneLayout(rooms=3, twin=True), noise="realistic",
+                                  tour_rings=_RINGS, tour_lanes=_LANES, scenario="multiroom-twin"),
+}
+
+
+def scenario_config(name: str, **overrides) -> SynthConfig:
+    """The :class:`SynthConfig` of scenario ``name`` with ``overrides`` (``seed``, ``frames``, ``width``,
+    ``speed``, ...) applied; a tour's ``frames`` defaults to the whole tour. KeyError naming the known
+    scenarios."""
+    if name not in SCENARIOS:
+        raise KeyError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
+    cfg = replace(SCENARIOS[name], **overrides)
+    if cfg.tour_rings and "frames" not in overrides:
+        from .writer import scene_and_path
+
+        cfg = replace(cfg, frames=len(scene_and_path(cfg, scene=False)[1]))
+    return cfg
