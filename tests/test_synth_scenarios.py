@@ -82,7 +82,7 @@ def test_revisit_list_matches_the_gt_poses(tour):
     cfg, scene, poses = tour
     step = 50
     views = _views(cfg, scene, poses, range(0, len(poses), step))
-    rev = revisits(list(views.values()), step)
+    rev = revisits(list(views.values()), step, reach=2 * cfg.resolved_noise().max_depth)
     assert rev["pairs"]
     lags = sorted({j - i for i, j, _ in rev["pairs"]})
     assert min(lags) > REVISIT_MIN_LAG and max(lags) >= 800

@@ -32,6 +32,8 @@ class SensorNoise:
         color_sigma: std of additive Gaussian colour noise, in 0..255 units.
         max_depth: farther hits read as 0 (no measurement); :func:`synthesize` needs it in ``(0, 10]`` m, the
             range of its 16-bit depth files.
+        min_depth: nearer hits read as 0 (the projector pattern is out of focus: Kinect v1 and Structure
+            Sensor start at 0.4-0.5 m; 0 = off).
         depth_step: disparity quantisation: depth comes in steps of ``depth_step * z^2`` metres (Kinect v1:
             2.85e-3, Khoshelham & Elberink, Sensors 2012: 7 cm at 5 m; 0 = off).
         edge_holes: probability that a pixel beside a depth jump (the far side, within 2 px: the projector's
@@ -50,6 +52,7 @@ class SensorNoise:
     # bounded by the depth file format instead (see SynthConfig.validate)
     max_depth: float = 10.0
     depth_step: float = ranged(0.0, within("[0, 0.05]"))
+    min_depth: float = ranged(0.0, within("[0, 2]"))
     edge_holes: float = ranged(0.0, within("[0, 1]"))
     motion_blur: float = ranged(0.0, within("[0, 1]"))
     exposure: float = ranged(0.0, within("[0, 0.5]"))
@@ -70,7 +73,7 @@ PRESETS = {
     "kinect": SensorNoise(depth_sigma=1.0, holes=0.02, grazing_deg=80.0, color_sigma=3.0),
     # The benchmark scenarios' sensor: every effect on, each at the figure README's "Sensor model" gives.
     "realistic": SensorNoise(depth_sigma=0.6, holes=0.08, grazing_deg=78.0, color_sigma=1.0, max_depth=4.5,
-                             depth_step=2.85e-3, edge_holes=0.6, motion_blur=0.5, exposure=0.12),
+                             min_depth=0.4, depth_step=2.85e-3, edge_holes=0.6, motion_blur=0.5, exposure=0.12),
 }
 
 
@@ -222,6 +225,8 @@ class Renderer:
                 rgb = rgb + rng.normal(0.0, noise.color_sigma, rgb.shape)
         if noise is not None and noise.max_depth > 0:
             depth[depth > noise.max_depth] = 0.0
+        if noise is not None and noise.min_depth > 0:
+            depth[depth < noise.min_depth] = 0.0
         rgb = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
         return rgb, depth, sem
 

@@ -24,7 +24,7 @@ from .scene import SceneLayout
 from .writer import SynthConfig
 
 #: ring east ends (m) and lane half-widths (m) of the multi-room tour, in walking order
-_RINGS, _LANES = (8.6, 4.4), (0.4, 0.3)
+_RINGS, _LANES = (9.0, 3.2), (0.4, 0.3)
 
 SCENARIOS = {
     "default": SynthConfig(scenario="default"),

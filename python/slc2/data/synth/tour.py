@@ -5,7 +5,8 @@ U-turn, west along the north lane, a U-turn. The tour starts on the north lane a
 (looking at the first room's end wall), turns at ``x_lo``, then walks one ring per entry of ``rings`` (each out
 to its own east end ``x_hi``) and ends its last westward leg back at ``start_x``.
 
-It looks where it walks (the path's heading), with a look-around sway in yaw, a pitch and roll sway and a
+The lanes close in towards the corridor's axis at each doorway, so the camera passes through a doorway's
+middle. It looks where it walks (the path's heading), with a look-around sway in yaw, a pitch and roll sway and a
 height bob that depend on the position ``x`` and the walking direction only: passing a place in the same
 direction again gives nearly the view of the first pass (a revisit), offset by the lanes of the two rings (each
 ring has its own lane half-width, as a person never walks the same line twice). The sway fades out in the
@@ -49,7 +50,19 @@ def tour_xy(layout: SceneLayout, rings: list[float], lanes: list[float], x_lo: f
         parts.append(_straight(x_hi, start_x if k == len(rings) - 1 else x_lo, cy + lane))
         north = lane
     pts = np.concatenate([p if i == 0 else p[1:] for i, p in enumerate(parts)])
-    return pts
+    return _through_doorways(pts, layout)
+
+
+def _through_doorways(pts: np.ndarray, layout: SceneLayout, ratio: float = 0.3, width: float = 0.6) -> np.ndarray:
+    """The lanes drawn in towards the corridor's axis at each doorway (to ``ratio`` of their offset, eased
+    over ``width`` metres either side), so the camera walks through a doorway's middle, as people do, and not
+    a hand's width from its frame."""
+    cy = layout.width / 2
+    doors = np.arange(1, layout.rooms) * layout.length
+    g = np.exp(-(((pts[:, :1] - doors[None, :]) / width) ** 2)).sum(axis=1)
+    out = pts.copy()
+    out[:, 1] = cy + (pts[:, 1] - cy) * (1.0 - (1.0 - ratio) * np.minimum(g, 1.0))
+    return out
 
 
 def tour_channels(xy: np.ndarray, height: float, pitch_deg: float, sway_deg: float) -> dict[str, np.ndarray]:

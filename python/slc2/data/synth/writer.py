@@ -324,7 +324,8 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
                 fh.write(" ".join(f"{x:.10e}" for x in p.reshape(-1)) + "\n")
         write_ply(tmp / "mesh.ply", *interior_mesh(scene))
         if cfg.tour_rings:
-            (tmp / "revisits.json").write_text(json.dumps(revisits(views, REVISIT_STEP), indent=1) + "\n")
+            rev = revisits(views, REVISIT_STEP, reach=2 * noise.max_depth)
+            (tmp / "revisits.json").write_text(json.dumps(rev, indent=1) + "\n")
         meta = {
             "format": "slc2-synth",
             "class_names": CLASS_NAMES,
@@ -360,19 +361,19 @@ def synthesize(out_dir: str | Path, config: SynthConfig | None = None, *, overwr
 REVISIT_STEP, REVISIT_MIN_LAG, REVISIT_MIN_OVERLAP = 5, 300, 0.3
 
 
-def revisits(views: list, step: int, min_lag: int = REVISIT_MIN_LAG, min_overlap: float = REVISIT_MIN_OVERLAP) -> dict:
+def revisits(views: list, step: int, min_lag: int = REVISIT_MIN_LAG, min_overlap: float = REVISIT_MIN_OVERLAP,
+             reach: float = 20.0) -> dict:
     """The true revisits among keyframe-spaced exact-depth views (``views[k]`` is frame ``k * step``): every
     pair more than ``min_lag`` frames apart whose GT depth overlap (:func:`slc2.geometry.overlap.frame_overlap`)
-    is at least ``min_overlap``: ``{"pairs": [[i, j, overlap], ...], "step", "min_lag", "min_overlap"}``."""
+    is at least ``min_overlap``: ``{"pairs": [[i, j, overlap], ...], "step", "min_lag", "min_overlap"}``.
+    ``reach``: twice the farthest depth in the views (cameras farther apart see no common surface)."""
     pos = np.array([v.c2w[:3, 3] for v in views])
-    fwd = np.array([v.c2w[:3, 2] for v in views])
     pairs = []
     for b in range(len(views)):
         for a in range(b):
             if (b - a) * step <= min_lag:
                 break
-            # cheap tests first: two views 5 m apart or facing apart by > 100 degrees share no surface here
-            if np.linalg.norm(pos[a] - pos[b]) > 5.0 or fwd[a] @ fwd[b] < -0.17:
+            if np.linalg.norm(pos[a] - pos[b]) > reach:
                 continue
             o = frame_overlap(views[a], views[b])
             if o >= min_overlap:
