@@ -361,3 +361,104 @@ def test_interruption_found_through_an_import_error():
 def test_argument_errors_are_one_line(tmp_path, args, culprit):
     assert_user_error(slc2(*args, cwd=tmp_path), culprit, "--help")
     assert leftovers(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------------------------- wrong pairings
+def _fake_run(folder: Path, dataset: Path, n: int = 8) -> Path:
+    """A run folder as far as the eval commands look before loading it: run.json (the dataset recorded as
+    `slc2 run` records it, absolute) and trajectory.txt (the path _seven_scenes walks, stamped k/30)."""
+    folder.mkdir()
+    (folder / "run.json").write_text(json.dumps({"dataset": str(dataset.resolve()), "frames": n}))
+    _tum(folder / "trajectory.txt", n)
+    return folder
+
+
+def test_loops_with_one_place_warns_that_it_cannot_separate_methods(tmp_path):
+    seq = _seven_scenes(tmp_path / "still")
+    (seq / "camera-intrinsics.txt").write_text("20 0 8\n0 20 6\n0 0 1\n")
+    for i in range(8):  # the camera never moves: every keyframe sees what the first saw, one place
+        np.savetxt(seq / f"frame-{i:06d}.pose.txt", np.eye(4))
+    run = slc2("eval", "loops", str(seq), "--keyframe-every", "1", "--exclude-window", "0", "--method",
+               "random,hsv", "--json")
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    assert out["places"] == 1 and out["positives"] == 7
+    assert out["methods"]["random"]["f1"] == out["methods"]["hsv"]["f1"] == 1.0  # why it must be said
+    warn = [ln for ln in run.stderr.splitlines() if "warning" in ln]
+    assert len(warn) == 1 and "only 1 place (fewer than 3)" in warn[0] and "cannot separate the methods" in warn[0]
+    assert "--place-overlap" in warn[0] and "Traceback" not in run.stderr
+
+
+def test_loops_run_of_another_dataset_is_refused(tmp_path):
+    a, b = _seven_scenes(tmp_path / "a"), _seven_scenes(tmp_path / "b")
+    run_dir = _fake_run(tmp_path / "run", a)
+    # refused before the run is loaded (this fake one could not be) or any frame read
+    assert_user_error(slc2("eval", "loops", str(b), "--run", str(run_dir), "--method", "latent"),
+                      f"--run: {run_dir} is a run of {a.resolve()}, not of {b}")
+    # the recorded folder gone (moved to b, say): a warning, and b's frames are read
+    a.rename(tmp_path / "a-moved")
+    r = slc2("eval", "loops", str(b), "--run", str(run_dir), "--method", "latent")
+    assert r.stderr.splitlines()[0] == (f"slc2 eval loops: warning: {run_dir} is a run of {a.resolve()}, which no "
+                                        f"longer exists (moved?); reading its frames from {b}")
+    assert "Traceback" not in r.stderr
+
+
+def test_traj_of_a_run_against_another_dataset_warns(tmp_path):
+    a, b = _seven_scenes(tmp_path / "a"), _seven_scenes(tmp_path / "b")  # the same stamps: they line up
+    for seq in (a, b):
+        (seq / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
+    est = _fake_run(tmp_path / "run", a) / "trajectory.txt"
+    ok = slc2("eval", "traj", str(est), str(a), "--json")
+    assert ok.returncode == 0 and ok.stderr == "", ok.stderr
+    other = slc2("eval", "traj", str(est), str(b), "--json")
+    assert other.returncode == 0, other.stderr
+    assert other.stderr.splitlines() == [
+        f"slc2 eval traj: warning: {est} is from a run of {a.resolve()} (its run.json), but the ground truth is of "
+        f"{b}: another dataset, whose timestamps may line up by chance"]
+    assert json.loads(other.stdout)["ate_rmse_m"] < 1e-6  # still evaluated: a warning, not a refusal
+
+
+
+def test_traj_ground_truth_file_is_judged_by_the_folder_it_sits_in(tmp_path, capsys):
+    from slc2.commands.eval import warn_other_dataset
+
+    a, b = _seven_scenes(tmp_path / "a"), _seven_scenes(tmp_path / "b")
+    est = str(_fake_run(tmp_path / "run", a) / "trajectory.txt")
+    warn_other_dataset(est, str(_tum(b / "groundtruth.txt", 8)))  # a GT file inside another dataset's folder
+    assert f"but the ground truth is of {b}: another dataset" in capsys.readouterr().err
+    for gt in (_tum(a / "groundtruth.txt", 8), _tum(tmp_path / "gt.txt", 8)):  # its own; one of no dataset
+        warn_other_dataset(est, str(gt))
+        assert capsys.readouterr().err == ""
+    (a / "link").symlink_to(a, target_is_directory=True)  # the same folder by another path
+    warn_other_dataset(est, str(a / "link"))
+    warn_other_dataset(str(tmp_path / "est.txt"), str(b))  # not a run's trajectory: nothing recorded
+    assert capsys.readouterr().err == ""
+
+
+# ---------------------------------------------------------------------------------------------- dataset files
+def test_intrinsics_with_fx_zero_name_the_file_and_key(tmp_path):
+    seq = _seven_scenes(tmp_path / "seq")
+    (seq / "camera-intrinsics.txt").write_text("0 0 320\n0 585 240\n0 0 1\n")
+    est = _tum(tmp_path / "est.txt", 8)
+    assert_user_error(slc2("eval", "traj", str(est), str(seq)),
+                      f"{seq / 'camera-intrinsics.txt'}: fx (row 1, column 1): must be > 0, got 0")
+
+
+def test_empty_dataset_folder_says_it_is_empty(tmp_path):
+    (tmp_path / "empty").mkdir()
+    est = _tum(tmp_path / "est.txt", 8)
+    assert_user_error(slc2("eval", "traj", str(est), str(tmp_path / "empty")),
+                      f"{tmp_path / 'empty'}: dataset folder is empty (no files in it)")
+    out = tmp_path / "out"
+    assert_user_error(slc2("run", str(tmp_path / "empty"), "--out", str(out)), "dataset folder is empty")
+    assert leftovers(tmp_path) == ["empty", "est.txt"]
+
+
+def test_run_config_with_a_yaml_slip_names_file_line_and_column(tmp_path):
+    seq = _seven_scenes(tmp_path / "seq")
+    cfg = tmp_path / "mine.yaml"
+    cfg.write_text("tracking:\n  iters: 3\n mapping:\n    iters: 2\n")  # line 3: one space, not two
+    line = assert_user_error(slc2("run", str(seq), "--config", str(cfg), "--out", str(tmp_path / "out")),
+                             f"{cfg}: line 3, column 2: not valid YAML (")
+    assert line.startswith("slc2 run: error: ")
+    assert leftovers(tmp_path) == ["mine.yaml", "seq"]

@@ -138,8 +138,15 @@ def test_kind_and_options_errors(tmp_path):
         open_dataset(root, on_bad_frame="ignore")
     empty = tmp_path / "empty"
     empty.mkdir()
+    with pytest.raises(DatasetError, match=r"empty: dataset folder is empty \(no files in it\)$"):
+        open_dataset(empty)
+    (empty / ".DS_Store").write_text("")  # hidden files do not count
+    with pytest.raises(DatasetError, match="dataset folder is empty"):
+        open_dataset(empty, kind="replica")
+    (empty / "notes.txt").write_text("")
     with pytest.raises(DatasetError, match=r"unknown dataset layout \(known layouts: replica.*7scenes"):
         open_dataset(empty)
+    (empty / "notes.txt").unlink()
     with pytest.raises(DatasetError, match="dataset folder not found"):
         open_dataset(tmp_path / "missing")
     (empty / "results").mkdir()

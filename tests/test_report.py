@@ -240,3 +240,159 @@ def test_report_in_a_real_browser(run_dir, tmp_path):
     a = np.asarray(Image.open(shot).convert("RGB")).astype(float)
     assert a.std() > 10  # not a blank page
     assert len(np.unique(a.reshape(-1, 3)[:: 7], axis=0)) > 200  # images drawn, not only text
+
+
+# ------------------------------------------------------------------------------------ a hand-made run folder
+# The page's rules on a run folder written by hand (no SLAM run): fast, and every value known.
+_HYPOTHESIS = {  # the fields the loop layer records for one hypothesis (slam/loops.py), ICP run, rejected
+    "query_frame": 2, "place_frame": 0, "query_keyframe": 2, "place_keyframe": 0, "descriptor_distance": 1.141,
+    "overlap": 0.5702, "semantic_agreement": 0.96, "semantic_points": 824, "semantics_source": "rendered",
+    "detect_ms": 14.2, "detected": True, "accepted": False, "icp_fitness": 0.86, "icp_rmse": 0.0134,
+    "icp_correspondences": 11450, "icp_correction_m": 0.0402, "icp_correction_deg": 0.897, "icp_ms": 225.9,
+    "rejected": "ICP correction 0.040 m / 0.90 deg below 0.05 m / 2.5 deg: already consistent",
+    "query_source_index": 2, "place_source_index": 0,
+}
+_ACCEPTED = {**{k: v for k, v in _HYPOTHESIS.items() if k != "rejected"}, "query_frame": 1, "accepted": True,
+             "icp_correction_m": 0.081, "icp_correction_deg": 3.2, "pgo_nodes": 3, "pgo_cost_before": 1.5,
+             "pgo_cost_after": 0.1, "pgo_iterations": 4, "pgo_update_ms": 3.0, "ba_ms": 12.0,
+             "max_keyframe_shift_m": 0.05}
+
+
+def _hand_run(root: Path, frames: int = 3, threads: int = 1, loops: list | None = None, labels: bool = True) -> Path:
+    from slc2.slam.views import save_views
+
+    seq = root / "seq"  # slc2's folder layout, with class names
+    (seq / "color").mkdir(parents=True)
+    (seq / "depth").mkdir()
+    for i in range(3):
+        Image.fromarray(np.full((12, 16, 3), 40 * i + 20, np.uint8)).save(seq / "color" / f"{i:06d}.png")
+        Image.fromarray(np.full((12, 16), 1500, np.uint16)).save(seq / "depth" / f"{i:06d}.png")
+    (seq / "intrinsics.json").write_text(json.dumps({"fx": 20.0, "fy": 20.0, "cx": 7.5, "cy": 5.5, "width": 16,
+                                                     "height": 12, "depth_scale": 1000,
+                                                     "class_names": ["wall", "floor", "chair"]}))
+    run = root / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({
+        "dataset": str(seq.resolve()), "kind": None, "start_frame": 0, "frames": frames, "frames_skipped": 0,
+        "keyframes": 1, "seconds": 2.0, "fps": frames / 2.0, "threads": threads, "peak_rss_mb": 700.0,
+        "phases": {"track": {"seconds": 1.0, "ms_per_frame": 333.0}}, "command": ["slc2", "run", str(seq)],
+        "preset": "cpu", "device": "cpu", "seed": 0}))
+    (run / "metrics.json").write_text(json.dumps({"ate_rmse_cm": 1.5, "frames": frames}))
+    rows = [f"{k / 30:.6f} {0.01 * k:.6f} 0 0 0 0 0 1" for k in range(frames)]
+    (run / "trajectory.txt").write_text("\n".join(rows) + "\n")
+    plot = np.zeros((40, 60, 3), np.uint8)
+    plot[::3] = 200  # any picture: the page embeds the files it finds
+    for name in ("trajectory.png", "loops.png"):
+        Image.fromarray(plot).save(run / name)
+    (run / "loops.json").write_text(json.dumps({"summary": {}, "loops": loops or []}))
+    d = np.full((1, 12, 16), 1.5, np.float32)
+    d[0, 0, :4] = 0.0  # no depth there
+    views = {"frames": np.array([0]), "rgb_input": np.full((1, 12, 16, 3), 90, np.uint8),
+             "rgb_render": np.full((1, 12, 16, 3), 80, np.uint8), "depth_input": d, "depth_render": d + 0.01}
+    if labels:
+        lab = np.zeros((1, 12, 16), np.int16)
+        lab[0, 6:] = 2
+        lab[0, 0, 0] = -1
+        views.update(labels_input=lab, labels_render=np.where(lab == 2, 1, lab).astype(np.int16))
+    save_views(run / "views.npz", views)
+    return run
+
+
+class _Tables(HTMLParser):
+    """Every <table> as its rows of cell texts, and whether it sat inside a <details>."""
+
+    def __init__(self):
+        super().__init__()
+        self.tables: list[tuple[bool, list[list[str]]]] = []
+        self._details = 0
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "details":
+            self._details += 1
+        elif tag == "table":
+            self.tables.append((self._details > 0, []))
+        elif tag == "tr":
+            self.tables[-1][1].append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag):
+        if tag == "details":
+            self._details -= 1
+        elif tag in ("td", "th") and self._cell is not None:
+            self.tables[-1][1][-1].append("".join(self._cell).strip())
+            self._cell = None
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def _tables(page: str) -> list[tuple[bool, list[list[str]]]]:
+    p = _Tables()
+    p.feed(page)
+    return p.tables
+
+
+def test_loop_table_shows_the_columns_that_matter_and_folds_the_rest(tmp_path):
+    run = _hand_run(tmp_path, loops=[_ACCEPTED, _HYPOTHESIS])
+    page = render_html(run)
+    loop_tables = [(folded, rows) for folded, rows in _tables(page) if rows and rows[0][:2] in (
+        ["query", "place"], ["query_frame", "place_frame"])]
+    (shown, main), (folded, full) = loop_tables
+    assert not shown and folded
+    assert main[0] == ["query", "place", "result", "overlap", "descriptor distance", "ICP correction"]
+    assert main[1][2] == "accepted" and main[1][5] == "0.081 m / 3.20 deg"
+    assert main[2][2].startswith("rejected: ICP correction 0.040 m") and main[2][3:] == ["0.5702", "1.141",
+                                                                                        "0.040 m / 0.90 deg"]
+    assert main[1][0] == "1" and main[2][0] == "2"  # under the thumbnails, the frame numbers
+    # behind the toggle: every field of loops.json, once per hypothesis
+    assert set(full[0]) == set(_HYPOTHESIS) | set(_ACCEPTED) and len(full) == 3
+    assert "2 loop hypotheses, 1 accepted" in page
+    assert "1 loop hypothesis, 1 accepted" in render_html(_hand_run(tmp_path / "one", loops=[_ACCEPTED]))
+
+
+def test_metrics_say_frames_once_and_counts_read_as_english(tmp_path):
+    run = _hand_run(tmp_path, frames=3, threads=1)
+    page = render_html(run)
+    metrics = next(rows for _, rows in _tables(page) if rows and rows[0] == ["metric", "value"])
+    assert [r[0] for r in metrics].count("frames") == 1 and ["frames", "3"] in metrics
+    assert "3 frames in 2 s" in page and "1 thread." in page and "1 threads" not in page
+    # the ATE over fewer frames than the run (poses without ground truth): both, told apart
+    (run / "metrics.json").write_text(json.dumps({"ate_rmse_cm": 1.5, "frames": 2}))
+    metrics = next(rows for _, rows in _tables(render_html(run)) if rows and rows[0] == ["metric", "value"])
+    assert ["frames", "3"] in metrics and ["frames with ground truth (ATE)", "2"] in metrics
+    page = render_html(_hand_run(tmp_path / "b", frames=2, threads=4))
+    assert "2 frames in 2 s" in page and "4 threads." in page
+
+
+def test_views_have_a_depth_scale_and_a_class_legend(tmp_path):
+    from slc2.model.mesh import label_colors
+
+    page = render_html(_hand_run(tmp_path))
+    # a scale bar per keyframe, from 0 to the colour map's top (the 99th percentile of the input depth)
+    assert re.search(r'depth: <span>0</span><span class="bar" style="background:linear-gradient\(to right, '
+                     r'#[0-9a-f]{6}(, #[0-9a-f]{6}){10}\)"></span><span>1\.50 m</span>', page)
+    assert "|depth error|: <span>0</span>" in page and "<span>10 cm</span>" in page and "black: no depth" in page
+    # the legend: the classes the input and rendered labels show, named from the dataset, in their colours
+    legend = re.search(r'<p class="legend">(.*?)</p>', page).group(1)
+    names = re.findall(r'background:#([0-9a-f]{6})"></span>([^<]+)</span>', legend)
+    assert [n for _, n in names] == ["unknown", "0: wall", "1: floor", "2: chair"]
+    want = label_colors(np.array([-1, 0, 1, 2]))
+    assert [c for c, _ in names] == ["%02x%02x%02x" % tuple(int(v) for v in rgb) for rgb in want]
+    # without masks: no legend; without the dataset: ids only
+    assert 'class="legend"' not in render_html(_hand_run(tmp_path / "b", labels=False))
+    run = _hand_run(tmp_path / "c")
+    shutil.rmtree(tmp_path / "c" / "seq")
+    assert "2: class 2</span>" in render_html(run)
+    assert not re.search(r"https?://|@import|url\(", page)  # still self-contained
+
+
+def test_one_frame_run_leaves_out_the_empty_plots(tmp_path):
+    many = render_html(_hand_run(tmp_path / "a", frames=3, loops=[_ACCEPTED]))
+    assert 'alt="trajectory: estimate vs ground truth' in many and 'alt="trajectory with loop edges"' in many
+    one = render_html(_hand_run(tmp_path / "b", frames=1, loops=[]))
+    assert 'alt="trajectory: estimate vs ground truth' not in one and 'alt="trajectory with loop edges"' not in one
+    assert "1 pose: no trajectory to plot." in one and "1 frame in 2 s" in one
+    assert len(_images(one)) == 7  # the keyframe's views only (colour, depth, error, semantics)

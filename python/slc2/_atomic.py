@@ -6,6 +6,7 @@ A crash or Ctrl-C therefore leaves either the previous file or the complete new 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -30,9 +31,12 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
         yield Path(tmp)
         os.chmod(tmp, 0o644)  # mkstemp makes the file private (0600); outputs are ordinary files
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT) and exc.filename == tmp:
+            # the user knows the target, not our temp name
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
         raise
 
 

@@ -98,11 +98,13 @@ def main(argv: list[str] | None = None) -> int:
         # A signal that lands inside a C extension's import comes back as "ImportError: initialization
         # failed" caused by our exception: look through the chain for the interruption.
         cause = _interruption(exc)
+        # A command that stopped cleanly says where it stopped and how to go on (slc2 run: the resume command).
         if isinstance(cause, KeyboardInterrupt):
-            print(f"slc2 {args.command}: interrupted", file=sys.stderr)
+            print(f"slc2 {args.command}: interrupted" + (f": {cause}" if str(cause) else ""), file=sys.stderr)
             return 130
         if isinstance(cause, SystemExit) and cause.code == 128 + signal.SIGTERM:
-            print(f"slc2 {args.command}: terminated", file=sys.stderr)
+            said = getattr(cause, "message", "")
+            print(f"slc2 {args.command}: terminated" + (f": {said}" if said else ""), file=sys.stderr)
             return 128 + signal.SIGTERM
         raise
     finally:

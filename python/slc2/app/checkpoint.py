@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 import torch
@@ -21,8 +22,15 @@ FORMAT = 1
 def save_checkpoint(run_dir: Path, state: dict, meta: dict) -> Path:
     """Write ``{"format", "meta", "state"}`` to ``run_dir/checkpoint.pt`` (temp name, then rename)."""
     path = Path(run_dir) / NAME
-    with atomic_path(path, suffix=".pt") as tmp:
-        torch.save({"format": FORMAT, "meta": meta, "state": state}, tmp)
+    try:
+        with atomic_path(path, suffix=".pt") as tmp:
+            torch.save({"format": FORMAT, "meta": meta, "state": state}, tmp)
+    except RuntimeError as exc:
+        from .run_folder import is_disk_full
+
+        if is_disk_full(exc):  # torch's writer says "file write failed": name the file as an OSError would
+            raise OSError(errno.ENOSPC, "No space left on device", str(path)) from exc
+        raise
     return path
 
 

@@ -69,6 +69,7 @@ def write_loop_outputs(out: Path, slam, ds, ids: list[int], poses: np.ndarray) -
         rot, t, _ = umeyama(pos, gt_all[:, :3, 3])
         pos = pos @ rot.T + t
         gt_pos = gt_all[:, :3, 3]
-    _plot(out / "loops.png", pos, gt_pos, edges,
-          f"{summary['loops_accepted']} accepted loop(s), {summary['place_frames']} place frames")
+    n_acc, n_places = summary["loops_accepted"], summary["place_frames"]
+    _plot(out / "loops.png", pos, gt_pos, edges, f"{n_acc} accepted loop{'' if n_acc == 1 else 's'}, "
+          f"{n_places} place frame{'' if n_places == 1 else 's'}")
     return summary

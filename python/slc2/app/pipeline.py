@@ -36,6 +36,11 @@ from .loop_outputs import LOOP_OUTPUTS, write_loop_outputs
 
 __all__ = ["OUTPUTS", "USER_ERRORS", "RunOptions", "run_slam", "load_run", "RunError"]
 
+#: Seeds accepted (torch and numpy take any of these; the SLAM adds a counter to the seed).
+MAX_SEED = 2**31 - 1
+#: A first frame whose median depth lies outside this range (m) is no indoor RGB-D frame: wrong depth_scale.
+PLAUSIBLE_DEPTH_M = (0.3, 8.0)
+
 OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
            "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html", "profile.json") + LOOP_OUTPUTS
 
@@ -97,26 +102,41 @@ class RunOptions:
 
 
 class Progress:
-    """One status line on stderr: a live bar on a terminal, a line every ``every`` frames otherwise."""
+    """One status line on stderr: a live bar on a terminal, a line every ``every`` frames otherwise, with the
+    frame rate since ``start`` (the frame this process began at) and the time left at that rate."""
 
-    def __init__(self, total: int, quiet: bool, every: int = 25) -> None:
-        self.total, self.quiet, self.every = total, quiet, every
+    def __init__(self, total: int, quiet: bool, every: int = 25, start: int = 0) -> None:
+        self.total, self.quiet, self.every, self.start = total, quiet, every, start
         self.tty = sys.stderr.isatty()
         self.t0 = time.perf_counter()
+        self.open = False
 
     def update(self, done: int, loss: float | None) -> None:
         if self.quiet or (not self.tty and done % self.every and done != self.total):
             return
-        fps = done / max(time.perf_counter() - self.t0, 1e-9)
+        fps = (done - self.start) / max(time.perf_counter() - self.t0, 1e-9)
         frac = done / max(self.total, 1)
         bar = "#" * int(30 * frac)
         loss_s = "" if loss is None else f" loss {loss:.4f}"
-        line = f"[slc2 run] [{bar:<30s}] frame {done}/{self.total} {fps:.2f} fps{loss_s}"
+        eta = f" ETA {format_duration((self.total - done) / fps)}" if fps > 0 and done < self.total else ""
+        line = f"[slc2 run] [{bar:<30s}] frame {done}/{self.total} {fps:.2f} fps{eta}{loss_s}"
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+        self.open = self.tty
 
     def close(self) -> None:
-        if self.tty and not self.quiet:
+        if self.open and not self.quiet:
             print(file=sys.stderr, flush=True)
+        self.open = False
+
+
+def format_duration(seconds: float) -> str:
+    """``"42 s"``, ``"3 min 05 s"``, ``"1 h 02 min"``."""
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
 
 
 def log(msg: str, quiet: bool = False) -> None:
@@ -133,10 +153,15 @@ def _open(opts: RunOptions, cfg: SLAMConfig):
     if cfg.image_width:
         width = open_dataset(opts.dataset, kind=opts.kind, check="exists", max_frames=1).size[1]
         scale = min(1.0, cfg.image_width / width)
-    return open_dataset(
+    ds = open_dataset(
         opts.dataset, kind=opts.kind, scale=scale, start=start, max_frames=max_frames,
         on_bad_frame="skip" if opts.skip_bad_frames else "error",
     )
+    have = ds.info.frames_available
+    if stop is not None and have is not None and stop > have and not opts.resume:
+        log(f"warning: --frames {start}:{stop} reaches past the sequence's {have} frames: running {start}:{have}",
+            False)
+    return ds
 
 
 def load_run(run_dir: str | Path, dataset: str | None = None, device: str = "cpu"):
@@ -267,7 +292,10 @@ def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_pat
     ev = evaluate_trajectory(est, gt, align="se3")
     un = evaluate_trajectory(est, gt, align="none")
     m = {"ate_rmse_cm": ev.result.ate_rmse_m * 100.0, "ate_rmse_cm_unaligned": un.result.ate_rmse_m * 100.0,
-         "frames": int(ev.result.pairs)}
+         "frames": int(ev.result.pairs), "frames_without_gt": int(ev.result.excluded)}
+    if ev.result.excluded:
+        log(f"warning: {ev.result.excluded} of the {len(ids)} frames have no valid ground-truth pose (NaN or "
+            f"infinite in the dataset): the ATE is over the other {ev.result.pairs}", False)
     plot_trajectory(ev, out / "trajectory.png", title=f"ATE {m['ate_rmse_cm']:.2f} cm")
     if mesh_path is not None and ds.info.mesh_path is not None and Path(ds.info.mesh_path).is_file():
         from ..eval.datasets import Camera
@@ -294,79 +322,209 @@ def _profile_table(prof: dict) -> str:
     return "\n".join(rows)
 
 
+def _check_seed(seed: int) -> None:
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise RunError(f"--seed: must be in [0, {MAX_SEED}], got {seed}")
+
+
+def _depth_summary(ds, quiet: bool) -> None:
+    """Log the first frame's depth range and median in metres; warn when the median is no indoor depth
+    (outside :data:`PLAUSIBLE_DEPTH_M`), naming ``depth_scale`` and the value that would fit."""
+    try:
+        f = ds[0]
+    except Exception:  # a bad first frame is the SLAM's to report, with its own message
+        return
+    ok = np.asarray(f.depth)[np.isfinite(f.depth) & (np.asarray(f.depth) > 0)]
+    scale = getattr(ds.info, "depth_scale", None)
+    at = f" at depth_scale {scale:g}" if scale else ""
+    if not len(ok):
+        log(f"warning: frame {f.index} has no valid depth{at}", False)
+        return
+    med = float(np.median(ok))
+    log(f"depth of frame {f.index}: {ok.min():.2f}-{ok.max():.2f} m, median {med:.2f} m{at}", quiet)
+    lo, hi = PLAUSIBLE_DEPTH_M
+    if not lo <= med <= hi:
+        hint = ""
+        if scale:
+            # a power of 10 (or TUM's 5000) that puts the median near 2 m
+            fits = [c for c in (1.0, 10.0, 100.0, 1000.0, 5000.0, 6553.5, 10000.0) if lo <= med * scale / c <= hi]
+            if fits:
+                best = min(fits, key=lambda c: abs(np.log(med * scale / c / 2.0)))
+                hint = f"; depth_scale {best:g} would give {med * scale / best:.2f} m"
+        log(f"warning: the median depth {med:.3g} m{at} is outside the plausible indoor range {lo:g}-{hi:g} m: "
+            f"is the dataset's depth_scale right?{hint}", False)
+
+
+def _remove_leftovers(out: Path, created: bool) -> None:
+    """Undo what a run that never reached its first checkpoint wrote (so a rerun finds an empty folder)."""
+    from .run_folder import LEFTOVERS
+
+    for name in LEFTOVERS:
+        (out / name).unlink(missing_ok=True)
+    if created:
+        try:
+            out.rmdir()
+        except OSError:
+            pass
+
+
 def run_slam(opts: RunOptions) -> dict:
-    """Run the SLAM as ``slc2 run`` does; returns ``run.json``'s content."""
+    """Run the SLAM as ``slc2 run`` does; returns ``run.json``'s content.
+
+    A run stopped by Ctrl-C or SIGTERM writes the checkpoint of the frame reached and raises
+    :class:`~slc2.app.run_folder.RunInterrupted` / ``RunTerminated`` naming the resume command; a bad frame
+    after frames were processed leaves the checkpoint of the frames before it; a run that fails before its
+    first checkpoint removes what it wrote (:mod:`slc2.app.run_folder`).
+    """
+    from .run_folder import folder_state, refusal
+
     out = Path(opts.out)
+    ck = None
+    command = list(opts.command) if opts.command else None
     if opts.resume:
         ck = load_checkpoint(out)
         meta = ck["meta"]
         cfg = load_config(meta["preset"], overrides=meta["config"])
         if meta["dataset"] != str(Path(opts.dataset).resolve()):
             raise RunError(f"--resume: {out} is a run of {meta['dataset']}, not of {opts.dataset}")
+        if meta.get("finished") and (out / "run.json").is_file():
+            raise RunError(f"--resume: the run in {out} is complete (nothing to resume)")
         opts.frames = tuple(meta["frames"])
         opts.seed, opts.align_first_gt = int(meta["seed"]), bool(meta["align_first_gt"])
-        opts.skip_bad_frames, opts.preset = bool(meta["skip_bad_frames"]), meta["preset"]
+        # --skip-bad-frames may be turned on at a resume (past the frame that stopped the run), not off
+        opts.skip_bad_frames = bool(meta["skip_bad_frames"]) or opts.skip_bad_frames
+        opts.preset = meta["preset"]
+        # the original run's output choices hold for the rest of it
+        opts.mesh, opts.views = bool(meta.get("mesh", opts.mesh)), int(meta.get("views", opts.views))
+        opts.quiet = bool(meta.get("quiet", opts.quiet))
+        commands = list(meta.get("commands", [])) + ([command] if command else [])
     else:
+        _check_seed(opts.seed)
         cfg = load_config(opts.preset, opts.config)
         if not opts.loop:
             import dataclasses
 
             cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, enabled=False))
+        commands = [command] if command else []
+        state = folder_state(out)
+        if not opts.overwrite_ok and refusal(out, state):
+            raise RunError(refusal(out, state))
     threads = opts.threads or cfg.threads
     if threads:
         torch.set_num_threads(int(threads))
-    ds = _open(opts, cfg)
-    view = SLAMView(ds, align_first_gt=opts.align_first_gt)
-    slam = SLAM(view, cfg, seed=opts.seed, device=opts.device)
-    meta = {
-        "dataset": str(Path(opts.dataset).resolve()), "preset": opts.preset, "config": config_to_dict(cfg),
-        "frames": list(opts.frames), "seed": int(opts.seed), "align_first_gt": bool(opts.align_first_gt),
-        "skip_bad_frames": bool(opts.skip_bad_frames),
-    }
-    if opts.resume:
-        if ck["meta"].get("finished"):
-            raise RunError(f"--resume: the run in {out} is complete (nothing to resume)")
-        slam.load_state_dict(ck["state"])
-        log(f"resuming {out} at frame {slam.next_frame} of {len(ds)}", opts.quiet)
-    else:
-        if out.is_dir() and any(out.iterdir()) and not opts.overwrite_ok:
-            raise RunError(f"{out}: folder is not empty (resume it, or choose another output folder)")
-        out.mkdir(parents=True, exist_ok=True)
-        for stale in OUTPUTS:
-            (out / stale).unlink(missing_ok=True)  # an earlier run's files must not pass for this run's
-        for tmp in out.glob(".*.tmp") if out.is_dir() else ():
-            tmp.unlink(missing_ok=True)  # temp files of a killed run
-        atomic_write(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
-    n = len(ds)
-    log(f"{ds!r}, preset {opts.preset}, {n - slam.next_frame} frames to go, device {opts.device}", opts.quiet)
-    prog = Progress(n, opts.quiet)
+    created = not out.exists()
+    wrote = False
+    try:
+        ds = _open(opts, cfg)
+        view = SLAMView(ds, align_first_gt=opts.align_first_gt)
+        slam = SLAM(view, cfg, seed=opts.seed, device=opts.device)
+        n = len(ds)
+        meta = {
+            "dataset": str(Path(opts.dataset).resolve()), "preset": opts.preset, "config": config_to_dict(cfg),
+            "frames": list(opts.frames), "seed": int(opts.seed), "align_first_gt": bool(opts.align_first_gt),
+            "skip_bad_frames": bool(opts.skip_bad_frames), "mesh": bool(opts.mesh), "views": int(opts.views),
+            "quiet": bool(opts.quiet), "commands": commands, "frames_total": n,
+        }
+        if ck is not None:
+            slam.load_state_dict(ck["state"])
+            if ck["meta"].get("finished"):
+                log(f"finishing the outputs of {out} (all {n} frames were processed)", opts.quiet)
+            else:
+                log(f"resuming {out} at frame {slam.next_frame} of {n}", opts.quiet)
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            for stale in OUTPUTS:
+                (out / stale).unlink(missing_ok=True)  # an earlier run's files must not pass for this run's
+            for tmp in out.glob(".*.tmp") if out.is_dir() else ():
+                tmp.unlink(missing_ok=True)  # temp files of a killed run
+            wrote = True
+            atomic_write(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+            _depth_summary(ds, opts.quiet)
+        profiler = None
+        if ck is not None and ck["meta"].get("finished"):
+            wall, processed = float(ck["meta"].get("seconds", 0.0)), int(ck["meta"].get("frames_run", 0))
+        else:
+            profiler = OpProfiler() if opts.profile else None
+            wall, processed = _track_all(slam, opts, cfg, out, meta, profiler)
+    except BaseException:
+        if wrote and not (out / "checkpoint.pt").exists():
+            _remove_leftovers(out, created)
+        raise
+    return _finish(slam, ds, opts, cfg, out, meta, wall, processed, profiler)
+
+
+def _track_all(slam: SLAM, opts: RunOptions, cfg: SLAMConfig, out: Path, meta: dict,
+               profiler: OpProfiler | None) -> tuple[float, int]:
+    """Every remaining frame, with checkpoints; ``(wall seconds, frames processed)``."""
+    import signal
+
+    from .run_folder import DeferredSignals, RunInterrupted, RunTerminated, resume_command
+
+    n = meta["frames_total"]
+    prog = Progress(n, opts.quiet, start=slam.next_frame)
     wall0 = time.perf_counter()
     every = cfg.checkpoint_every
-    done_before_ids = len(slam.frame_ids)
-    profiler = OpProfiler() if opts.profile else None
-    while slam.next_frame < n:
-        if profiler is None:
-            rec = slam.step(skip_bad=opts.skip_bad_frames)
-        else:
-            with profiler.frame(slam.next_frame, slam.timer.seconds):
-                rec = slam.step(skip_bad=opts.skip_bad_frames)
-        prog.update(slam.next_frame, None if rec is None else rec["loss"])
-        if opts.observer is not None and rec is not None:
-            opts.observer.frame(slam, rec)
-        # A checkpoint right after frame 0 (the long first mapping) and then every `every` frames.
-        if (slam.next_frame == 1 or (every and slam.next_frame % every == 0)) and slam.next_frame < n:
-            save_checkpoint(out, slam.state_dict(), meta)
+    done_before = len(slam.frame_ids)
+    saved = [None]  # the frame of the last checkpoint written by this run
+
+    def save() -> None:
+        save_checkpoint(out, slam.state_dict(), {**meta, "next_frame": slam.next_frame})
+        saved[0] = slam.next_frame
+
+    with DeferredSignals() as stop:
+        while slam.next_frame < n:
+            d, n_ids, n_skipped = slam.next_frame, len(slam.frame_ids), len(slam.skipped)
+            try:
+                if profiler is None:
+                    rec = slam.step(skip_bad=opts.skip_bad_frames)
+                else:
+                    with profiler.frame(slam.next_frame, slam.timer.seconds):
+                        rec = slam.step(skip_bad=opts.skip_bad_frames)
+            except FrameError as exc:
+                prog.close()
+                if n_ids and len(slam.frame_ids) == n_ids:
+                    # refused on reading, before it changed anything: the state is that of frame d
+                    slam.next_frame = d
+                    save()
+                    raise RunError(f"{exc}; the run is saved at frame {d}: fix the frame and run "
+                                   f"`{resume_command(out)}`, or skip it with "
+                                   f"`{resume_command(out, '--skip-bad-frames')}`") from None
+                if n_ids and (out / "checkpoint.pt").is_file():
+                    raise RunError(f"{exc}; `{resume_command(out)}` continues from the last checkpoint") from None
+                raise
+            if len(slam.skipped) > n_skipped:
+                src, why = slam.skipped[-1]
+                log(f"warning: skipped frame {src}: {why}", False)
+            prog.update(slam.next_frame, None if rec is None else rec["loss"])
+            if opts.observer is not None and rec is not None:
+                opts.observer.frame(slam, rec)
+            if stop.signum is not None and slam.next_frame < n:
+                prog.close()
+                save()
+                msg = (f"stopped at frame {slam.next_frame} of {n}; the run is saved: resume it with "
+                       f"`{resume_command(out)}`")
+                raise RunTerminated(msg) if stop.signum == signal.SIGTERM else RunInterrupted(msg)
+            # A checkpoint right after frame 0 (the long first mapping) and then every `every` frames.
+            if (slam.next_frame == 1 or (every and slam.next_frame % every == 0)) and slam.next_frame < n:
+                save()
+    prog.close()
+    return time.perf_counter() - wall0, len(slam.frame_ids) - done_before
+
+
+def _finish(slam: SLAM, ds, opts: RunOptions, cfg: SLAMConfig, out: Path, meta: dict, wall: float,
+            processed: int, profiler: OpProfiler | None) -> dict:
+    """The outputs of a run whose frames are all processed (also what ``--resume`` of an ``outputs``-state
+    folder does): trajectory, keyframes, the final checkpoint, mesh, metrics, loop outputs, views, run.json."""
     poses = slam.poses()
     ids = slam.frame_ids
     all_stamps = ds.timestamps()
     stamps = all_stamps[ids]
     write_tum(out / "trajectory.txt", Trajectory(stamps, poses, source="estimate"))
-    wall = time.perf_counter() - wall0
-    prog.close()
     kf_ids = list(slam.kf_frames)  # dataset indices of the keyframes
     _write_keyframes(out / "keyframes.txt", kf_ids, [ds.source_index(k) for k in kf_ids], all_stamps[kf_ids],
                      slam.kf_poses.double().numpy())
-    save_checkpoint(out, slam.state_dict(), {**meta, "finished": True})
+    save_checkpoint(out, slam.state_dict(), {**meta, "finished": True, "next_frame": slam.next_frame,
+                                             "seconds": wall, "frames_run": processed})
     phases = dict(slam.timer.seconds)
     mesh_info = None
     if opts.mesh and cfg.mesh.enabled:
@@ -393,7 +551,6 @@ def run_slam(opts: RunOptions) -> dict:
         phases["views"] = time.perf_counter() - t
     if opts.observer is not None:
         opts.observer.finish(slam, out)
-    processed = len(ids) - done_before_ids
     oob = out_of_bounds_fraction(slam)
     if oob > 0.01:
         log(f"warning: {oob:.1%} of the keyframes' depth lies outside the map bounds (clamped); raise "
@@ -403,6 +560,7 @@ def run_slam(opts: RunOptions) -> dict:
         "fps": processed / wall if wall > 0 else 0.0,
         "seconds": wall,
         "frames": len(ids),
+        "frames_run": processed,
         "frames_skipped": len(skipped),
         "skipped": skipped,
         "keyframes": len(slam.kf_frames),
@@ -423,8 +581,11 @@ def run_slam(opts: RunOptions) -> dict:
         "preset": opts.preset,
         "seed": opts.seed,
         "resumed": bool(opts.resume),
+        "report": bool(opts.views),
+        "quiet": bool(opts.quiet),
         "versions": _versions(),
-        "command": list(opts.command) if opts.command else None,
+        "command": meta["commands"][0] if meta["commands"] else None,
+        "commands": meta["commands"],
         "dataset": meta["dataset"],
         "kind": opts.kind,
         "start_frame": int(opts.frames[0]),

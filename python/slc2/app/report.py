@@ -5,10 +5,12 @@ or network reference, so the page opens the same from a mail attachment or an ar
 
 What it shows, each part only where the run folder has what it needs: the command and resolved config,
 metrics (``metrics.json``, ``run.json``), timings per phase and fps, the trajectory plot (``trajectory.png``:
-estimate vs ground truth top-down, side, and the error over time), the loop table (``loops.json`` with
-thumbnails of query and place frames read back from the dataset), rendered-versus-input colour, depth and
-semantics at a few keyframes (``views.npz``) and off-screen mesh previews (``mesh.ply``,
-``mesh_semantic.ply``).
+estimate vs ground truth top-down, side, and the error over time), the loop table (``loops.json``: query and
+place with thumbnails read back from the dataset, the result, overlap, descriptor distance and ICP correction;
+every other field of the hypotheses behind a ``<details>`` toggle), rendered-versus-input colour, depth and
+semantics at a few keyframes (``views.npz``; a depth scale bar per keyframe and a legend of the classes shown)
+and off-screen mesh previews (``mesh.ply``, ``mesh_semantic.ply``). The plots of a run with fewer than two
+poses (``trajectory.png``, ``loops.png``: empty axes) are left out.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import html
 import io
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +95,13 @@ def _fmt(v) -> str:
             return str(v)
         return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}"
     return str(v)
+
+
+def _plural(n, word: str, plural: str | None = None) -> str:
+    """``"1 frame"``, ``"2 frames"``, ``"1 loop hypothesis"`` (``plural`` where adding "s" is wrong); a count
+    that is not a number (missing: None) is printed as it is, with the plural."""
+    many = plural or word + "s"
+    return f"{_fmt(n)} {word if isinstance(n, (int, float)) and not isinstance(n, bool) and n == 1 else many}"
 
 
 def _flat(d: dict, prefix: str = "") -> list[tuple[str, object]]:
@@ -229,7 +239,8 @@ def mesh_previews(run_dir: Path, poses: np.ndarray | None, size: int = 360) -> l
             continue
         v, f, c = mesh
         for view, d in (("top-down", -up), ("oblique", oblique)):
-            out.append((f"{label}, {view} ({len(f)} triangles)", png_data_uri(mesh_preview(v, f, c, d, up, size))))
+            out.append((f"{label}, {view} ({_plural(len(f), 'triangle')})",
+                        png_data_uri(mesh_preview(v, f, c, d, up, size))))
     return out
 
 
@@ -267,9 +278,38 @@ def semantic_miou(views: dict[str, np.ndarray]) -> float | None:
     return 100 * scores_from_confusion(confusion_matrix(lo, li, n), []).miou
 
 
-def _views_html(views: dict[str, np.ndarray]) -> str:
+def _gradient(vmax_text: str, label: str, note: str = "") -> str:
+    """A colour scale bar of :func:`colorize_depth` (turbo, 0 to ``vmax``) as a CSS gradient (no image)."""
+    from matplotlib import colormaps
+
+    stops = ", ".join("#%02x%02x%02x" % tuple(int(c * 255) for c in colormaps["turbo"](x)[:3])
+                      for x in np.linspace(0, 1, 11))
+    return (f'<span class="scale">{html.escape(label)} <span>0</span><span class="bar" style="background:'
+            f'linear-gradient(to right, {stops})"></span><span>{html.escape(vmax_text)}</span>'
+            + (f' <span class="note">{html.escape(note)}</span>' if note else "") + "</span>")
+
+
+def _legend(views: dict[str, np.ndarray], class_names: list[str]) -> str:
+    """Swatches of the classes the views' input and rendered labels show, named from the dataset where its
+    names are known (``class N`` otherwise), with the palette of :func:`colorize_labels`."""
+    from ..model.mesh import label_colors
+
+    ids = np.unique(np.concatenate([np.asarray(views[k]).ravel() for k in ("labels_input", "labels_render")
+                                    if k in views]))
+    if not ids.size:
+        return ""
+    cols = label_colors(ids.astype(np.int64))
+    items = []
+    for c, rgb in zip(ids.tolist(), cols):
+        name = "unknown" if c < 0 else (class_names[c] if c < len(class_names) else f"class {c}")
+        items.append(f'<span class="item"><span class="sw" style="background:#{int(rgb[0]):02x}{int(rgb[1]):02x}'
+                     f'{int(rgb[2]):02x}"></span>{html.escape(f"{c}: {name}" if c >= 0 else name)}</span>')
+    return f'<p class="legend">Semantic classes shown: {"".join(items)}</p>'
+
+
+def _views_html(views: dict[str, np.ndarray], class_names: list[str] | None = None) -> str:
     scores = {r["frame"]: r for r in view_scores(views)}
-    parts = []
+    parts = [_legend(views, list(class_names or []))] if "labels_input" in views else []
     width = views["rgb_input"].shape[2]
     up = max(1, 240 // max(width, 1))
     for i, frame in enumerate(views["frames"]):
@@ -290,7 +330,9 @@ def _views_html(views: dict[str, np.ndarray]) -> str:
             cap += f", label accuracy {s['label_accuracy_pct']:.1f} %"
         figs = "".join(f"<figure>{_img(png_data_uri(_upscale(img, up)), f'{name}, frame {int(frame)}')}"
                        f"<figcaption>{html.escape(name)}</figcaption></figure>" for name, img in cells)
-        parts.append(f'<h3>{html.escape(cap)}</h3><div class="row">{figs}</div>')
+        scales = (_gradient(f"{vmax:.2f} m", "depth:", "black: no depth") + " "
+                  + _gradient("10 cm", "|depth error|:"))
+        parts.append(f'<h3>{html.escape(cap)}</h3><div class="row">{figs}</div><p>{scales}</p>')
     return "".join(parts)
 
 
@@ -298,16 +340,26 @@ def _views_html(views: dict[str, np.ndarray]) -> str:
 _LOOP_KEYS = ("query_frame", "place_frame")
 
 
-def _thumbnail_source(run: dict):
-    """A function frame index -> uint8 thumbnail, from the run's dataset; None if it cannot be opened."""
+def _run_dataset(run: dict):
+    """The run's dataset (from the frame it started at), or None where it cannot be opened (moved, gone)."""
     from ..data import DatasetError, open_dataset
 
     path = run.get("dataset")
     if not path or not Path(path).is_dir():
         return None
     try:
-        ds = open_dataset(path, kind=run.get("kind"), start=int(run.get("start_frame") or 0), check="exists")
+        with warnings.catch_warnings():  # the run said them already (default intrinsics, skipped frames)
+            warnings.simplefilter("ignore")
+            return open_dataset(path, kind=run.get("kind"), start=int(run.get("start_frame") or 0), check="exists")
     except (DatasetError, OSError, ValueError):
+        return None
+
+
+def _thumbnail_source(ds):
+    """A function frame index -> uint8 thumbnail, from the run's dataset ``ds``; None without one."""
+    from ..data import DatasetError
+
+    if ds is None:
         return None
 
     def thumb(i: int) -> np.ndarray | None:
@@ -324,24 +376,40 @@ def _thumbnail_source(run: dict):
     return thumb
 
 
-def _loops_html(loops: dict, run: dict, run_dir: Path) -> str:
+def _correction(h: dict) -> str:
+    """ICP's correction of a hypothesis as ``0.040 m / 0.90 deg`` (empty before ICP ran)."""
+    m, d = h.get("icp_correction_m"), h.get("icp_correction_deg")
+    if not isinstance(m, (int, float)) or not isinstance(d, (int, float)):
+        return ""
+    return f"{m:.3f} m / {d:.2f} deg"
+
+
+#: The loop table's columns (the rest of loops.json's fields are behind a <details> toggle): header, value.
+_LOOP_COLUMNS = (
+    ("result", lambda h: "accepted" if h.get("accepted") is True else f"rejected: {h.get('rejected', '')}"),
+    ("overlap", lambda h: h.get("overlap", "")),
+    ("descriptor distance", lambda h: h.get("descriptor_distance", "")),
+    ("ICP correction", _correction),
+)
+
+
+def _loops_html(loops: dict, run: dict, run_dir: Path, ds=None, plots: bool = True) -> str:
     items = loops.get("loops", []) if isinstance(loops, dict) else []
     accepted = sum(1 for h in items if h.get("accepted") is True)
-    parts = [f"<p>{len(items)} loop hypotheses, {accepted} accepted.</p>"]
-    png = _file_uri(run_dir / "loops.png")
+    parts = [f"<p>{_plural(len(items), 'loop hypothesis', 'loop hypotheses')}, {accepted} accepted.</p>"]
+    png = _file_uri(run_dir / "loops.png") if plots else None
     if png:
         parts.append(_img(png, "trajectory with loop edges"))
     if not items:
         return "".join(parts)
-    thumb = _thumbnail_source(run)
+    thumb = _thumbnail_source(ds)
     if thumb is None:
         parts.append("<p>No thumbnails: the run's dataset folder could not be opened.</p>")
     extra = []
     for h in items:
         for k, v in h.items():
-            if k not in _LOOP_KEYS and k not in ("accepted", "rejected") and k not in extra and not isinstance(v, (dict, list)):
+            if k not in _LOOP_KEYS and k not in extra and not isinstance(v, (dict, list)):
                 extra.append(k)
-    head = ("query", "place", "result", *extra)
     rows = []
     cache: dict[int, str | None] = {}
 
@@ -355,9 +423,12 @@ def _loops_html(loops: dict, run: dict, run_dir: Path) -> str:
         return i if uri is None else _Raw(f"{_img(uri, f'frame {int(i)}')}<br>{int(i)}")
 
     for h in items:
-        result = "accepted" if h.get("accepted") is True else f"rejected: {h.get('rejected', '')}"
-        rows.append((cell(h.get("query_frame")), cell(h.get("place_frame")), result, *[h.get(k, "") for k in extra]))
-    parts.append(_table(rows, head))
+        rows.append((cell(h.get("query_frame")), cell(h.get("place_frame")), *[f(h) for _, f in _LOOP_COLUMNS]))
+    parts.append(_table(rows, ("query", "place", *[name for name, _ in _LOOP_COLUMNS])))
+    # every field, one row per hypothesis: wide, so folded away and scrolling sideways inside its box
+    full = [(h.get("query_frame"), h.get("place_frame"), *[h.get(k, "") for k in extra]) for h in items]
+    parts.append(f"<details><summary>all {len(extra) + 2} fields of each hypothesis (loops.json)</summary>"
+                 f'<div class="wide">{_table(full, ("query_frame", "place_frame", *extra))}</div></details>')
     return "".join(parts)
 
 
@@ -369,6 +440,10 @@ table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ddd;padding
 vertical-align:top;font-size:.9em}th{background:#f3f3f3}pre{background:#f7f7f7;padding:.6em;overflow:auto;
 font-size:.85em;max-height:30em}.row{display:flex;flex-wrap:wrap;gap:.6em}figure{margin:0}
 figcaption{font-size:.8em;color:#555}img{image-rendering:pixelated;max-width:100%}.note{color:#777}
+.wide{overflow-x:auto;max-width:100%}.scale{font-size:.8em;color:#555;margin-right:1.5em;white-space:nowrap}
+.scale .bar{display:inline-block;width:12em;height:.8em;margin:0 .3em;vertical-align:middle;border:1px solid #999}
+.legend{font-size:.85em}.legend .item{white-space:nowrap;margin-right:1em}.sw{display:inline-block;width:.9em;
+height:.9em;margin-right:.3em;vertical-align:middle;border:1px solid #999}
 """
 
 
@@ -423,7 +498,12 @@ def render_html(run_dir: str | Path) -> str:
             raise ReportError(f"{run_dir / 'views.npz'}: not readable ({exc})") from None
     mrows = []
     if metrics:
-        mrows += [(k, v) for k, v in _flat(metrics)]
+        for k, v in _flat(metrics):
+            if k == "frames":  # the poses the ATE compared: said once, with the run's frames below when equal
+                if v == run.get("frames"):
+                    continue
+                k = "frames with ground truth (ATE)"
+            mrows.append((k, v))
     else:
         mrows.append(("trajectory", "no ground truth: no ATE"))
     for k in ("loops_detected", "loops_accepted"):
@@ -441,21 +521,28 @@ def render_html(run_dir: str | Path) -> str:
     trows = [(name, p.get("seconds"), p.get("ms_per_frame")) for name, p in (run.get("phases") or {}).items()]
     viewer = run.get("viewer")
     sec.append("<h2>Timings</h2>"
-               + f"<p>{_fmt(run.get('frames'))} frames in {_fmt(run.get('seconds'))} s: "
+               + f"<p>{_plural(run.get('frames'), 'frame')} in {_fmt(run.get('seconds'))} s: "
                + f"<b>{_fmt(run.get('fps'))} frames/s</b> (first frame read to last pose written); "
-               + f"peak RSS {_fmt(run.get('peak_rss_mb'))} MB, {_fmt(run.get('threads'))} threads.</p>"
+               + f"peak RSS {_fmt(run.get('peak_rss_mb'))} MB, {_plural(run.get('threads'), 'thread')}.</p>"
                + _table(trows, ("phase", "seconds", "ms per frame"))
                + ("" if not viewer else "<p>Viewer stream: " + html.escape(
                    ", ".join(f"{k} {_fmt(v)}" for k, v in _flat(viewer))) + "</p>"))
 
-    # trajectory
-    traj = _file_uri(run_dir / "trajectory.png")
-    sec.append("<h2>Trajectory</h2>" + (_img(traj, "trajectory: estimate vs ground truth, error over time") if traj
-                                        else '<p class="note">trajectory.png missing</p>'))
+    # trajectory: a run of fewer than two poses has nothing to draw (its plots are empty axes)
+    n_poses = len(poses) if poses is not None else run.get("frames")
+    plots = not (isinstance(n_poses, int) and n_poses < 2)
+    traj = _file_uri(run_dir / "trajectory.png") if plots else None
+    if not plots:
+        sec.append(f'<h2>Trajectory</h2><p class="note">{_plural(n_poses, "pose")}: no trajectory to plot.</p>')
+    else:
+        sec.append("<h2>Trajectory</h2>" + (_img(traj, "trajectory: estimate vs ground truth, error over time")
+                                            if traj else '<p class="note">trajectory.png missing</p>'))
 
-    # loops
+    # loops (thumbnails) and the views' legend (class names) read the run's dataset, where either needs it
+    has_loops = isinstance(loops, dict) and bool(loops.get("loops"))
+    ds = _run_dataset(run) if has_loops or (views is not None and "labels_input" in views) else None
     if loops is not None:
-        sec.append("<h2>Loop closures</h2>" + _loops_html(loops, run, run_dir))
+        sec.append("<h2>Loop closures</h2>" + _loops_html(loops, run, run_dir, ds, plots))
     else:
         sec.append('<h2>Loop closures</h2><p class="note">No loops.json in this run (loop closure off or not '
                    'part of this build).</p>')
@@ -464,7 +551,7 @@ def render_html(run_dir: str | Path) -> str:
     if views is not None and len(views.get("frames", [])):
         sec.append("<h2>Rendered vs input at keyframes</h2>"
                    "<p>The map rendered at each keyframe's estimated pose (depth-guided samples, as in training).</p>"
-                   + _views_html(views))
+                   + _views_html(views, list(ds.info.class_names) if ds is not None else []))
     else:
         sec.append('<h2>Rendered vs input at keyframes</h2><p class="note">No views.npz in this run.</p>')
 

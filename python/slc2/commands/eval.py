@@ -11,7 +11,12 @@ def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate trajectories, meshes and loop detection")
     esub = p.add_subparsers(dest="eval_command", metavar="WHAT", required=True)
 
-    t = esub.add_parser("traj", help="ATE and RPE of an estimated trajectory (TUM file)")
+    t = esub.add_parser("traj", help="ATE and RPE of an estimated trajectory (TUM file)",
+                        description="ATE and RPE of an estimated trajectory (TUM file) against a TUM file or a "
+                        "dataset folder. An estimate that is a run folder's trajectory.txt is checked against "
+                        "the dataset its run.json records: a ground truth of another dataset folder (given, or "
+                        "holding the GT file) is a warning on stderr, not a refusal, since the stamps of a copy "
+                        "(slc2 convert) line up legitimately; the metrics are printed either way.")
     t.add_argument("est", help="estimated trajectory, TUM format (timestamp tx ty tz qx qy qz qw)")
     t.add_argument("gt", help="ground truth: a TUM file or a dataset folder")
     g = t.add_mutually_exclusive_group()
@@ -47,7 +52,11 @@ def register(sub) -> None:
     lp = esub.add_parser("loops", help="loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol)",
                          description="Loop-detection precision/recall/F1 and recall@K (SLC2-SLAM protocol). A "
                          "sequence without revisits has no positives: the command then warns on stderr and exits 0 "
-                         "with \"positives\": 0 and zero recall/F1.")
+                         "with \"positives\": 0 and zero recall/F1. Fewer than 3 places leave every method the same "
+                         "few candidates (with 1 place every method scores the same F1, 1.000 where it is true, and "
+                         "recall@3 needs 3 to mean anything): a warning on stderr then says the protocol cannot "
+                         "separate the methods. A --run whose run.json records another dataset folder than DATASET "
+                         "is refused (exit 2); where that folder no longer exists (moved), a warning.")
     lp.add_argument("dataset", help="dataset folder with depth and ground-truth poses")
     lp.add_argument("--method", default="all",
                     help="random, hsv, orb-bow, latent (VLAD over the hash-grid latent codes of a finished run's "
@@ -57,7 +66,8 @@ def register(sub) -> None:
                     "--run also latent-random and latent); comma-separated list allowed")
     lp.add_argument("--run", metavar="RUN_DIR", default=None,
                     help="finished `slc2 run` folder whose final map and estimated poses the latent methods use "
-                    "(it must cover every protocol keyframe). Without it a latent method first runs `slc2 run "
+                    "(it must cover every protocol keyframe, and be a run of DATASET: a run.json recording another "
+                    "existing dataset folder is refused). Without it a latent method first runs `slc2 run "
                     "DATASET --preset cpu` into --run-out (said on stderr), or reuses the finished run there")
     lp.add_argument("--run-out", metavar="DIR", default=None,
                     help="where a latent method without --run writes (or finds) its run "
@@ -143,6 +153,55 @@ def _user_errors():
     return (ValueError, FileNotFoundError, OSError, KeyError)
 
 
+def _same_folder(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name the same folder (through links; by resolved path where one is gone)."""
+    import os
+
+    pa, pb = Path(a), Path(b)
+    try:
+        if pa.exists() and pb.exists():
+            return os.path.samefile(pa, pb)
+    except OSError:
+        pass
+    return str(pa.resolve()) == str(pb.resolve())
+
+
+def recorded_dataset(run_dir: Path) -> str | None:
+    """The dataset folder a run's ``run.json`` records (an absolute path), or None without a readable one."""
+    info = Path(run_dir) / "run.json"
+    try:
+        recorded = json.loads(info.read_text()).get("dataset") if info.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        return None
+    return recorded if isinstance(recorded, str) and recorded else None
+
+
+def warn_other_dataset(est: str, gt: str) -> None:
+    """Warn (one stderr line) when ``est`` is a run folder's trajectory (a ``run.json`` beside it) and the
+    ground truth ``gt`` is another dataset folder than the one the run recorded: a dataset folder given, or the
+    dataset folder a GT file sits in. Another dataset's stamps can line up by chance (every synthetic sequence
+    is stamped k/30 s), and then the metrics are silently meaningless. A warning, not a refusal: the same frames
+    in a copy (``slc2 convert``) are a legitimate ground truth."""
+    from ..data import DatasetError
+    from ..data.open import detect_kind
+
+    recorded = recorded_dataset(Path(est).parent)
+    if recorded is None:
+        return
+    g = Path(gt)
+    if g.is_dir():
+        root = g
+    else:
+        try:
+            detect_kind(g.parent)
+            root = g.parent
+        except (DatasetError, OSError):
+            return  # a GT file of its own: nothing to compare
+    if not _same_folder(root, recorded):
+        print(f"slc2 eval traj: warning: {est} is from a run of {recorded} (its run.json), but the ground truth "
+              f"is of {root}: another dataset, whose timestamps may line up by chance", file=sys.stderr)
+
+
 def load_ground_truth(path: str):
     """A TUM file (invalid rows allowed, excluded later) or a dataset folder read with ``open_dataset``."""
     from ..data.trajectory import read_tum
@@ -189,6 +248,7 @@ def run_traj(args) -> int:
     try:
         est = read_tum(args.est)
         gt = load_ground_truth(args.gt)
+        warn_other_dataset(args.est, args.gt)
         ev = evaluate_trajectory(est, gt, align=align, assoc=args.assoc, max_diff=args.max_diff, delta=args.delta)
         check_association(ev.result, args)
         if args.plot:
@@ -291,13 +351,15 @@ def _latent_methods(args, names: list[str]) -> list:
     from ..app.pipeline import USER_ERRORS, load_run
 
     run = _loop_run_dir(args)
-    info = run / "run.json"
-    try:
-        recorded = json.loads(info.read_text()).get("dataset") if info.is_file() else None
-    except ValueError:
-        recorded = None
-    if recorded and recorded != str(Path(args.dataset).resolve()):
-        _progress(f"slc2 eval loops: warning: {run} is a run of {recorded}; reading its frames from {args.dataset}")
+    recorded = recorded_dataset(run)
+    if recorded and not _same_folder(recorded, args.dataset):
+        # The run's map and poses with another dataset's frames and ground truth would score nonsense.
+        if Path(recorded).is_dir():
+            raise CLIError(f"--run: {run} is a run of {recorded}, not of {args.dataset} (evaluate {recorded}, "
+                           f"or give a run of {args.dataset})")
+        # The recorded folder is gone: most likely moved to DATASET, which is what load_run reads then.
+        _progress(f"slc2 eval loops: warning: {run} is a run of {recorded}, which no longer exists (moved?); "
+                  f"reading its frames from {args.dataset}")
     try:
         slam, _ = load_run(run, args.dataset)
     except USER_ERRORS as exc:
@@ -319,7 +381,7 @@ def run_loops(args) -> int:
     from ..eval.baselines import METHOD_NAMES
     from ..eval.latent import LATENT_METHODS
     from ..eval.loop_benchmark import run_loop_benchmark
-    from ..eval.loops import LoopProtocol
+    from ..eval.loops import MIN_PLACES, LoopProtocol
 
     if args.method == "all":
         names = METHOD_NAMES + (["latent-random", "latent"] if args.run is not None else [])
@@ -355,6 +417,12 @@ def run_loops(args) -> int:
                                  max_frames=args.max_frames, progress=_progress, methods=latent)
     except _user_errors() as exc:
         raise CLIError(str(exc)) from None
+    if out["places"] < MIN_PLACES:
+        n = out["places"]
+        _progress(f"slc2 eval loops: warning: only {n} place{'' if n == 1 else 's'} (fewer than {MIN_PLACES}): every "
+                  f"query picks among at most {n} candidate{'' if n == 1 else 's'}, so the protocol cannot separate "
+                  "the methods (with 1 place all score the same F1); raise --place-overlap (now "
+                  f"{args.place_overlap:g}) or use a longer sequence")
     if out["positives"] == 0:
         _progress(f"slc2 eval loops: warning: no query has a true place (within --true-dist {args.true_dist:g} m and "
                   f"--true-angle {args.true_angle:g} deg, beyond --exclude-window {args.exclude_window}), so recall "

@@ -11,10 +11,12 @@ def register(sub) -> None:
         "report",
         help="write a self-contained HTML report of a run folder",
         description="Build one HTML page from a folder written by `slc2 run`: the command and config, metrics "
-        "(ATE, mesh, loops, semantics), timings per phase and fps, the trajectory plot, the loop table with "
-        "thumbnails (when loops.json is present), rendered-vs-input colour/depth/semantics at a few keyframes "
-        "(views.npz) and mesh previews. Images are embedded as PNG data URIs; the page loads nothing from "
-        "the network.",
+        "(ATE, mesh, loops, semantics), timings per phase and fps, the trajectory plot, the loop table (when "
+        "loops.json is present: query and place with thumbnails, result, overlap, descriptor distance, ICP "
+        "correction; every other field behind a fold-out), rendered-vs-input colour/depth/semantics at a few "
+        "keyframes (views.npz; with a depth scale bar and a legend of the semantic classes) and mesh previews. "
+        "A run of one frame has no trajectory plots (they would be empty). Images are embedded as PNG data "
+        "URIs; the page loads nothing from the network.",
     )
     p.add_argument("run_dir", metavar="RUN_DIR",
                    help="a folder written by `slc2 run`, or the --out folder of `slc2 sweep` (its summary table)")

@@ -21,7 +21,9 @@ def register(sub) -> None:
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"],
                    help="configuration preset: cpu (2 cores, ~160x120) or paper (Co-SLAM's settings, GPU) (cpu)")
     p.add_argument("--config", metavar="FILE", help="YAML file overriding preset keys (unknown keys are errors)")
-    p.add_argument("--out", default="out/run", help="output folder (out/run); must be empty or absent unless --resume/--overwrite")
+    p.add_argument("--out", default=None,
+                   help="output folder (out/run); must be empty or absent, or hold only what a run that failed "
+                   "before its first checkpoint left, unless --overwrite; not with --resume")
     p.add_argument("--frames", metavar="A:B", default=None,
                    help="process frames A (inclusive) to B (exclusive) of the sequence; A: or :B allowed (all)")
     p.add_argument("--no-loop", action="store_true",
@@ -31,14 +33,19 @@ def register(sub) -> None:
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (cpu)")
     p.add_argument("--align-first-gt", action="store_true",
                    help="start at frame 0's ground-truth pose (the only GT the SLAM may read) instead of identity")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (0); CPU runs are deterministic")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of every random draw, 0 to 2147483647 (0); CPU runs are deterministic")
     p.add_argument("--resume", metavar="DIR", default=None,
-                   help="continue the run in DIR from its last checkpoint (same dataset; its config is reused)")
+                   help="continue the run in DIR from its last checkpoint (the frame reached at Ctrl-C / SIGTERM "
+                   "or at a bad frame, else the last periodic one), or write the outputs a stopped run did not "
+                   "finish (mesh, metrics, report); same dataset, the run's own config, frames, seed and "
+                   "--no-mesh/--no-report/--quiet choices; --skip-bad-frames may be added")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     p.add_argument("--skip-bad-frames", action="store_true",
                    help="skip frames that cannot be used (listed in run.json 'skipped') instead of stopping")
     p.add_argument("--threads", type=int, default=0,
-                   help="torch CPU threads (0: the preset's: 1 for cpu, torch's default for paper)")
+                   help="torch CPU threads (0: the preset's: 1 for cpu, torch's default for paper); more than "
+                   "the machine's cores is capped at the cores, with a warning")
     p.add_argument("--no-mesh", action="store_true", help="skip mesh extraction at the end")
     p.add_argument("--no-report", action="store_true",
                    help="do not write report.html (see `slc2 report`) and views.npz (rendered-vs-input keyframes)")
@@ -90,7 +97,14 @@ def _open_stream(args):
         raise CLIError(msg if msg.startswith("--") else f"{flag}: {msg}") from None
 
 
+#: ``--preset paper`` on a CPU, measured 2026-12-21 on the default synthetic scene (320 x 240) on the 2-core AMD
+#: EPYC VM with a benchmark running beside it: the first frame's mapping 380 s, then about 3 s a frame.
+PAPER_CPU_NOTE = ("--preset paper is Co-SLAM's GPU setting: on a 2-core CPU its first frame takes about 6 min and "
+                  "each later frame about 3 s (--preset cpu: 0.4 s a frame); use --device cuda or --preset cpu")
+
+
 def run(args) -> int:
+    import os
     from pathlib import Path
 
     from . import CLIError
@@ -98,6 +112,15 @@ def run(args) -> int:
     frames = parse_frames(args.frames)
     if args.threads < 0:
         raise CLIError(f"--threads: must be >= 0, got {args.threads}")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if args.threads > cores:
+        print(f"slc2 run: warning: --threads {args.threads} is more than this machine's {cores} cores: using "
+              f"{cores}", file=sys.stderr)
+        args.threads = cores
+    from ..app.pipeline import MAX_SEED
+
+    if not 0 <= args.seed <= MAX_SEED:
+        raise CLIError(f"--seed: must be in [0, {MAX_SEED}], got {args.seed}")
     if not Path(args.dataset).exists():
         raise CLIError(f"{args.dataset}: dataset folder not found")
     if args.device == "cuda":
@@ -107,20 +130,30 @@ def run(args) -> int:
             raise CLIError("--device cuda: no CUDA device is available to torch")
     from .checks import check_out_dir
 
-    out = Path(args.resume) if args.resume else Path(args.out)
+    out = Path(args.resume) if args.resume else Path(args.out or "out/run")
     if args.resume:
         given = [f for f, v in (("--config", args.config), ("--frames", args.frames), ("--overwrite", args.overwrite),
-                                ("--align-first-gt", args.align_first_gt), ("--no-loop", args.no_loop)) if v]
+                                ("--align-first-gt", args.align_first_gt), ("--no-loop", args.no_loop),
+                                ("--out", args.out)) if v]
         if given:
-            raise CLIError(f"{given[0]}: not allowed with --resume (the run continues with its own settings)")
+            raise CLIError(f"{given[0]}: not allowed with --resume (the run continues in its own folder with its "
+                           "own settings)")
         check_out_dir(args.resume, "--resume", reuse=True)
     else:
-        if out.is_dir() and any(out.iterdir()) and not args.overwrite:
-            raise CLIError(f"--out: {out} is not empty (use --overwrite, --resume {out}, or another --out)")
-        check_out_dir(args.out, "--out", reuse=True)
+        from ..app.run_folder import folder_state, refusal
+
+        why = None if args.overwrite else refusal(out, folder_state(out))
+        if why:
+            raise CLIError(f"--out: {why}")
+    made = [p for p in (out, *out.parents) if not p.exists()]  # removed again if the run leaves nothing
+    if not args.resume:
+        check_out_dir(str(out), "--out", reuse=True)
+    if args.preset == "paper" and args.device == "cpu":
+        print(f"slc2 run: note: {PAPER_CPU_NOTE}", file=sys.stderr)
 
     stream = _open_stream(args) if (args.viewer or args.viewer_connect or args.record) else None
     from ..app.pipeline import USER_ERRORS, RunOptions, run_slam
+    from ..app.run_folder import disk_full_message, folder_state, is_disk_full, resume_command
 
     opts = RunOptions(
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
@@ -131,26 +164,73 @@ def run(args) -> int:
     )
     ok = False
     try:
-        rep = run_slam(opts)
-        ok = True
+        try:
+            rep = run_slam(opts)
+            ok = True
+        except BaseException:
+            # the folders the --out check made, innermost first, once the run has removed its own (empty) one
+            for p in made[1:] if not out.exists() else ():
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
+            raise
     except USER_ERRORS as exc:
         raise CLIError(str(exc)) from None
-    except OSError as exc:
-        raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
+    except (OSError, RuntimeError) as exc:
+        if not is_disk_full(exc):
+            if isinstance(exc, OSError):
+                raise CLIError(f"{exc.filename or out}: {exc.strerror}") from None
+            raise
+        st = folder_state(out)
+        where = getattr(exc, "filename", None) or out
+        tail = (f"; the run is saved at frame {st.next_frame}: free some space and run `{resume_command(out)}`"
+                if st.kind == "unfinished" else
+                f"; free some space and run `{resume_command(out)}` to write the rest" if st.kind == "outputs"
+                else "")
+        raise CLIError(disk_full_message(Path(where)) + tail) from None
     finally:
         if stream is not None:
             stream.close(ok=ok)  # the .rrd gets its name only after a finished run
-    line = f"{rep['frames']} frames in {rep['seconds']:.1f} s ({rep['fps']:.2f} fps)"
-    m = rep.get("metrics")
-    if m:
-        line += f", ATE {m['ate_rmse_cm']:.2f} cm"
-        if "mesh" in m:
-            mm = m["mesh"]
-            line += f", mesh acc {mm['accuracy_cm']:.2f} cm comp {mm['completion_cm']:.2f} cm ({mm['completion_ratio_pct']:.1f} % < 5 cm)"
-    if not args.no_report:
+    report = bool(rep.get("report", not args.no_report))
+    if report:
         from .report import make_report
 
         make_report(out)
-        line += "; report.html"
-    print(f"{line}; results in {out}", file=sys.stderr if args.quiet else sys.stdout)
+    print(summary_line(rep, out, report), file=sys.stderr if rep.get("quiet", args.quiet) else sys.stdout)
     return 0
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def summary_line(rep: dict, out, report: bool) -> str:
+    """The end-of-run line: frames this process ran (and the run's total when resumed), time, frame rate,
+    ATE and mesh metrics where there is GT, loops accepted, frames skipped, and where the outputs are
+    (``report``: report.html was written)."""
+    from pathlib import Path
+
+    ran = rep.get("frames_run", rep["frames"])
+    line = _plural(ran, "frame")
+    if ran != rep["frames"]:
+        line += f" (of the run's {rep['frames']}; resumed)"
+    line += f" in {rep['seconds']:.1f} s ({rep['fps']:.2f} fps)"
+    m = rep.get("metrics")
+    if m:
+        line += f", ATE {m['ate_rmse_cm']:.2f} cm"
+        if m.get("frames_without_gt"):
+            line += f" ({m['frames_without_gt']} frames without GT left out)"
+        if "mesh" in m:
+            mm = m["mesh"]
+            line += (f", mesh acc {mm['accuracy_cm']:.2f} cm comp {mm['completion_cm']:.2f} cm "
+                     f"({mm['completion_ratio_pct']:.1f} % < 5 cm)")
+    if "loops_accepted" in rep:
+        line += f", {_plural(rep['loops_accepted'], 'loop')} closed"
+    if rep.get("frames_skipped"):
+        line += f", {_plural(rep['frames_skipped'], 'frame')} skipped (run.json 'skipped')"
+    if report:
+        line += "; report.html"
+    mesh = Path(out) / "mesh.ply"
+    line += f"; results in {out}" + (f" (mesh: {mesh})" if rep.get("mesh") and mesh.is_file() else "")
+    return line

@@ -106,6 +106,48 @@ def read_matrix(path: Path, rows: int, cols: int = 0) -> np.ndarray:
     return vals.reshape(rows, -1)
 
 
+#: Where each intrinsic sits in a 3x3 matrix file (7-Scenes ``camera-intrinsics.txt``, ScanNet
+#: ``intrinsic_depth.txt``), as error messages name it.
+MATRIX_KEYS = {"fx": "fx (row 1, column 1)", "fy": "fy (row 2, column 2)", "cx": "cx (row 1, column 3)",
+               "cy": "cy (row 2, column 3)"}
+
+
+def intrinsics_problem(K, keys: dict[str, str] | None = None, matrix: bool = False) -> str | None:
+    """What is wrong with the intrinsics ``K [3, 3]``, naming the key (None when they are usable).
+
+    ``fx``, ``fy`` must be finite and > 0, ``cx``, ``cy`` finite and >= 0 (a principal point left of or above
+    the image is a unit or transposition slip), the skew finite. ``keys`` maps ``fx``/``fy``/``cx``/``cy`` to
+    the names the file uses (``camera.fx``); ``matrix``: the file is a matrix, whose last row must read
+    ``0 0 1`` (a transposed matrix has cx, cy there).
+    """
+    keys = keys or {}
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        return f"intrinsics have shape {list(K.shape)}, expected 3x3"
+    for key, v, low in (("fx", K[0, 0], None), ("fy", K[1, 1], None), ("cx", K[0, 2], 0.0), ("cy", K[1, 2], 0.0)):
+        name = keys.get(key, key)
+        if not np.isfinite(v):
+            return f"{name}: must be a finite number, got {v}"
+        if low is None and v <= 0:
+            return f"{name}: must be > 0, got {v:g}"
+        if low is not None and v < low:
+            return f"{name}: must be >= 0 (pixels from the image's left/top edge), got {v:g}"
+    if matrix and np.abs(K[2] - np.array([0.0, 0.0, 1.0])).max() > 1e-6:
+        return f"row 3 must be 0 0 1, got {' '.join(f'{v:g}' for v in K[2])} (is the matrix transposed?)"
+    if not np.all(np.isfinite(K)):
+        return f"intrinsics have non-finite values {K.tolist()}"
+    return None
+
+
+def check_intrinsics(K, path: str | Path, keys: dict[str, str] | None = None, matrix: bool = False) -> np.ndarray:
+    """``K`` as float64 when :func:`intrinsics_problem` finds nothing, else DatasetError naming ``path`` and
+    the key (``camera-intrinsics.txt: fx (row 1, column 1): must be > 0, got 0``)."""
+    problem = intrinsics_problem(K, keys, matrix)
+    if problem is not None:
+        raise DatasetError(path, problem)
+    return np.asarray(K, dtype=np.float64)
+
+
 def scaled_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Intrinsics after resizing an image by ``(sx, sy)``, with pixel centres at integer coordinates.
 
@@ -232,9 +274,11 @@ class RGBDDataset(Sequence):
             )
         if not files:
             raise DatasetError(root, "empty sequence: no frames found")
+        # The readers check their intrinsics file first (naming it); this catches K given in the Python API.
+        problem = intrinsics_problem(K)
+        if problem is not None:
+            raise DatasetError(root, f"invalid intrinsics: {problem}")
         K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise DatasetError(root, f"invalid intrinsics {K.tolist()}")
 
         self.info = info
         self.info.depth_scale = float(depth_scale)
@@ -255,7 +299,11 @@ class RGBDDataset(Sequence):
                 f.labels = m
             self._label_map = None  # attached masks hold final class ids
 
+        if int(start) >= len(files):
+            raise DatasetError(root, f"frame range starts at {start}, but the sequence has {len(files)} frames "
+                                     f"(0 to {len(files) - 1})")
         src = list(range(int(start), len(files), int(stride)))
+        self.info.frames_available = len(files)
         kept: list[int] = []
         self._size_native: tuple[int, int] | None = None
         for i in src:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import FrameFiles, RGBDDataset, frame_numbers, natural_key
+from .dataset import FrameFiles, RGBDDataset, check_intrinsics, frame_numbers, natural_key
 from .errors import DatasetError
 from .frame import DatasetInfo
 
@@ -59,7 +59,9 @@ def read_intrinsics(path: Path) -> dict:
     except (OSError, ValueError) as exc:  # JSONDecodeError is a ValueError
         raise DatasetError(path, f"not readable ({exc})") from None
     except Exception as exc:  # yaml.YAMLError and its subclasses
-        raise DatasetError(path, f"not readable YAML ({str(exc).splitlines()[0]})") from None
+        from .._yaml import yaml_error_text
+
+        raise DatasetError(path, yaml_error_text(exc)) from None
     if not isinstance(meta, dict):
         raise DatasetError(path, f"expected a mapping with keys {', '.join(INTRINSICS_KEYS)}")
     for key in INTRINSICS_KEYS:
@@ -156,6 +158,9 @@ class FolderDataset(RGBDDataset):
         if not depths:
             raise DatasetError(root / "depth", "no .png depth images")
         colours = _stems(root / "color", _COLOR_SUFFIXES)
+        # a missing colour file is named with the extension the folder's colour files have (000003.jpg)
+        suffixes = [p.suffix for p in colours.values()]
+        ext = max(sorted(set(suffixes)), key=suffixes.count) if suffixes else ".png"
         numeric = all(s.isdigit() for s in depths)
         if numeric:
             names = frame_numbers({int(s): s for s in depths})
@@ -171,7 +176,7 @@ class FolderDataset(RGBDDataset):
         for i, name in enumerate(names):
             pose, problem = poses[i]
             files.append(FrameFiles(
-                color=colours.get(name, root / "color" / f"{name}.png"),
+                color=colours.get(name, root / "color" / f"{name}{ext}"),
                 depth=depths.get(name, root / "depth" / f"{name}.png"),
                 timestamp=float(stamps[i]), pose=pose, pose_error=problem,
                 pose_source=f"{root / 'poses.txt'} line {i + 1}",
@@ -189,8 +194,8 @@ class FolderDataset(RGBDDataset):
             info.bounds = np.asarray(meta["bounds"], np.float64)
         if (root / "mesh.ply").is_file():
             info.mesh_path = root / "mesh.ply"
-        K = np.array([[float(meta["fx"]), 0.0, float(meta["cx"])], [0.0, float(meta["fy"]), float(meta["cy"])],
-                      [0.0, 0.0, 1.0]])
+        K = check_intrinsics([[float(meta["fx"]), 0.0, float(meta["cx"])], [0.0, float(meta["fy"]), float(meta["cy"])],
+                              [0.0, 0.0, 1.0]], ipath)
         super().__init__(info, files, K, depth_scale=float(meta["depth_scale"]), **options)
 
 

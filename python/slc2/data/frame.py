@@ -58,6 +58,8 @@ class DatasetInfo:
         invalid_poses: ``(index, reason)`` of frames kept with ``pose=None`` because their ground-truth pose
             was not finite or not rigid.
         extra: format-specific metadata (e.g. the synthetic world's ``scene.json``).
+        frames_available: frames of the whole sequence on disk, before ``start``/``max_frames``/``stride``
+            (None where the reader does not know).
     """
 
     name: str
@@ -69,3 +71,4 @@ class DatasetInfo:
     skipped: list[tuple[int, str]] = field(default_factory=list)
     invalid_poses: list[tuple[int, str]] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
+    frames_available: int | None = None

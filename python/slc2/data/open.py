@@ -39,13 +39,22 @@ KNOWN_LAYOUTS = {
 }
 
 
+def _check_not_empty(root: Path) -> None:
+    """DatasetError saying so when ``root`` holds nothing but hidden files (``.DS_Store``): an empty dataset
+    folder (a copy not yet made, a wrong mount) is told apart from one of an unknown layout."""
+    if not any(not p.name.startswith(".") for p in root.iterdir()):
+        raise DatasetError(root, "dataset folder is empty (no files in it)")
+
+
 def detect_kind(path: str | Path) -> str:
-    """The reader name for a folder, from its layout; DatasetError listing the known layouts otherwise."""
+    """The reader name for a folder, from its layout; DatasetError saying the folder is empty, or listing the
+    known layouts otherwise."""
     root = Path(path)
     if not root.exists():
         raise DatasetError(root, "dataset folder not found")
     if not root.is_dir():
         raise DatasetError(root, "not a folder")
+    _check_not_empty(root)
     found = [k for k, cls in _readers().items() if cls.detect(root)]
     if len(found) == 1:
         return found[0]
@@ -73,7 +82,8 @@ def open_dataset(path: str | Path, kind: str | None = None, **options) -> RGBDDa
         A sequence of :class:`Frame` with ``.info`` (:class:`DatasetInfo`), ``.K``, ``.size``, ``.poses()``.
 
     Raises:
-        DatasetError: unknown layout or kind, unknown option, or a bad file (named in the message).
+        DatasetError: an empty folder, unknown layout or kind, unknown option, or a bad file (named in the
+            message).
     """
     root = Path(path)
     readers = _readers()
@@ -92,4 +102,5 @@ def open_dataset(path: str | Path, kind: str | None = None, **options) -> RGBDDa
         raise DatasetError(root, f"unknown option(s) {unknown} for kind {kind!r} (known: {sorted(allowed)})")
     if not root.is_dir():
         raise DatasetError(root, "dataset folder not found")
+    _check_not_empty(root)
     return cls(root, **options)

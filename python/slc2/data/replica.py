@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import FrameFiles, RGBDDataset, frame_numbers, list_masks, majority_suffix
+from .dataset import FrameFiles, RGBDDataset, check_intrinsics, frame_numbers, list_masks, majority_suffix
 from .errors import DatasetError
 from .frame import DatasetInfo
 
@@ -36,11 +36,21 @@ def _load_json(path: Path) -> dict:
         raise DatasetError(path, f"not readable JSON ({exc})") from None
 
 
-def _k_from(d: dict, path: Path) -> np.ndarray:
-    try:
-        return np.array([[float(d["fx"]), 0.0, float(d["cx"])], [0.0, float(d["fy"]), float(d["cy"])], [0, 0, 1.0]])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DatasetError(path, f"intrinsics need fx, fy, cx, cy ({exc!r})") from None
+def _k_from(d: dict, path: Path, prefix: str) -> np.ndarray:
+    """K from the ``fx``, ``fy``, ``cx``, ``cy`` of ``d`` (the ``prefix`` object of ``path``), checked; errors
+    name the key as the file holds it (``camera.fx``)."""
+    if not isinstance(d, dict):
+        raise DatasetError(path, f"{prefix.rstrip('.')}: expected an object with fx, fy, cx, cy, got {d!r}")
+    vals = {}
+    for key in ("fx", "fy", "cx", "cy"):
+        if key not in d:
+            raise DatasetError(path, f"{prefix}{key}: missing (the intrinsics need fx, fy, cx, cy)")
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise DatasetError(path, f"{prefix}{key}: expected a number, got {v!r}")
+        vals[key] = float(v)
+    K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0, 0, 1.0]])
+    return check_intrinsics(K, path, {k: prefix + k for k in vals})
 
 
 def read_traj(path: Path) -> list[np.ndarray | str]:
@@ -115,13 +125,13 @@ class ReplicaDataset(RGBDDataset):
                 info.mesh_path = mesh
             info.extra = meta
             if K is None:
-                K = _k_from(meta.get("intrinsics", {}), scene_json)
+                K = _k_from(meta.get("intrinsics", {}), scene_json, "intrinsics.")
             if depth_scale is None and "depth_scale" in meta:
                 depth_scale = float(meta["depth_scale"])
         elif cam_file is not None:
             cam = _load_json(cam_file).get("camera", {})
             if K is None:
-                K = _k_from(cam, cam_file)
+                K = _k_from(cam, cam_file, "camera.")
             if depth_scale is None and "scale" in cam:
                 depth_scale = float(cam["scale"])
         if depth_scale is None:

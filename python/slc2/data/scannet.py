@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import FrameFiles, RGBDDataset, frame_numbers, read_matrix, read_pose_file
+from .dataset import MATRIX_KEYS, FrameFiles, RGBDDataset, check_intrinsics, frame_numbers, read_matrix, read_pose_file
 from .errors import DatasetError
 from .frame import DatasetInfo
 
@@ -76,7 +76,8 @@ class ScanNetDataset(RGBDDataset):
             if not (root / d).is_dir():
                 raise DatasetError(root / d, "folder not found (ScanNet layout)")
         if K is None:
-            K = read_matrix(root / "intrinsic" / "intrinsic_depth.txt", 4, 4)[:3, :3]
+            kfile = root / "intrinsic" / "intrinsic_depth.txt"
+            K = check_intrinsics(read_matrix(kfile, 4, 4)[:3, :3], kfile, MATRIX_KEYS, matrix=True)
         # Numbers from every per-frame folder, so a frame missing one file keeps its place (and timestamp).
         found = {int(m.group(1)): m.group(1) for d in ("color", "depth", "pose") for p in (root / d).iterdir()
                  if (m := _NUM.match(p.name))}

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import FrameFiles, RGBDDataset, frame_numbers, majority_suffix, read_matrix, read_pose_file
+from .dataset import (MATRIX_KEYS, FrameFiles, RGBDDataset, check_intrinsics, frame_numbers, majority_suffix,
+                      read_matrix, read_pose_file)
 from .errors import DatasetError
 from .frame import DatasetInfo
 
@@ -72,7 +73,7 @@ class SevenScenesDataset(RGBDDataset):
         if K is None:
             kfile = root / "camera-intrinsics.txt"
             if kfile.is_file():
-                K = read_matrix(kfile, 3, 3)
+                K = check_intrinsics(read_matrix(kfile, 3, 3), kfile, MATRIX_KEYS, matrix=True)
             else:
                 warnings.warn(f"{kfile} not found: using the published 7-Scenes intrinsics fx=fy=585, cx=320, "
                               "cy=240", stacklevel=2)

@@ -2,10 +2,12 @@
 
 Layout: ``rgb.txt`` and ``depth.txt`` (``timestamp path`` per line, ``#`` comments), ``groundtruth.txt``
 (``timestamp tx ty tz qx qy qz qw``, the colour camera's optical centre in the mocap world, OpenCV camera
-axes), depth PNGs with 5000 units per metre. Colour and depth are associated by nearest timestamp within
-``max_dt`` (colour frames without a depth frame are left out of the sequence; their ``rgb.txt`` line numbers
-are in ``info.extra["unmatched_rgb_lines"]``); the ground truth (100 Hz or more) is interpolated at the colour timestamp (linear translation,
-slerp rotation) when both neighbours are within ``max_dt``, else the pose is None.
+axes), depth PNGs with 5000 units per metre. Colour and depth are associated one-to-one by the rule of the
+benchmark's own ``associate.py`` (:func:`associate`: every colour-depth pair closer than ``max_dt`` in time,
+the closest pairs first, each colour and each depth frame used once); colour frames without a depth frame are
+left out of the sequence (their ``rgb.txt`` line numbers are in ``info.extra["unmatched_rgb_lines"]``). The
+ground truth (100 Hz or more) is interpolated at the colour timestamp (linear translation, slerp rotation)
+when both neighbours are within ``max_dt``, else the pose is None.
 """
 
 from __future__ import annotations
@@ -48,6 +50,47 @@ def read_list(path: Path, ncols: int) -> list[tuple[float, list[str], int]]:
     return rows
 
 
+def associate(first: np.ndarray, second: np.ndarray, max_difference: float = 0.02) -> list[tuple[int, int]]:
+    """One-to-one pairs ``(i, j)`` of two timestamp lists, by the rule of the TUM benchmark's ``associate.py``.
+
+    Every pair with ``|first[i] - second[j]| < max_difference`` is a candidate; the candidates are taken in
+    order of increasing difference (ties: the earlier ``first``, then the earlier ``second`` time, as
+    ``associate.py`` sorts its ``(difference, a, b)`` tuples), and a pair is accepted when neither of its
+    frames is used yet. The result is ordered by ``first`` time (file order among equal times).
+
+    Why not "each colour frame's nearest depth, in colour order": a colour frame whose nearest depth an
+    earlier colour frame took is then dropped although another depth frame lies within ``max_difference``
+    (on fr1/rpy that rule kept 678 of 723 colour frames, this one 694 as ``associate.py`` does).
+    """
+    a = np.asarray(first, dtype=np.float64)
+    b = np.asarray(second, dtype=np.float64)
+    if a.size == 0 or b.size == 0:
+        return []
+    b_order = np.argsort(b, kind="stable")
+    b_sorted = b[b_order]
+    cand: list[tuple[float, float, float, int, int]] = []
+    for i, t in enumerate(a):
+        # the depth frames within the window (exclusive, as associate.py's "<"), via the sorted times
+        lo = int(np.searchsorted(b_sorted, t - max_difference, side="right"))
+        hi = int(np.searchsorted(b_sorted, t + max_difference, side="left"))
+        for k in range(lo, hi):
+            j = int(b_order[k])
+            d = abs(t - b[j])
+            if d < max_difference:
+                cand.append((d, t, b[j], i, j))
+    cand.sort()
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    pairs = []
+    for _, _, _, i, j in cand:
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    pairs.sort(key=lambda p: (a[p[0]], p[0]))
+    return pairs
+
+
 def camera_of(root: Path) -> str | None:
     """``"fr1"``/``"fr2"``/``"fr3"`` from a sequence folder name such as ``rgbd_dataset_freiburg1_desk``."""
     m = re.search(r"(?:freiburg|fr)([123])", root.name.lower())
@@ -84,7 +127,8 @@ class TUMDataset(RGBDDataset):
         root: the sequence folder (holding ``rgb.txt``, ``depth.txt``).
         camera: ``"fr1"``, ``"fr2"`` or ``"fr3"``; default from the folder name (``freiburgN``).
         K: override the intrinsics (3x3); takes precedence over ``camera``.
-        max_dt: largest colour-depth (and colour-ground-truth) time difference accepted, seconds.
+        max_dt: colour-depth pairs must be closer than this in time (``associate.py``'s ``--max_difference``,
+            0.02 s), and the ground-truth neighbours of a colour frame within it, seconds.
         **options: shared options of :class:`RGBDDataset`.
     """
 
@@ -128,16 +172,12 @@ class TUMDataset(RGBDDataset):
                 except ValueError as exc:
                     gt_pose.append((None, f"line {n}: {exc}"))
         files = []
-        used_depth: set[int] = set()
-        unmatched: list[int] = []
-        for t, f, n in rgb:
-            if d_t.size == 0:
-                break
-            j = int(np.argmin(np.abs(d_t - t)))
-            if abs(d_t[j] - t) > max_dt or j in used_depth:
-                unmatched.append(n)  # not part of the RGB-D sequence; counted in info.extra, not dropped unseen
-                continue
-            used_depth.add(j)
+        pairs = associate(np.array([r[0] for r in rgb]), d_t, max_dt)
+        paired = {i for i, _ in pairs}
+        # not part of the RGB-D sequence; counted in info.extra, not dropped unseen
+        unmatched = [n for i, (_, _, n) in enumerate(rgb) if i not in paired] if d_t.size else []
+        for i, j in pairs:
+            t, f, n = rgb[i]
             pose, err = (None, None)
             if gt_t.size:
                 pose, err = _interp_pose(gt_t, gt_pose, t, max_dt)

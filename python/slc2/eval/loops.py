@@ -15,7 +15,8 @@ Protocol (ground truth builds the evaluation set only; methods never see a pose)
    the best-F1 operating point is reported. Place-recognition recall@K is the fraction of positives whose
    K best candidates contain a true match.
 
-Frame indices are positions in the sequence as read (after any reader stride).
+Frame indices are positions in the sequence as read (after any reader stride). Under :data:`MIN_PLACES`
+places the protocol cannot separate methods (every query has the same few candidates).
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ import numpy as np
 
 from ..geometry.overlap import DepthView, frame_overlap, make_view
 from ..geometry.se3 import rotation_angle_deg
+
+
+#: Fewer places than this and the protocol cannot tell methods apart (``slc2 eval loops`` warns): a query
+#: picks its top-1 among the places outside its window, so with 1 place every method picks the same one and
+#: scores the same precision, recall and F1 (1.000 where that place is true), and recall@K is 1 for every
+#: method with fewer than K candidates; 3 is the least for which recall@1, @2 and @3 can all differ.
+MIN_PLACES = 3
 
 
 @runtime_checkable

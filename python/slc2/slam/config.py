@@ -16,6 +16,7 @@ from pathlib import Path
 import yaml
 
 from .._checks import at_least, check_of, greater_than, one_of, ranged, within
+from .._yaml import yaml_error_text
 from ..loop.config import LoopConfig
 from ..model.field import FieldConfig
 from ..model.losses import LossWeights
@@ -229,8 +230,10 @@ def _read_yaml(path: Path) -> dict:
         data = yaml.safe_load(path.read_text())
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        raise ConfigError(f"{path}: {yaml_error_text(exc)}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):

@@ -96,7 +96,13 @@ def to_tensors(frame, device: str = "cpu", far: float = 1e3) -> FrameTensors:
     depth = np.asarray(frame.depth, np.float32)
     if not np.isfinite(depth).all() or (depth < 0).any():
         raise FrameError(f"frame {frame.index}: depth has NaN, inf or negative values")
-    depth = np.where(depth > far, np.float32(0.0), depth)
+    beyond = depth > far
+    if beyond.any() and not ((depth > 0) & ~beyond).any():
+        # every reading is too far: depth in other units than the dataset's depth_scale says, most likely
+        raise FrameError(f"frame {frame.index}: no valid depth within {far:g} m: its readings lie at "
+                         f"{float(depth[beyond].min()):.4g}-{float(depth.max()):.4g} m (median "
+                         f"{float(np.median(depth[beyond])):.4g} m); is the dataset's depth_scale right?")
+    depth = np.where(beyond, np.float32(0.0), depth)
     if not (depth > 0).any():
         raise FrameError(f"frame {frame.index}: no valid depth (within {far:g} m)")
     rgb = torch.from_numpy(np.asarray(frame.rgb, np.float32) / 255.0)

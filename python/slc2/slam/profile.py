@@ -8,14 +8,51 @@ is charged to the ``slc2.<phase>`` (track, map) and ``slc2/<category>`` scopes i
 :data:`CATEGORIES`), as ``"<phase>/<category>"``; a backward op to those of the forward op that made its
 autograd node (the profiler gives both the same sequence number), as ``"<phase>/<category>.backward"``. What no
 op accounts for (Python between the ops) is ``python``.
+
+The profiler is quiet: kineto (torch.profiler's backend) prints ``USDT: ... profiler_start`` /
+``profiler_stop`` lines on stderr around every sampled block, about 20 over a run. ``KINETO_LOG_LEVEL`` is set
+to 6 (above its highest level) before the first profiler starts, unless the user has set it; kineto reads it
+only once per process, so the start and stop calls also run with stderr's file descriptor pointed at
+``/dev/null`` (:func:`quiet_stderr`), which covers a profiler a host program started earlier.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
 from collections import defaultdict
 
-__all__ = ["CATEGORIES", "OpProfiler"]
+__all__ = ["CATEGORIES", "OpProfiler", "quiet_stderr"]
+
+#: kineto's log levels run from VERBOSE 0 to USDT 5; a minimum above them prints nothing.
+KINETO_QUIET_LEVEL = "6"
+
+
+@contextlib.contextmanager
+def quiet_stderr():
+    """Point file descriptor 2 at ``/dev/null`` for the enclosed calls (C++ logs that bypass ``sys.stderr``);
+    Python's own ``sys.stderr`` is flushed first so nothing already written is lost. A no-op where fd 2 cannot
+    be duplicated (an embedded interpreter without one)."""
+    try:
+        sys.stderr.flush()
+    except (AttributeError, OSError, ValueError):
+        pass
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, 2)
+        finally:
+            os.close(devnull)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 # The scopes the SLAM and model code open, as ``torch.profiler.record_function("slc2/<name>")`` (a no-op
 # costing about a microsecond when no profiler runs).
@@ -67,12 +104,19 @@ class OpProfiler:
 
         from torch.profiler import ProfilerActivity, profile
 
+        os.environ.setdefault("KINETO_LOG_LEVEL", KINETO_QUIET_LEVEL)  # read when kineto first starts
         before = dict(phases)
         t_all = time.perf_counter()
-        with profile(activities=[ProfilerActivity.CPU]) as prof:
+        prof = profile(activities=[ProfilerActivity.CPU])
+        with quiet_stderr():  # only around start and stop: the frame's own messages still show
+            prof.__enter__()
+        try:
             t0 = time.perf_counter()
             yield
             self.wall_us += (time.perf_counter() - t0) * 1e6
+        finally:
+            with quiet_stderr():
+                prof.__exit__(None, None, None)  # stops it (its exit ignores the exception, if any)
         self.frames += 1
         self._account(prof.events())
         self.sampled_s += time.perf_counter() - t_all
