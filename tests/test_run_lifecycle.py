@@ -134,6 +134,8 @@ def test_stopped_while_writing_outputs_is_finished_by_resume(seq, rules, cli, tm
     assert folder_state(out).kind == "outputs" and not (out / "run.json").exists()
     code, err = cli("run", seq, "--frames", "0:4", "--out", out, "--config", rules, "--quiet")
     assert code == 2 and f"finish them with `slc2 run --resume {out}`" in err
+    code, err = cli("report", out)
+    assert code == 2 and "stopped before its outputs were written" in err and "--resume" in err
     monkeypatch.undo()
     code, err = cli("run", seq, "--resume", out)
     assert code == 0, err

@@ -41,6 +41,13 @@ def run(args) -> int:
     if not parent.is_dir():
         raise CLIError(f"--out: folder {parent} does not exist")
     check_out_dir(str(parent), "--out", reuse=True)
+    from ..app.run_folder import folder_state, resume_command
+
+    state = folder_state(run_dir)
+    if state.kind in ("unfinished", "outputs"):  # a stopped run: say what finishes it, not "not a run"
+        what = f"stopped at frame {state.next_frame} of {state.total}" if state.kind == "unfinished" else \
+            "stopped before its outputs were written"
+        raise CLIError(f"{run_dir}: the run was {what}: `{resume_command(run_dir)}` finishes it (and its report)")
     t0 = time.perf_counter()
     path = make_report(run_dir, out)
     if not args.quiet:
