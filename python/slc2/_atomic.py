@@ -12,7 +12,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write"]
+__all__ = ["atomic_path", "atomic_write", "is_disk_full"]
 
 
 @contextlib.contextmanager
@@ -45,3 +45,16 @@ def atomic_write(path: str | os.PathLike, data: bytes | str) -> None:
     raw = data.encode() if isinstance(data, str) else data
     with atomic_path(path) as tmp:
         tmp.write_bytes(raw)
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """An ENOSPC anywhere in ``exc``'s chain (torch.save reports it as a RuntimeError from its writer)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if isinstance(exc, RuntimeError) and ("file write failed" in str(exc) or "No space left" in str(exc)):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from .._atomic import atomic_path
+from .._atomic import atomic_path, is_disk_full
 
 NAME = "checkpoint.pt"
 
@@ -26,8 +26,6 @@ def save_checkpoint(run_dir: Path, state: dict, meta: dict) -> Path:
         with atomic_path(path, suffix=".pt") as tmp:
             torch.save({"format": FORMAT, "meta": meta, "state": state}, tmp)
     except RuntimeError as exc:
-        from .run_folder import is_disk_full
-
         if is_disk_full(exc):  # torch's writer says "file write failed": name the file as an OSError would
             raise OSError(errno.ENOSPC, "No space left on device", str(path)) from exc
         raise

@@ -17,7 +17,6 @@ state           what is there                                               fini
 
 from __future__ import annotations
 
-import errno
 import shlex
 import shutil
 import signal
@@ -92,19 +91,6 @@ def disk_full_message(path: Path) -> str:
     except OSError:
         free = "free space unknown"
     return f"{path}: no space left on device ({free})"
-
-
-def is_disk_full(exc: BaseException) -> bool:
-    """An ENOSPC anywhere in ``exc``'s chain (torch.save reports it as a RuntimeError from its writer)."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            return True
-        if isinstance(exc, RuntimeError) and ("file write failed" in str(exc) or "No space left" in str(exc)):
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
 
 
 class RunInterrupted(KeyboardInterrupt):

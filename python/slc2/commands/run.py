@@ -153,7 +153,8 @@ def run(args) -> int:
 
     stream = _open_stream(args) if (args.viewer or args.viewer_connect or args.record) else None
     from ..app.pipeline import USER_ERRORS, RunOptions, run_slam
-    from ..app.run_folder import disk_full_message, folder_state, is_disk_full, resume_command
+    from .._atomic import is_disk_full
+    from ..app.run_folder import disk_full_message, folder_state, resume_command
 
     opts = RunOptions(
         dataset=args.dataset, out=str(out), kind=args.kind, preset=args.preset, config=args.config, frames=frames,
