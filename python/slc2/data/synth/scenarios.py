@@ -28,9 +28,9 @@ _RINGS, _LANES = (9.0, 3.2), (0.4, 0.3)
 
 SCENARIOS = {
     "default": SynthConfig(scenario="default"),
-    "multiroom": SynthConfig(rooms=3, layout=SceneLayout(rooms=3, templates=3), noise="realistic",
+    "multiroom": SynthConfig(rooms=3, layout=SceneLayout(rooms=3, templates=3, short_walls=True), noise="realistic",
                              tour_rings=_RINGS, tour_lanes=_LANES, scenario="multiroom"),
-    "multiroom-twin": SynthConfig(rooms=3, layout=SceneLayout(rooms=3, twin=True), noise="realistic",
+    "multiroom-twin": SynthConfig(rooms=3, layout=SceneLayout(rooms=3, twin=True, short_walls=True), noise="realistic",
                                   tour_rings=_RINGS, tour_lanes=_LANES, scenario="multiroom-twin"),
 }
 

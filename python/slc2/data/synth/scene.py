@@ -56,6 +56,9 @@ class SceneLayout:
     #: how many of the furniture templates the rooms cycle through (2: today's default worlds; 3: every room
     #: of a 3-room row furnished differently)
     templates: int = 2
+    #: furniture against the short walls too (beside every doorway and along the end walls), as a lived-in
+    #: room has; off in today's default worlds
+    short_walls: bool = False
 
 
 @dataclass
@@ -417,4 +420,30 @@ def build_scene(seed: int, layout: SceneLayout | None = None, texels: int = 256)
             else:
                 fr = _WallFrame([X, cy + 0.8, 0.0], [0, -1, 0], [-1, 0, 0])
             _place_along(b, fr, 1.6, [str(rng.choice(["cabinet", "shelf"]))], mats, r)
+        if lay.short_walls:
+            _furnish_short_walls(b, lay, r, mats, np.random.default_rng([seed, 4, 0 if lay.twin else r]))
     return b.build(lay)
+
+
+def _furnish_short_walls(b: _Builder, lay: SceneLayout, r: int, mats: dict, rng: np.random.Generator) -> None:
+    """One piece (cabinet, shelf, plant or lamp) on each stretch of room ``r``'s two short walls beside its
+    doorways (interior walls) or beside the end-wall piece (end walls)."""
+    L, W, th, cy = lay.length, lay.width, lay.wall_thickness, lay.width / 2
+    x0 = r * L
+    half = lay.door_width / 2
+    for east in (False, True):
+        interior = (r > 0) if not east else (r < lay.rooms - 1)
+        x = (x0 + L - (th / 2 if interior else 0.0)) if east else (x0 + (th / 2 if interior else 0.0))
+        # beside the doorway, or beside the end wall's middle piece; twin rooms leave the end wall's middle bare
+        # as wide as a doorway, so every room gets the same stretches and the same pieces
+        gap = half if (interior or lay.twin) else 0.8
+        for lo, hi in ((0.0, cy - gap), (cy + gap, W)):
+            length = hi - lo
+            fits = [n for n in ("cabinet", "shelf", "plant", "lamp") if FURNITURE[n][1] + 0.3 <= length]
+            if not fits:
+                continue
+            item = str(rng.choice(fits))
+            # along the wall with the room on the left: west walls run +y facing +x, east walls -y facing -x
+            fr = (_WallFrame([x, hi, 0.0], [0, -1, 0], [-1, 0, 0]) if east
+                  else _WallFrame([x, lo, 0.0], [0, 1, 0], [1, 0, 0]))
+            _place_along(b, fr, length, [item], mats, r)
