@@ -404,6 +404,52 @@ def sweep_table(overhead: dict | None, long: dict | None) -> list[str]:
     return table(["figure", "measured", "target < 10 %"], rows)
 
 
+def sensor_table(d: dict) -> list[str]:
+    """bench_sensor.json: the synthetic sensor (``--noise realistic``) against 7-Scenes' Kinect frames."""
+    real = d.get("real")
+    syn = d["synthetic"].get("realistic")
+    rows = []
+    by_bin = {(b["z_lo"], b["z_hi"]): b for b in (syn or {}).get("bins", [])}
+    for b in (real or {}).get("bins", []):
+        s = by_bin.get((b["z_lo"], b["z_hi"]))
+        if s is None:
+            continue
+        rows.append([f"{b['z_lo']:.1f}-{b['z_hi']:.1f} m", f(b["plane_sigma_mm"], 1, " mm"),
+                     f(s["plane_sigma_mm"], 1, " mm"), f(b["sigma_mm"], 1, " mm"),
+                     f"{100 * b['holes_elsewhere']:.1f} / {100 * s['holes_elsewhere']:.1f} %",
+                     f"{100 * b['holes_at_edges']:.1f} / {100 * s['holes_at_edges']:.1f} %"])
+    out = table(["depth", "7-Scenes block residual", "synthetic block residual", "7-Scenes vs its fused surface",
+                 "holes away from edges (real / synthetic)", "holes at depth edges (real / synthetic)"], rows)
+    if real and syn:
+        out += ["", f"Colour noise (Immerkaer's estimate, 0-255): 7-Scenes {real['colour_noise_sigma']}, synthetic "
+                    f"{syn['colour_noise_sigma']}."]
+    return out
+
+
+def drift_table(d: dict) -> list[str]:
+    """bench_drift.json: error at short lags and at the revisits, slc2 without loops (3 seeds) and Open3D."""
+    rows = []
+    for name, s in d["summary"].items():
+        sl = s["slam"]
+        rev = ", ".join(f"{g['mean']:.1f} (lag {lag})" for g, lag in zip(sl["revisit_error_cm"],
+                                                                           sl["revisit_lag_median"]))
+        seeds = ", ".join(f"{v:.1f}" for v in [r["ate_cm"] for r in d["results"][name]["slam"]])
+        rows.append([f"`{name}`: slc2 `cpu`, no loops, seeds {sl['seeds']}",
+                     f"{sl['ate_cm']['mean']:.1f} ({seeds})", f"{sl['rpe_5_cm']['mean']:.2f}",
+                     f"{sl['rpe_30_cm']['mean']:.1f}", f"{sl['rpe_300_cm']['mean']:.1f}", rev,
+                     "yes" if all(sl["drift_benchmark_seeds"]) else "no"])
+        for k, o in s.items():
+            if not k.startswith("open3d_w"):
+                continue
+            size = next(r["size"] for r in d["results"][name]["open3d"] if f"open3d_w{r['width']}" == k)
+            rows.append([f"`{name}`: Open3D frame-to-model, {size[0]}x{size[1]}", f"{o['ate_cm']:.1f}",
+                         f"{o['rpe_5_cm']:.2f}", f"{o['rpe_30_cm']:.1f}", f"{o['rpe_300_cm']:.1f}",
+                         ", ".join(f"{v:.1f}" for v in o["revisit_error_cm"]),
+                         "yes" if o["drift_benchmark"] else "no"])
+    return table(["system", "ATE cm (seeds)", "RPE_5 cm", "RPE_30 cm", "RPE_300 cm", "error at the revisits cm",
+                  "revisit >= 3x RPE_5 and ATE >= 3 cm"], rows)
+
+
 def tests_table(d: dict) -> list[str]:
     """test_suite.json: both tiers' wall time as CI runs them (bench_tests.py), targets full < 12 and unit < 3 min."""
     where = "a fresh clone" if d.get("fresh_clone") else "the working checkout"
@@ -433,6 +479,8 @@ TABLES = [
     ("Seeing a run", ["bench_seeing.json"], seeing_table),
     ("Sweeps on Ray", ["sweep_overhead.json", "sweep_long.json"], sweep_table),
     ("Test suite", ["test_suite.json"], tests_table),
+    ("Synthetic sensor against the Kinect", ["bench_sensor.json"], sensor_table),
+    ("Drift on the multi-room scenarios", ["bench_drift.json"], drift_table),
 ]
 
 

@@ -3,13 +3,12 @@
 - ``default``: today's default scene (2 rooms, the loop of :mod:`.path`, no sensor noise, 300 frames): the
   tests and the demo.
 - ``multiroom``: a drift benchmark with ScanNet's structure. Three rooms in a row (4 x 3.6 m each, joined by
-  1.2 m doorways; a living room, a bedroom and a dining room, each furnished from its own template), the
-  realistic sensor (``--noise realistic``: README's "Sensor model") and a 1977-frame tour
-  (:mod:`.tour`): from the first room's west end, out to the far end of the third room and back (ring 1, 8.6 m
-  out), then out to the first doorway and back (ring 2, 4.4 m). The camera leaves the start's surfaces for most
-  of the walk and comes back three times: ring 2's eastward leg revisits ring 1's after ~1280 frames, ring 2's
-  westward leg revisits ring 1's after ~690 frames, and the tour's last frames revisit its first after
-  ~1970. ``revisits.json`` lists every GT revisit pair.
+  1.2 m doorways; a living room, a bedroom and a dining room, each furnished from its own template, with
+  furniture on the short walls too), the realistic sensor (``--noise realistic``: README's "Sensor model") and
+  an 1821-frame tour (:mod:`.tour`): from x = 3 m in the first room west to its end wall, out to the third room
+  and back (ring 1, to x = 9 m), then a short ring in the first room (to x = 3.2 m), ending beside the start.
+  Most of the walk sees none of the start's surfaces; the revisits come at lags of 325-670, 1195-1470 and
+  1730-1820 frames. ``revisits.json`` lists every GT revisit pair.
 - ``multiroom-twin``: the same tour through three identical rooms (the same furniture, placement, materials
   and textures in each; the end walls and doorways alone tell them apart): for false loops.
 
