@@ -426,6 +426,10 @@ def sensor_table(d: dict) -> list[str]:
     return out
 
 
+#: An error over 30 frames (38 cm of walk on the tour) above this is lost tracking, not drift.
+LOST_RPE30_CM = 10.0
+
+
 def drift_table(d: dict) -> list[str]:
     """bench_drift.json: error at short lags and at the revisits, slc2 without loops (3 seeds) and Open3D."""
     rows = []
@@ -437,7 +441,8 @@ def drift_table(d: dict) -> list[str]:
         rows.append([f"`{name}`: slc2 `cpu`, no loops, seeds {sl['seeds']}",
                      f"{sl['ate_cm']['mean']:.1f} ({seeds})", f"{sl['rpe_5_cm']['mean']:.2f}",
                      f"{sl['rpe_30_cm']['mean']:.1f}", f"{sl['rpe_300_cm']['mean']:.1f}", rev,
-                     "yes" if all(sl["drift_benchmark_seeds"]) else "no"])
+                     "yes" if all(sl["drift_benchmark_seeds"]) else "no",
+                     "yes" if sl["rpe_30_cm"]["max"] < LOST_RPE30_CM else "**no**"])
         for k, o in s.items():
             if not k.startswith("open3d_w"):
                 continue
@@ -445,9 +450,10 @@ def drift_table(d: dict) -> list[str]:
             rows.append([f"`{name}`: Open3D frame-to-model, {size[0]}x{size[1]}", f"{o['ate_cm']:.1f}",
                          f"{o['rpe_5_cm']:.2f}", f"{o['rpe_30_cm']:.1f}", f"{o['rpe_300_cm']:.1f}",
                          ", ".join(f"{v:.1f}" for v in o["revisit_error_cm"]),
-                         "yes" if o["drift_benchmark"] else "no"])
+                         "yes" if o["drift_benchmark"] else "no",
+                         "yes" if o["rpe_30_cm"] < LOST_RPE30_CM else "**no**"])
     return table(["system", "ATE cm (seeds)", "RPE_5 cm", "RPE_30 cm", "RPE_300 cm", "error at the revisits cm",
-                  "revisit >= 3x RPE_5 and ATE >= 3 cm"], rows)
+                  "revisit >= 3x RPE_5 and ATE >= 3 cm", f"keeps track (RPE_30 < {LOST_RPE30_CM:g} cm)"], rows)
 
 
 def tests_table(d: dict) -> list[str]:
