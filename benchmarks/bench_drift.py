@@ -103,13 +103,21 @@ def drift_metrics(est_poses: np.ndarray, data: Path) -> dict:
     return out
 
 
-def _cached(out: Path, cmd: list[str]) -> dict | None:
+def _run_cached(out: Path, cmd: list[str], label: str, record) -> dict:
+    """``cmd``'s record (``{"argv", **record(stdout)}``), read back from ``out/bench_drift_run.json`` when an
+    earlier run had the same command, else from running it now."""
     f = out / "bench_drift_run.json"
     if f.is_file():
         rec = json.loads(f.read_text())
         if rec.get("argv") == cmd[1:]:
             return rec
-    return None
+    _log(f"{label} ...")
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_drift: {' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
+    rec = {"argv": cmd[1:], **record(r.stdout)}
+    f.write_text(json.dumps(rec, indent=1) + "\n")
+    return rec
 
 
 def run_slam(data: Path, seed: int, work: Path, frames: int | None) -> dict:
@@ -118,16 +126,11 @@ def run_slam(data: Path, seed: int, work: Path, frames: int | None) -> dict:
     out = work / f"{data.name}-slam-s{seed}"
     cmd = [sys.executable, "-m", "slc2", "run", str(data), "--preset", "cpu", "--no-loop", "--align-first-gt",
            "--seed", str(seed), "--out", str(out), "--overwrite", "--quiet", "--no-mesh", "--no-report"]
-    rec = _cached(out, cmd)
-    if rec is None:
-        _log(f"slam {data.name} seed {seed} ...")
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise SystemExit(f"bench_drift: {' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
+    def record(_stdout: str) -> dict:
         run = json.loads((out / "run.json").read_text())
-        rec = {"argv": cmd[1:], "fps": run["fps"], "seconds": run["seconds"], "peak_rss_mb": run["peak_rss_mb"],
-               "threads": run["threads"]}
-        (out / "bench_drift_run.json").write_text(json.dumps(rec, indent=1) + "\n")
+        return {k: run[k] for k in ("fps", "seconds", "peak_rss_mb", "threads")}
+
+    rec = _run_cached(out, cmd, f"slam {data.name} seed {seed}", record)
     traj = read_tum(out / "trajectory.txt")
     res = {**drift_metrics(traj.poses, data), "seed": seed, "command": " ".join(cmd[1:]),
            **{k: rec[k] for k in ("fps", "seconds", "peak_rss_mb", "threads")}}
@@ -143,14 +146,8 @@ def run_open3d(data: Path, width: int, work: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(ROOT / "benchmarks" / "open3d_f2m.py"), str(data), "--width", str(width),
            "--trajectory", str(out / "trajectory.txt")]
-    rec = _cached(out, cmd)
-    if rec is None:
-        _log(f"open3d {data.name} width {width} ...")
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise SystemExit(f"bench_drift: {' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
-        rec = {"argv": cmd[1:], **json.loads(r.stdout.strip().splitlines()[-1])}
-        (out / "bench_drift_run.json").write_text(json.dumps(rec, indent=1) + "\n")
+    rec = _run_cached(out, cmd, f"open3d {data.name} width {width}",
+                      lambda stdout: json.loads(stdout.strip().splitlines()[-1]))
     traj = read_tum(out / "trajectory.txt")
     res = {**drift_metrics(traj.poses, data), "width": width, "command": " ".join(cmd[1:]),
            **{k: rec[k] for k in ("fps", "seconds", "peak_rss_mb", "tracking_failures", "size")}}
