@@ -7,8 +7,8 @@
   furniture on the short walls too), the realistic sensor (``--noise realistic``: README's "Sensor model") and
   an 1821-frame tour (:mod:`.tour`): from x = 3 m in the first room west to its end wall, out to the third room
   and back (ring 1, to x = 9 m), then a short ring in the first room (to x = 3.2 m), ending beside the start.
-  Most of the walk sees none of the start's surfaces; the 2503 revisit pairs come at lags of 325-675, 1200-1465 and
-  1730-1820 frames. ``revisits.json`` lists every GT revisit pair.
+  Most of the walk sees none of the start's surfaces; the 2503 revisit pairs come at lags of 325-675,
+  1200-1465 and 1730-1820 frames. ``revisits.json`` lists every GT revisit pair.
 - ``multiroom-twin``: the same tour through three identical rooms (the same furniture, placement, materials
   and textures in each; the end walls and doorways alone tell them apart): for false loops.
 
