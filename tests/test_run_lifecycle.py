@@ -236,7 +236,7 @@ def test_frame_ranges_threads_and_missing_gt_are_named(seq, rules, cli, tmp_path
     assert code == 0, err
     assert "--frames 8:1000 reaches past the sequence's 12 frames: running 8:12" in err
     assert "--threads 1000 is more than this machine's" in err
-    assert "1 of the 4 frames have no valid ground-truth pose" in err and "(1 frames without GT left out)" in err
+    assert "1 of the 4 frames have no valid ground-truth pose" in err and "(1 frame without GT left out)" in err
     rep = json.loads((out / "run.json").read_text())
     assert rep["threads"] <= (os.cpu_count() or 1) and rep["metrics"]["frames_without_gt"] == 1
 

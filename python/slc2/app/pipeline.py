@@ -322,7 +322,8 @@ def _profile_table(prof: dict) -> str:
     return "\n".join(rows)
 
 
-def _check_seed(seed: int) -> None:
+def check_seed(seed: int) -> None:
+    """RunError naming ``--seed`` unless ``0 <= seed <= MAX_SEED``."""
     if not 0 <= int(seed) <= MAX_SEED:
         raise RunError(f"--seed: must be in [0, {MAX_SEED}], got {seed}")
 
@@ -399,7 +400,7 @@ def run_slam(opts: RunOptions) -> dict:
         opts.quiet = bool(meta.get("quiet", opts.quiet))
         commands = list(meta.get("commands", [])) + ([command] if command else [])
     else:
-        _check_seed(opts.seed)
+        check_seed(opts.seed)
         cfg = load_config(opts.preset, opts.config)
         if not opts.loop:
             import dataclasses
@@ -465,11 +466,9 @@ def _track_all(slam: SLAM, opts: RunOptions, cfg: SLAMConfig, out: Path, meta: d
     wall0 = time.perf_counter()
     every = cfg.checkpoint_every
     done_before = len(slam.frame_ids)
-    saved = [None]  # the frame of the last checkpoint written by this run
 
     def save() -> None:
         save_checkpoint(out, slam.state_dict(), {**meta, "next_frame": slam.next_frame})
-        saved[0] = slam.next_frame
 
     with DeferredSignals() as stop:
         while slam.next_frame < n:

@@ -97,7 +97,7 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _plural(n, word: str, plural: str | None = None) -> str:
+def plural(n, word: str, plural: str | None = None) -> str:
     """``"1 frame"``, ``"2 frames"``, ``"1 loop hypothesis"`` (``plural`` where adding "s" is wrong); a count
     that is not a number (missing: None) is printed as it is, with the plural."""
     many = plural or word + "s"
@@ -239,7 +239,7 @@ def mesh_previews(run_dir: Path, poses: np.ndarray | None, size: int = 360) -> l
             continue
         v, f, c = mesh
         for view, d in (("top-down", -up), ("oblique", oblique)):
-            out.append((f"{label}, {view} ({_plural(len(f), 'triangle')})",
+            out.append((f"{label}, {view} ({plural(len(f), 'triangle')})",
                         png_data_uri(mesh_preview(v, f, c, d, up, size))))
     return out
 
@@ -396,7 +396,7 @@ _LOOP_COLUMNS = (
 def _loops_html(loops: dict, run: dict, run_dir: Path, ds=None, plots: bool = True) -> str:
     items = loops.get("loops", []) if isinstance(loops, dict) else []
     accepted = sum(1 for h in items if h.get("accepted") is True)
-    parts = [f"<p>{_plural(len(items), 'loop hypothesis', 'loop hypotheses')}, {accepted} accepted.</p>"]
+    parts = [f"<p>{plural(len(items), 'loop hypothesis', 'loop hypotheses')}, {accepted} accepted.</p>"]
     png = _file_uri(run_dir / "loops.png") if plots else None
     if png:
         parts.append(_img(png, "trajectory with loop edges"))
@@ -521,9 +521,9 @@ def render_html(run_dir: str | Path) -> str:
     trows = [(name, p.get("seconds"), p.get("ms_per_frame")) for name, p in (run.get("phases") or {}).items()]
     viewer = run.get("viewer")
     sec.append("<h2>Timings</h2>"
-               + f"<p>{_plural(run.get('frames'), 'frame')} in {_fmt(run.get('seconds'))} s: "
+               + f"<p>{plural(run.get('frames'), 'frame')} in {_fmt(run.get('seconds'))} s: "
                + f"<b>{_fmt(run.get('fps'))} frames/s</b> (first frame read to last pose written); "
-               + f"peak RSS {_fmt(run.get('peak_rss_mb'))} MB, {_plural(run.get('threads'), 'thread')}.</p>"
+               + f"peak RSS {_fmt(run.get('peak_rss_mb'))} MB, {plural(run.get('threads'), 'thread')}.</p>"
                + _table(trows, ("phase", "seconds", "ms per frame"))
                + ("" if not viewer else "<p>Viewer stream: " + html.escape(
                    ", ".join(f"{k} {_fmt(v)}" for k, v in _flat(viewer))) + "</p>"))
@@ -533,7 +533,7 @@ def render_html(run_dir: str | Path) -> str:
     plots = not (isinstance(n_poses, int) and n_poses < 2)
     traj = _file_uri(run_dir / "trajectory.png") if plots else None
     if not plots:
-        sec.append(f'<h2>Trajectory</h2><p class="note">{_plural(n_poses, "pose")}: no trajectory to plot.</p>')
+        sec.append(f'<h2>Trajectory</h2><p class="note">{plural(n_poses, "pose")}: no trajectory to plot.</p>')
     else:
         sec.append("<h2>Trajectory</h2>" + (_img(traj, "trajectory: estimate vs ground truth, error over time")
                                             if traj else '<p class="note">trajectory.png missing</p>'))

@@ -119,10 +119,12 @@ def run(args) -> int:
         print(f"slc2 run: warning: --threads {args.threads} is more than this machine's {cores} cores: using "
               f"{cores}", file=sys.stderr)
         args.threads = cores
-    from ..app.pipeline import MAX_SEED
+    from ..app.pipeline import RunError, check_seed
 
-    if not 0 <= args.seed <= MAX_SEED:
-        raise CLIError(f"--seed: must be in [0, {MAX_SEED}], got {args.seed}")
+    try:
+        check_seed(args.seed)  # before the dataset is opened or --out made
+    except RunError as exc:
+        raise CLIError(str(exc)) from None
     if not Path(args.dataset).exists():
         raise CLIError(f"{args.dataset}: dataset folder not found")
     if args.device == "cuda":
@@ -204,18 +206,16 @@ def run(args) -> int:
     return 0
 
 
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}" + ("" if n == 1 else "s")
-
-
 def summary_line(rep: dict, out, report: bool) -> str:
     """The end-of-run line: frames this process ran (and the run's total when resumed), time, frame rate,
     ATE and mesh metrics where there is GT, loops accepted, frames skipped, and where the outputs are
     (``report``: report.html was written)."""
     from pathlib import Path
 
+    from ..app.report import plural
+
     ran = rep.get("frames_run", rep["frames"])
-    line = _plural(ran, "frame")
+    line = plural(ran, "frame")
     if ran != rep["frames"]:
         line += f" (of the run's {rep['frames']}; resumed)"
     line += f" in {rep['seconds']:.1f} s ({rep['fps']:.2f} fps)"
@@ -223,15 +223,15 @@ def summary_line(rep: dict, out, report: bool) -> str:
     if m:
         line += f", ATE {m['ate_rmse_cm']:.2f} cm"
         if m.get("frames_without_gt"):
-            line += f" ({m['frames_without_gt']} frames without GT left out)"
+            line += f" ({plural(m['frames_without_gt'], 'frame')} without GT left out)"
         if "mesh" in m:
             mm = m["mesh"]
             line += (f", mesh acc {mm['accuracy_cm']:.2f} cm comp {mm['completion_cm']:.2f} cm "
                      f"({mm['completion_ratio_pct']:.1f} % < 5 cm)")
     if "loops_accepted" in rep:
-        line += f", {_plural(rep['loops_accepted'], 'loop')} closed"
+        line += f", {plural(rep['loops_accepted'], 'loop')} closed"
     if rep.get("frames_skipped"):
-        line += f", {_plural(rep['frames_skipped'], 'frame')} skipped (run.json 'skipped')"
+        line += f", {plural(rep['frames_skipped'], 'frame')} skipped (run.json 'skipped')"
     if report:
         line += "; report.html"
     mesh = Path(out) / "mesh.ply"
