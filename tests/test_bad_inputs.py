@@ -239,6 +239,9 @@ def test_7scenes_without_intrinsics_file_says_so_once(tmp_path):
     (["--exclude-window", "-1"], "--exclude-window must be >= 0, got -1"),
     (["--place-overlap", "0"], "--place-overlap must be in (0, 1], got 0"),
     (["--true-dist", "0"], "--true-dist must be > 0, got 0"),
+    (["--true-overlap", "1.5"], "--true-overlap must be in (0, 1], got 1.5"),
+    (["--place-spacing", "-1"], "--place-spacing must be >= 0, got -1"),
+    (["--criterion", "overlaps"], "argument --criterion: invalid choice: 'overlaps'"),
 ])
 def test_loops_option_out_of_range(tmp_path, args, culprit):
     seq = _seven_scenes(tmp_path / "seq")
@@ -384,6 +387,8 @@ def test_loops_with_one_place_warns_that_it_cannot_separate_methods(tmp_path):
     out = json.loads(run.stdout)
     assert out["places"] == 1 and out["positives"] == 7
     assert out["methods"]["random"]["f1"] == out["methods"]["hsv"]["f1"] == 1.0  # why it must be said
+    # The camera never moves: every criterion, the overlap one too, holds for every pair.
+    assert {c: v["positives"] for c, v in out["criteria"].items()} == {"paper": 7, "strict": 7, "overlap": 7}
     warn = [ln for ln in run.stderr.splitlines() if "warning" in ln]
     assert len(warn) == 1 and "only 1 place (fewer than 3)" in warn[0] and "cannot separate the methods" in warn[0]
     assert "--place-overlap" in warn[0] and "Traceback" not in run.stderr

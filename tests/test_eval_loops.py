@@ -209,7 +209,10 @@ def test_evaluate_loops_plumbing_and_no_ground_truth_to_methods():
     frames = _synthetic_frames()
     proto = LoopProtocol(exclude_window=30, true_dist_m=0.3, true_angle_deg=30)
     out = evaluate_loops(frames, [_Spy(), RandomMethod(seed=1), HSVHistogram()], proto)
-    assert set(out) == {"places", "queries", "positives", "methods"}
+    assert set(out) == {"places", "queries", "positives", "methods", "criterion", "criteria"}
+    assert out["criterion"] == "paper" and set(out["criteria"]) == {"paper", "strict", "overlap"}
+    assert out["criteria"]["paper"]["methods"] == out["methods"]
+    assert out["criteria"]["paper"]["positives"] == out["positives"]
     assert out["places"] + out["queries"] == len(frames)
     assert out["places"] >= 2 and out["positives"] > 0
     for m in out["methods"].values():
@@ -293,3 +296,52 @@ def test_cli_traj_against_dataset_ground_truth(redkitchen, tmp_path, capsys):
     assert cli_main(["eval", "traj", str(tmp_path / "est.txt"), str(redkitchen), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["pairs"] == 100 and out["excluded"] == 0 and out["ate_rmse_m"] < 1e-6
+
+
+# ---------------------------------------------------------------------------------------------- criteria
+def test_overlap_criterion_is_the_gt_depth_overlap_of_each_candidate_pair():
+    from slc2.eval.loops import evaluation_set_from_frames, select_places_by_spacing
+    from slc2.geometry.overlap import frame_overlap, make_view
+
+    frames = _synthetic_frames()
+    proto = LoopProtocol(exclude_window=30, criterion="overlap", true_overlap=0.5)
+    es = evaluation_set_from_frames(frames, proto)
+    assert set(es.truths) == {"paper", "strict", "overlap"} and es.truth is es.truths["overlap"]
+    views = {f.index: make_view(f.depth, f.K, f.pose, proto.overlap_step) for f in frames}
+    brute = np.array([[c and frame_overlap(views[q], views[p]) >= 0.5 for p, c in zip(es.place_ids, row)]
+                      for q, row in zip(es.query_ids, es.candidates)])
+    assert np.array_equal(es.truths["overlap"], brute)
+    assert es.truths["overlap"].any() and not es.truths["overlap"].all()
+    # The strict criterion is a subset of the paper's (1 m / 35 deg) on the same candidates.
+    assert not (es.truths["strict"] & ~es.truths["paper"]).any()
+    assert np.array_equal(es.under("strict").truth, es.truths["strict"])
+    # Sparse places: every pair of places at least the spacing apart, every keyframe near some place.
+    poses = np.stack([f.pose for f in frames])
+    pl = select_places_by_spacing(poses, 1.0)
+    c = poses[pl, :3, 3]
+    assert all(np.linalg.norm(c[i] - c[j]) >= 1.0 for i in range(len(pl)) for j in range(i))
+    assert all(np.linalg.norm(c - p[:3, 3], axis=1).min() < 1.0 for p in poses)
+    sparse = evaluation_set_from_frames(frames, LoopProtocol(exclude_window=30, place_spacing_m=1.0))
+    assert list(sparse.place_ids) == [frames[k].index for k in pl]
+
+
+def test_overlap_prune_is_exact_for_cameras_that_cannot_share_a_point():
+    from slc2.eval.loops import overlap_matches
+    from slc2.geometry.overlap import make_view
+
+    depth = np.full((60, 80), 2.0, np.float32)
+    Kc = np.array([[80.0, 0, 40], [0, 80.0, 30], [0, 0, 1]])
+    a = make_view(depth, Kc, _pose(0.0))
+    near, far = make_view(depth, Kc, _pose(0.2)), make_view(depth, Kc, _pose(9.0))
+    got = overlap_matches([a], [near, far], np.ones((1, 2), bool), 0.3, 0.05)
+    assert got.tolist() == [[True, False]]
+    assert overlap_matches([a], [near, far], np.zeros((1, 2), bool), 0.3, 0.05).tolist() == [[False, False]]
+
+
+def test_protocol_refuses_unknown_criteria_and_bad_thresholds():
+    with pytest.raises(ValueError, match="criterion"):
+        LoopProtocol(criterion="overlaps")
+    with pytest.raises(ValueError, match="true_overlap"):
+        LoopProtocol(true_overlap=0.0)
+    with pytest.raises(ValueError, match="place_spacing_m"):
+        LoopProtocol(place_spacing_m=-1.0)

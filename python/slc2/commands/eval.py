@@ -77,8 +77,20 @@ def register(sub) -> None:
                     help="labels guiding the sampling of `latent`: rendered (the map's SemNet), input (the "
                     "dataset's masks), geometric (label-free: orientation x height x colour), auto (rendered when "
                     "the map has SemNet, else geometric; the default). 7-Scenes has no masks: geometric")
-    lp.add_argument("--true-dist", type=float, default=1.0, help="a retrieval is correct within this many m (1.0)")
+    lp.add_argument("--criterion", default="paper", choices=["paper", "strict", "overlap"],
+                    help="the ground truth of the printed table and the JSON's top level: paper (GT cameras "
+                    "within --true-dist and --true-angle), strict (0.3 m and 30 deg) or overlap (the pair's GT "
+                    "depth overlap, the measure loop validation uses, at least --true-overlap: the pairs loop "
+                    "closure can use). The JSON's \"criteria\" holds all three (paper)")
+    lp.add_argument("--true-dist", type=float, default=1.0,
+                    help="paper criterion: a retrieval is correct within this many m (1.0)")
     lp.add_argument("--true-angle", type=float, default=35.0, help="... and this many degrees (35)")
+    lp.add_argument("--true-overlap", type=float, default=0.3,
+                    help="overlap criterion: a retrieval is correct at this GT depth overlap or more (0.3)")
+    lp.add_argument("--place-spacing", type=float, default=0.0, metavar="M",
+                    help="select places by GT camera spacing, each at least M metres from every earlier one "
+                    "(the paper's place-recognition setup, its Table III: sparse places, every other keyframe "
+                    "a query), instead of by --place-overlap; 0 = by overlap (0)")
     lp.add_argument("--keyframe-every", type=int, default=5, help="keyframe spacing in frames (5)")
     lp.add_argument("--exclude-window", type=int, default=30, help="ignore places within N frames of a query (30)")
     lp.add_argument("--place-overlap", type=float, default=0.3,
@@ -399,6 +411,8 @@ def run_loops(args) -> int:
     check_range("--place-overlap", args.place_overlap, 0, 1, low_open=True)
     check_range("--true-dist", args.true_dist, 0, low_open=True)
     check_range("--true-angle", args.true_angle, 0, 180, low_open=True)
+    check_range("--true-overlap", args.true_overlap, 0, 1, low_open=True)
+    check_range("--place-spacing", args.place_spacing, 0)
     check_range("--vocab", args.vocab, 1)
     check_range("--stride", args.stride, 1)
     check_range("--max-frames", args.max_frames, 1)
@@ -411,6 +425,9 @@ def run_loops(args) -> int:
             exclude_window=args.exclude_window,
             true_dist_m=args.true_dist,
             true_angle_deg=args.true_angle,
+            true_overlap=args.true_overlap,
+            criterion=args.criterion,
+            place_spacing_m=args.place_spacing,
         )
         out = run_loop_benchmark(Path(args.dataset), [n for n in names if n not in LATENT_METHODS], proto,
                                  vocab_size=args.vocab, seed=args.seed, stride=args.stride,
@@ -430,11 +447,18 @@ def run_loops(args) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
+    rule = {"paper": f"within {args.true_dist:g} m / {args.true_angle:g} deg", "strict": "within 0.3 m / 30 deg",
+            "overlap": f"GT depth overlap >= {args.true_overlap:g}"}
     print(f"places {out['places']}  queries {out['queries']}  positives {out['positives']}  "
-          f"(true within {args.true_dist:g} m / {args.true_angle:g} deg)")
+          f"(criterion {args.criterion}: true {rule[args.criterion]})")
     print(f"{'method':16s} {'prec':>6s} {'recall':>6s} {'F1':>6s} {'R@1':>6s} {'R@2':>6s} {'R@3':>6s} {'ms/q':>8s}")
     for name, m in out["methods"].items():
         r = m["recall_at"]
         print(f"{name:16s} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
               f"{r[0]:6.3f} {r[1]:6.3f} {r[2]:6.3f} {m['ms_per_query']:8.2f}")
+    others = [c for c in out["criteria"] if c != args.criterion]
+    if others:
+        print("F1 under the other criteria: " + "; ".join(
+            f"{c} ({out['criteria'][c]['positives']} positives): " + ", ".join(
+                f"{n} {m['f1']:.3f}" for n, m in out["criteria"][c]["methods"].items()) for c in others))
     return 0

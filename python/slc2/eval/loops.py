@@ -5,11 +5,18 @@ Protocol (ground truth builds the evaluation set only; methods never see a pose)
 
 1. Keyframes: every ``keyframe_every``-th frame of the sequence (indices 0, 5, 10, ...).
 2. Place frames: walking the keyframes in order, a keyframe becomes a place when its depth overlap
-   (:func:`slc2.geometry.overlap.frame_overlap`) with every earlier place is below ``place_overlap``.
-   Every other keyframe is a query.
+   (:func:`slc2.geometry.overlap.frame_overlap`) with every earlier place is below ``place_overlap``; or,
+   with ``place_spacing_m`` > 0 (the paper's place-recognition setup, its Table III: sparse places), when its
+   GT camera centre is at least that far from every earlier place's. Every other keyframe is a query.
 3. Candidates of a query: the places more than ``exclude_window`` frames away from it (both directions).
-4. A candidate is a true match when its GT camera centre lies within ``true_dist_m`` of the query's and its
-   GT orientation within ``true_angle_deg``. A query with at least one true candidate is a *positive*.
+4. A candidate is a true match under the protocol's ``criterion`` (:data:`CRITERIA`; all three are computed):
+   ``paper``: its GT camera centre lies within ``true_dist_m`` (1 m) of the query's and its GT orientation
+   within ``true_angle_deg`` (35 deg), the paper's; ``strict``: within 0.3 m and 30 deg; ``overlap``: the two
+   frames' depth overlap under GT poses (:func:`slc2.geometry.overlap.frame_overlap`, the measure loop
+   validation uses) is at least ``true_overlap`` (0.3). The overlap criterion is what loop closure needs: a
+   pair whose surfaces coincide gives an ICP edge whatever the cameras' distance, while two cameras 0.9 m
+   apart back to back share nothing (OverlapNet, Chen et al., RSS 2020, defines loops by overlap for the same
+   reason). A query with at least one true candidate is a *positive*.
 5. A method scores every candidate; its top-1 is the highest score. Sweeping a decision threshold on the
    top-1 score gives precision ``TP / (TP + FP)`` and recall ``TP / positives`` (TP: accepted and correct);
    the best-F1 operating point is reported. Place-recognition recall@K is the fraction of positives whose
@@ -38,6 +45,11 @@ from ..geometry.se3 import rotation_angle_deg
 #: scores the same precision, recall and F1 (1.000 where that place is true), and recall@K is 1 for every
 #: method with fewer than K candidates; 3 is the least for which recall@1, @2 and @3 can all differ.
 MIN_PLACES = 3
+
+#: Ground truths of a true match (module docstring, step 4).
+CRITERIA = ("paper", "strict", "overlap")
+#: The strict criterion's distance (m) and angle (deg).
+STRICT = (0.3, 30.0)
 
 
 @runtime_checkable
@@ -69,7 +81,11 @@ class LoopProtocol:
         overlap_step: pixel subsampling of the overlap's source points (1 = every pixel; 2 changes the
             overlap of the README's loop pair 945/250 by 0.001).
         exclude_window: candidates closer than or equal to this many frames to the query are ignored.
-        true_dist_m, true_angle_deg: a retrieval is correct within both.
+        true_dist_m, true_angle_deg: the ``paper`` criterion: a retrieval is correct within both.
+        true_overlap: the ``overlap`` criterion: a retrieval is correct when the GT depth overlap reaches it.
+        criterion: the ground truth of the top-level figures (:data:`CRITERIA`); every criterion is computed.
+        place_spacing_m: > 0 selects places by GT camera spacing (at least this far from every earlier place)
+            instead of by overlap (``place_overlap`` then unused); 0 = by overlap.
     """
 
     keyframe_every: int = 5
@@ -79,8 +95,17 @@ class LoopProtocol:
     exclude_window: int = 30
     true_dist_m: float = 1.0
     true_angle_deg: float = 35.0
+    true_overlap: float = 0.3
+    criterion: str = "paper"
+    place_spacing_m: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {self.criterion!r}")
+        if not 0 < self.true_overlap <= 1:
+            raise ValueError(f"true_overlap must be in (0, 1], got {self.true_overlap}")
+        if self.place_spacing_m < 0:
+            raise ValueError(f"place_spacing_m must be >= 0, got {self.place_spacing_m}")
         if self.keyframe_every < 1:
             raise ValueError(f"keyframe_every must be >= 1, got {self.keyframe_every}")
         if not 0 < self.place_overlap <= 1:
@@ -103,13 +128,21 @@ class LoopEvalSet:
         place_ids: ``int64 [P]`` frame indices of the places.
         query_ids: ``int64 [Q]`` frame indices of the queries.
         candidates: ``bool [Q, P]`` the place is a candidate of the query (outside the exclusion window).
-        truth: ``bool [Q, P]`` candidate and within the true distance/angle.
+        truth: ``bool [Q, P]`` candidate and true under the protocol's criterion.
+        truths: ``{criterion: bool [Q, P]}`` for every criterion computed (``truth`` is one of them).
     """
 
     place_ids: np.ndarray
     query_ids: np.ndarray
     candidates: np.ndarray
     truth: np.ndarray
+    truths: dict = dataclasses.field(default_factory=dict)
+
+    def under(self, criterion: str) -> "LoopEvalSet":
+        """The same set judged by another criterion."""
+        if criterion not in self.truths:
+            raise ValueError(f"the evaluation set has no {criterion!r} ground truth (has: {', '.join(self.truths)})")
+        return dataclasses.replace(self, truth=self.truths[criterion])
 
     @property
     def positives(self) -> np.ndarray:
@@ -125,6 +158,37 @@ def select_places(views: Sequence[DepthView], threshold: float = 0.3, depth_tol:
         if all(frame_overlap(v, views[p], depth_tol) < threshold for p in places):
             places.append(k)
     return places
+
+
+def select_places_by_spacing(poses: np.ndarray, spacing_m: float) -> list[int]:
+    """Greedy sparse places: position ``k`` of ``poses [N, 4, 4]`` is a place when its camera centre is at
+    least ``spacing_m`` from every earlier place's. The first is always a place."""
+    centres = np.asarray(poses, np.float64)[:, :3, 3]
+    places: list[int] = []
+    for k, c in enumerate(centres):
+        if all(np.linalg.norm(c - centres[p]) >= spacing_m for p in places):
+            places.append(k)
+    return places
+
+
+def overlap_matches(query_views: Sequence[DepthView], place_views: Sequence[DepthView], candidates: np.ndarray,
+                    threshold: float, depth_tol: float) -> np.ndarray:
+    """``bool [Q, P]``: candidate pairs whose :func:`frame_overlap` is at least ``threshold``.
+
+    A pair whose camera centres are further apart than the sum of the two views' farthest points (plus
+    ``depth_tol``) cannot share a point and is skipped without projecting (exactly 0).
+    """
+    def reach(v: DepthView) -> float:
+        return float(np.linalg.norm(v.points - v.c2w[:3, 3], axis=1).max()) if len(v.points) else 0.0
+
+    rq, rp = [reach(v) for v in query_views], [reach(v) for v in place_views]
+    out = np.zeros(candidates.shape, bool)
+    for qi, pi in zip(*np.nonzero(candidates)):
+        a, b = query_views[qi], place_views[pi]
+        if np.linalg.norm(a.c2w[:3, 3] - b.c2w[:3, 3]) > rq[qi] + rp[pi] + depth_tol:
+            continue
+        out[qi, pi] = frame_overlap(a, b, depth_tol) >= threshold
+    return out
 
 
 def true_matches(query_poses: np.ndarray, place_poses: np.ndarray, dist_m: float, angle_deg: float) -> np.ndarray:
@@ -143,10 +207,12 @@ def true_matches(query_poses: np.ndarray, place_poses: np.ndarray, dist_m: float
 
 
 def build_eval_set(
-    frame_ids: np.ndarray, poses: np.ndarray, place_pos: Sequence[int], proto: LoopProtocol
+    frame_ids: np.ndarray, poses: np.ndarray, place_pos: Sequence[int], proto: LoopProtocol,
+    views: Sequence[DepthView] | None = None,
 ) -> LoopEvalSet:
     """The evaluation set from keyframe indices ``[N]``, their GT poses ``[N, 4, 4]`` and the positions of
-    the places among them (from :func:`select_places`)."""
+    the places among them (from :func:`select_places`). ``views`` (the keyframes' :class:`DepthView` under GT
+    poses) add the ``overlap`` ground truth; without them the ``paper`` and ``strict`` ones only."""
     frame_ids = np.asarray(frame_ids, np.int64)
     poses = np.asarray(poses, np.float64)
     if poses.shape != (len(frame_ids), 4, 4):
@@ -155,8 +221,19 @@ def build_eval_set(
     is_place[list(place_pos)] = True
     pid, qid = frame_ids[is_place], frame_ids[~is_place]
     cand = np.abs(qid[:, None] - pid[None, :]) > proto.exclude_window
-    truth = cand & true_matches(poses[~is_place], poses[is_place], proto.true_dist_m, proto.true_angle_deg)
-    return LoopEvalSet(place_ids=pid, query_ids=qid, candidates=cand, truth=truth)
+    q, p = poses[~is_place], poses[is_place]
+    truths = {"paper": cand & true_matches(q, p, proto.true_dist_m, proto.true_angle_deg),
+              "strict": cand & true_matches(q, p, *STRICT)}
+    if views is not None:
+        if len(views) != len(frame_ids):
+            raise ValueError(f"build_eval_set: {len(views)} views for {len(frame_ids)} keyframes")
+        qv = [v for v, pl in zip(views, is_place) if not pl]
+        pv = [v for v, pl in zip(views, is_place) if pl]
+        truths["overlap"] = overlap_matches(qv, pv, cand, proto.true_overlap, proto.depth_tol)
+    if proto.criterion not in truths:
+        raise ValueError(f"criterion {proto.criterion!r} needs the keyframes' depth views")
+    return LoopEvalSet(place_ids=pid, query_ids=qid, candidates=cand, truth=truths[proto.criterion],
+                       truths=truths)
 
 
 def evaluation_set_from_frames(
@@ -177,10 +254,18 @@ def evaluation_set_from_frames(
     if len(views) < 2:
         raise ValueError(f"the loop protocol needs at least 2 keyframes, got {len(views)}")
     t0 = time.perf_counter()
-    places = select_places(views, proto.place_overlap, proto.depth_tol)
+    if proto.place_spacing_m > 0:
+        places = select_places_by_spacing(np.stack(poses), proto.place_spacing_m)
+    else:
+        places = select_places(views, proto.place_overlap, proto.depth_tol)
     if progress:
         progress(f"places: {len(places)} of {len(views)} keyframes ({time.perf_counter() - t0:.1f} s)")
-    return build_eval_set(np.array(ids), np.stack(poses), places, proto)
+    t0 = time.perf_counter()
+    es = build_eval_set(np.array(ids), np.stack(poses), places, proto, views)
+    if progress:
+        progress(f"ground truths: {', '.join(f'{c} {int(t.any(1).sum())} positives' for c, t in es.truths.items())}"
+                 f" ({time.perf_counter() - t0:.1f} s)")
+    return es
 
 
 def keyframe_positions(n_frames: int, every: int) -> np.ndarray:
@@ -318,11 +403,21 @@ def evaluate_method(method: LoopMethod, places: Sequence, queries: Sequence, es:
                     fit_frames: Sequence | None = None) -> LoopMetrics:
     """:func:`score_method` then :func:`retrieval_metrics`; a method with an ``expected(es)`` method (the
     random baseline) reports those analytic expectations, timed on one sampled run."""
+    return evaluate_method_criteria(method, places, queries, es, fit_frames)[None]
+
+
+def evaluate_method_criteria(method: LoopMethod, places: Sequence, queries: Sequence, es: LoopEvalSet,
+                             fit_frames: Sequence | None = None) -> dict:
+    """One scoring run judged by every criterion of ``es``: ``{None: metrics under es.truth, criterion:
+    metrics, ...}``."""
     scores, ms = score_method(method, places, queries, es, fit_frames)
     expected = getattr(method, "expected", None)
-    res = expected(es) if callable(expected) else retrieval_metrics(scores, es)
-    res.ms_per_query = ms
-    return res
+    out = {}
+    for key, judged in [(None, es)] + [(c, es.under(c)) for c in es.truths]:
+        res = expected(judged) if callable(expected) else retrieval_metrics(scores, judged)
+        res.ms_per_query = ms
+        out[key] = res
+    return out
 
 
 def split_frames(frames: Sequence, es: LoopEvalSet) -> tuple[list, list]:
@@ -342,7 +437,9 @@ def evaluate_loops(
     Every method is fitted on all keyframes (poses removed), as the reference figures of the issue were.
 
     Returns:
-        ``{"places": n, "queries": n, "positives": n, "methods": {name: LoopMetrics.to_json()}}``.
+        ``{"places": n, "queries": n, "positives": n, "criterion": name, "methods": {name:
+        LoopMetrics.to_json()}, "criteria": {criterion: {"positives": n, "methods": {...}}}}``: the top level
+        under ``proto.criterion``, ``criteria`` under each of :data:`CRITERIA`.
     """
     es = evaluation_set_from_frames(frames, proto, progress)
     places, queries = split_frames(frames, es)
@@ -350,12 +447,17 @@ def evaluate_loops(
         "places": int(len(es.place_ids)),
         "queries": int(len(es.query_ids)),
         "positives": int(es.positives.sum()),
+        "criterion": proto.criterion,
         "methods": {},
+        "criteria": {c: {"positives": int(t.any(axis=1).sum()), "methods": {}} for c, t in es.truths.items()},
     }
     for m in methods:
         t0 = time.perf_counter()
-        res = evaluate_method(m, places, queries, es, fit_frames=frames)
+        res = evaluate_method_criteria(m, places, queries, es, fit_frames=frames)
+        top = res[None]
         if progress:
-            progress(f"{m.name}: F1 {res.f1:.3f}, recall@1 {res.recall_at[0]:.3f} ({time.perf_counter() - t0:.1f} s)")
-        out["methods"][m.name] = res.to_json()
+            progress(f"{m.name}: F1 {top.f1:.3f}, recall@1 {top.recall_at[0]:.3f} ({time.perf_counter() - t0:.1f} s)")
+        out["methods"][m.name] = top.to_json()
+        for c in es.truths:
+            out["criteria"][c]["methods"][m.name] = res[c].to_json()
     return out
