@@ -121,6 +121,18 @@ def test_retrieval_excludes_recent_frames():
     places = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0]])
     assert [i for i, _ in retrieve(q, places, [100, 10, 20], 110, cfg)] == [1, 2]
     assert retrieve(q, places, [100, 90, 95], 110, cfg) == []
+    # Places the camera has not left (``allowed`` False: too little path since) are never retrieved.
+    allowed = torch.tensor([True, False, True])
+    assert [i for i, _ in retrieve(q, places, [0, 10, 20], 110, cfg, allowed=allowed)] == [0, 2]
+
+
+def test_travelled_is_the_estimated_path_length():
+    from slc2.slam.loops import travelled
+
+    poses = torch.eye(4).repeat(4, 1, 1)
+    poses[:, 0, 3] = torch.tensor([0.0, 1.0, 1.0, 0.0])  # out 1 m, stay, back: 2 m of path, 0 m apart
+    poses[:, 1, 3] = torch.tensor([0.0, 0.0, 0.5, 0.5])
+    np.testing.assert_allclose(travelled(poses), [0.0, 1.0, 1.5, 2.5])
 
 
 def test_semantic_agreement_is_per_point():
@@ -285,3 +297,21 @@ def test_propagation_through_anchors():
     assert np.allclose(out[2], new2) and np.allclose(out[5], new5)
     for k in (3, 4):  # rigidly with their anchor: the relative pose is kept
         assert np.allclose(np.linalg.inv(out[2]) @ out[k], np.linalg.inv(poses[2]) @ poses[k])
+
+
+def test_correction_chi2_weighs_the_correction_by_the_edge_information():
+    from slc2.loop.closer import IcpResult, correction_chi2
+
+    cfg = LoopConfig(loop_sigma=0.01)
+    corr = np.eye(4)
+    corr[0, 3] = 0.05  # 5 cm along x
+    info = np.diag([100.0, 100.0, 100.0, 1.0, 1.0, 1.0])  # 100 correspondences of unit information
+    icp = IcpResult(np.eye(4), 1.0, 0.01, 100, info, None, 0.05, 0.0, corr)
+    assert correction_chi2(icp, cfg) == pytest.approx((0.05 / 0.01) ** 2, rel=1e-4)
+    # A direction the clouds do not constrain (a corridor along x): the same correction weighs nothing.
+    weak = IcpResult(np.eye(4), 1.0, 0.01, 100, np.diag([0.0, 100, 100, 1, 1, 1]), None, 0.05, 0.0, corr)
+    assert correction_chi2(weak, cfg) < 1e-3
+    rot = np.eye(4)
+    rot[:3, :3] = np.array([[np.cos(0.1), -np.sin(0.1), 0], [np.sin(0.1), np.cos(0.1), 0], [0, 0, 1]])
+    spin = IcpResult(np.eye(4), 1.0, 0.01, 100, info, None, 0.0, 5.7, rot)
+    assert correction_chi2(spin, cfg) == pytest.approx((2 * np.sin(0.05)) ** 2 / 0.01 ** 2 / 100, rel=1e-3)

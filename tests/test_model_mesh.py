@@ -256,3 +256,21 @@ def test_bad_arguments():
         extract_mesh(lambda p: p[:, 0][:-1], BOUNDS, VOXEL)
     with pytest.raises(ValueError, match="color_fn"):
         extract_mesh(sphere_sdf, BOUNDS, VOXEL, color_fn=lambda p: p[:, :2])
+
+
+def test_observed_box_is_what_the_depth_saw_inside_the_bounds():
+    from slc2.model.mesh import observed_box
+
+    K = np.array([[10.0, 0, 4.5], [0, 10.0, 3.5], [0, 0, 1]])
+    depth = np.full((8, 10), 2.0, np.float32)
+    depth[0, 0] = 0.0  # invalid pixels do not count
+    pose = np.eye(4)
+    pose[:3, 3] = [1.0, 0.0, 0.0]
+    big = np.array([[-20.0, -20, -20], [20, 20, 20]])
+    box = observed_box([depth], K, pose[None], big, pad=0.1, step=1)
+    assert box[0, 2] == pytest.approx(1.9) and box[1, 2] == pytest.approx(2.1)  # the wall at z = 2, +-0.1
+    assert box[0, 0] == pytest.approx(1.0 + (0 - 4.5) * 2.0 / 10.0 - 0.1)  # pixel column 0 at x = 1 - 0.9
+    # Cut to the bounds; no valid depth at all: the bounds themselves.
+    tight = np.array([[0.0, -20, -20], [20, 20, 2.0]])
+    assert observed_box([depth], K, pose[None], tight, 0.1, 1)[1, 2] == 2.0
+    assert np.array_equal(observed_box([np.zeros_like(depth)], K, pose[None], big, 0.1), big)

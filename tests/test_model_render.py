@@ -158,3 +158,12 @@ def test_rgb_missing_weights_rays_without_depth():
     assert torch.isclose(plain["rgb"], torch.tensor(1.0))
     # Co-SLAM: mse(rgb * w, target * w), w = 0.05 where depth is missing: (2 * 1 + 2 * 0.05^2) / 4 per channel.
     assert torch.isclose(co["rgb"], torch.tensor((2 + 2 * 0.05**2) / 4))
+
+
+def test_field_on_no_points_gives_empty_heads():
+    # A run whose mesh came out empty colours no vertices: the field must take [0, 3] points.
+    from slc2.model.field import FieldConfig, SceneField
+
+    field = SceneField(FieldConfig(n_classes=4), [[0.0, 0, 0], [2, 2, 2]])
+    out = field(torch.zeros(0, 3))
+    assert out["sdf"].shape == (0,) and out["rgb"].shape == (0, 3) and out["logits"].shape == (0, 4)

@@ -57,3 +57,24 @@ def test_edge_fraction_is_validated():
     assert load_config("cpu", overrides={"tracking": {"edge_fraction": 0.5}}).tracking.edge_fraction == 0.5
     with pytest.raises(ConfigError, match=r"tracking\.edge_fraction"):
         load_config("cpu", overrides={"tracking": {"edge_fraction": 1.5}})
+
+
+def test_depth_inliers_drop_the_rays_the_map_does_not_hold():
+    from slc2.slam.tracker import depth_inliers
+
+    measured = torch.tensor([2.0, 2.0, 2.0, 2.0, 2.0, 0.0, 3.0])
+    rendered = torch.tensor([2.01, 1.99, 2.02, 2.0, 2.5, 1.0, 1.2])  # ray 4: 0.5 m off, 6: a wall not mapped
+    keep = depth_inliers(rendered, measured, 10.0)
+    # the (lower) median error over the valid rays is 0.01 m: 0.5 and 1.8 m are beyond 10x; the ray without
+    # depth stays
+    assert keep.tolist() == [True, True, True, True, False, True, False]
+    assert depth_inliers(rendered, measured, 200.0).all()
+    # a perfect map: the 0.1 mm floor keeps every ray rather than a noise-free cut at 0
+    assert depth_inliers(measured, measured, 10.0).all()
+    assert depth_inliers(rendered, torch.zeros(7), 10.0).all()  # no depth at all: nothing to judge by
+
+
+def test_outlier_factor_is_validated_and_off_by_default():
+    assert load_config("paper").tracking.outlier_factor == 0.0
+    with pytest.raises(ConfigError, match="tracking.outlier_factor"):
+        load_config("cpu", overrides={"tracking": {"outlier_factor": -1}})

@@ -221,14 +221,16 @@ def _backends() -> dict:
 def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
     """Marching cubes on the SDF inside the keyframes' frusta, culled to what their depth observed, coloured
     by ColorNet (and labelled by SemNet) at the final vertices."""
-    from ..model.mesh import cull_to_depth, extract_mesh, label_colors, write_ply
+    from ..model.mesh import cull_to_depth, extract_mesh, label_colors, observed_box, write_ply
 
     field = slam.field
     h, w = slam.view.size
-    views = [(slam.view.K, p, (h, w)) for p in slam.kf_poses.double().numpy()]
+    poses = slam.kf_poses.double().numpy()
+    views = [(slam.view.K, p, (h, w)) for p in poses]
+    box = observed_box([d.numpy() for d in slam.kf_depths], slam.view.K, poses, field.bounds, 2 * cfg.truncation)
     with torch.no_grad():
         device = field.lo.device
-        mesh = extract_mesh(lambda x: field.sdf(x.float()), field.bounds, cfg.mesh.voxel_size, views=views,
+        mesh = extract_mesh(lambda x: field.sdf(x.float()), box, cfg.mesh.voxel_size, views=views,
                             max_view_depth=cfg.sampling.far, device=device)
         mesh = cull_to_depth(mesh, views, [d.numpy() for d in slam.kf_depths], margin=cfg.truncation)
         heads = [{k: v.cpu() for k, v in field(torch.from_numpy(c).float().to(device)).items()} for c in np.array_split(mesh.vertices, max(1, len(mesh.vertices) // 65536 + 1))]

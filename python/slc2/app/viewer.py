@@ -210,14 +210,17 @@ class RerunStream:
     def _mesh_checkpoint(self, slam) -> None:
         import torch
 
-        from ..model.mesh import extract_mesh
+        from ..model.mesh import extract_mesh, observed_box
 
         t = time.perf_counter()
         field = slam.field
         h, w = slam.view.size
-        views = [(slam.view.K, p, (h, w)) for p in slam.kf_poses.double().numpy()]
+        poses = slam.kf_poses.double().numpy()
+        views = [(slam.view.K, p, (h, w)) for p in poses]
+        box = observed_box([d.numpy() for d in slam.kf_depths], slam.view.K, poses, field.bounds,
+                           2 * slam.cfg.truncation)
         with torch.no_grad():
-            mesh = extract_mesh(lambda x: field.sdf(x.float()), field.bounds, self.mesh_voxel, views=views,
+            mesh = extract_mesh(lambda x: field.sdf(x.float()), box, self.mesh_voxel, views=views,
                                 max_view_depth=slam.cfg.sampling.far, device=field.lo.device,
                                 color_fn=lambda x: field(x.float(), semantics=False)["rgb"])
         if len(mesh.faces):

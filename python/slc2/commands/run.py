@@ -19,7 +19,7 @@ def register(sub) -> None:
     p.add_argument("dataset", help="sequence folder")
     p.add_argument("--kind", default=None, help="dataset reader (7scenes, replica, scannet, tum, folder: slc2's own layout, see slc2 convert; slc2 synth writes the replica layout); default: detected")
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"],
-                   help="configuration preset: cpu (2 cores, ~160x120) or paper (Co-SLAM's settings, GPU) (cpu)")
+                   help="configuration preset: cpu (2 cores, ~320x240) or paper (Co-SLAM's settings, GPU) (cpu)")
     p.add_argument("--config", metavar="FILE",
                    help="YAML file overriding preset keys (unknown keys are errors; a YAML syntax error names the "
                    "line and column)")

@@ -22,7 +22,7 @@ import numpy as np
 from ..geometry.se3 import invert_pose, rotation_angle_deg
 from .config import LoopConfig
 
-__all__ = ["IcpResult", "icp_edge", "close_loop", "propagate", "LoopSolve"]
+__all__ = ["IcpResult", "icp_edge", "close_loop", "propagate", "LoopSolve", "loop_information", "correction_chi2"]
 
 
 @dataclass
@@ -38,6 +38,28 @@ class IcpResult:
     rejected: str | None
     correction_m: float = 0.0
     correction_deg: float = 0.0
+    correction: np.ndarray | None = None  # [4, 4] init^-1 @ transform: how the edge moves the query
+
+
+def loop_information(icp: IcpResult, cfg: LoopConfig) -> np.ndarray:
+    """``[6, 6]`` information of the loop edge in the pose graph: the ICP's (per correspondence) over
+    ``loop_sigma^2``, so that its translation is known to about ``loop_sigma`` whatever the cloud size."""
+    li = icp.information / max(icp.correspondences, 1) / cfg.loop_sigma ** 2
+    return 0.5 * (li + li.T) + 1e-6 * np.eye(6)  # symmetric, strictly positive definite
+
+
+def correction_chi2(icp: IcpResult, cfg: LoopConfig) -> float:
+    """The correction's size against the edge's uncertainty: ``e^T L e`` with ``e = [t ; 2 sin(theta/2) a]``
+    of the correction (the pose graph's residual form) and ``L`` :func:`loop_information`. Under "no drift"
+    (the edge's error alone) it is chi-square with 6 degrees of freedom (99 %: 16.8)."""
+    if icp.correction is None:
+        return float("nan")
+    from ..geometry.se3 import rotmat_to_quat
+
+    q = rotmat_to_quat(icp.correction[:3, :3])
+    q = -q if q[3] < 0 else q
+    e = np.concatenate([icp.correction[:3, 3], 2.0 * q[:3]])
+    return float(e @ loop_information(icp, cfg) @ e)
 
 
 def _cloud(points: np.ndarray, voxel: float):
@@ -90,7 +112,7 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
     elif dt < cfg.min_correction_m and dr < cfg.min_correction_deg:
         reason = (f"ICP correction {dt:.3f} m / {dr:.2f} deg below {cfg.min_correction_m} m / "
                   f"{cfg.min_correction_deg} deg: already consistent")
-    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason, dt, dr)
+    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason, dt, dr, delta)
 
 
 def _orthonormal(poses: np.ndarray) -> np.ndarray:
@@ -132,8 +154,7 @@ def close_loop(nodes: np.ndarray, loop: IcpResult, cfg: LoopConfig) -> LoopSolve
     edges = [(i, i + 1) for i in range(n - 1)] + [(0, n - 1)]
     meas = [invert_pose(nodes[i]) @ nodes[i + 1] for i in range(n - 1)] + [loop.transform]
     odo = np.diag([1 / cfg.odom_sigma_t ** 2] * 3 + [1 / cfg.odom_sigma_r ** 2] * 3)
-    li = loop.information / max(loop.correspondences, 1) / cfg.loop_sigma ** 2
-    li = 0.5 * (li + li.T) + 1e-6 * np.eye(6)  # symmetric, strictly positive definite
+    li = loop_information(loop, cfg)
     info = np.stack([odo] * (n - 1) + [li])
     kinds = ["odometry"] * (n - 1) + ["loop"]
     g = PoseGraph.from_edges(nodes, edges, _orthonormal(np.stack(meas)), info, kinds, fixed=(0,))

@@ -31,6 +31,10 @@ class LoopConfig:
         shortlist: places ranked by the descriptors cached at the last codebook update, whose descriptors are
             recomputed from the current map at the query and re-ranked (>= top_k).
         exclude_recent: place frames within this many frames of the query are not candidates.
+        min_travel_m: nor are place frames fewer than this many metres of estimated camera path before the query
+            (a loop worth closing is a revisit after the camera has left: on the multi-room scenario 30 of 43
+            accepted loops linked keyframes 30-75 frames and 0.4-1 m of path apart, the neighbours of the last
+            place frame, and raised the ATE; 7-Scenes' revisits come after 2-7 m of path). 0 = frames only.
         max_distance: candidates farther in descriptor space (L2 of unit VLADs, in [0, 2]) are dropped.
         min_overlap: validation: overlap between query and candidate under the estimated poses.
         validate_depth_tol: depth tolerance (m) of that overlap (looser than ``depth_tol``: it has to see
@@ -71,6 +75,9 @@ class LoopConfig:
         ba_poses: let that bundle adjustment move the keyframe poses too (false: the map is refitted to the
             corrected poses, which the pose graph has just made consistent).
         cooldown: frames after an accepted loop during which no new loop is searched.
+        hold_poses_frames: frames after an accepted loop during which the regular bundle adjustment keeps the
+            keyframe poses fixed and refits only the map to them (the map still holds the surfaces where the
+            drift put them, and moving the poses too pulls them back there); 0 = poses move again at once.
     """
 
     enabled: bool = True
@@ -89,6 +96,7 @@ class LoopConfig:
     top_k: int = ranged(3, at_least(1))
     shortlist: int = ranged(10, at_least(1))
     exclude_recent: int = ranged(30, at_least(0))
+    min_travel_m: float = ranged(0.0, at_least(0))
     max_distance: float = ranged(2.0, within("(0, 2]", "unit descriptors"))
     min_overlap: float = ranged(0.2, within("[0, 1]"))
     validate_depth_tol: float = ranged(0.15, greater_than(0))
@@ -116,3 +124,4 @@ class LoopConfig:
     ba_iters: int = ranged(10, at_least(0))
     ba_poses: bool = False
     cooldown: int = ranged(15, at_least(0))
+    hold_poses_frames: int = ranged(0, at_least(0))

@@ -150,31 +150,36 @@ def query_descriptor(field, samples: FrameSamples, pose: torch.Tensor, centres: 
 
 
 def shortlist_and_retrieve(field, db: "PlaceDatabase", query: torch.Tensor, kf_poses: torch.Tensor,
-                           query_frame: int, cfg: LoopConfig) -> list[tuple[int, float]]:
+                           query_frame: int, cfg: LoopConfig,
+                           allowed: torch.Tensor | None = None) -> list[tuple[int, float]]:
     """Top-k places for a query descriptor: a shortlist of ``shortlist`` places by the descriptors cached at
     the last codebook update, whose descriptors are then recomputed from the current map and re-ranked
     (:func:`retrieve`). Recomputing every place at every query costs ~P x M grid reads and VLAD assignments
-    (measured 320 ms for 100 places under load, benchmarks/history/loop-closure.md); the shortlist bounds it."""
+    (measured 320 ms for 100 places under load, benchmarks/history/loop-closure.md); the shortlist bounds it.
+    ``allowed``: ``bool [P]`` places that may be retrieved at all (default all)."""
     if db.cached is None or len(db) == 0:
         return []
-    first = retrieve(query, db.cached, db.frames, query_frame, cfg, k=cfg.shortlist)
+    first = retrieve(query, db.cached, db.frames, query_frame, cfg, k=cfg.shortlist, allowed=allowed)
     if not first:
         return []
     idx = [i for i, _ in first]
     fresh = db.descriptors(field, kf_poses, cfg, idx)
-    second = retrieve(query, fresh, [db.frames[i] for i in idx], query_frame, cfg)
+    second = retrieve(query, fresh, [db.frames[i] for i in idx], query_frame, cfg,
+                      allowed=None if allowed is None else allowed[idx])
     return [(idx[j], d) for j, d in second]
 
 
 def retrieve(query: torch.Tensor, places: torch.Tensor, place_frames: list[int], query_frame: int,
-             cfg: LoopConfig, k: int | None = None) -> list[tuple[int, float]]:
+             cfg: LoopConfig, k: int | None = None, allowed: torch.Tensor | None = None) -> list[tuple[int, float]]:
     """The ``k`` (default ``top_k``) nearest places ``(index, distance)`` by descriptor distance, nearest
-    first, leaving out places within ``exclude_recent`` frames of ``query_frame`` and those farther than
-    ``max_distance``."""
+    first, leaving out places within ``exclude_recent`` frames of ``query_frame``, those farther than
+    ``max_distance`` and those not ``allowed`` (``bool [P]``, default all)."""
     if places.shape[0] == 0:
         return []
     d = torch.linalg.vector_norm(places - query[None], dim=1)
     old = torch.as_tensor(place_frames) <= query_frame - cfg.exclude_recent
+    if allowed is not None:
+        old = old & torch.as_tensor(allowed, dtype=torch.bool)
     d = torch.where(old & (d <= cfg.max_distance), d, torch.full_like(d, float("inf")))
     k = min(cfg.top_k if k is None else k, int(torch.isfinite(d).sum()))
     if k == 0:

@@ -78,7 +78,7 @@ def oneblob(u: torch.Tensor, bins: int) -> torch.Tensor:
     """
     centres = (torch.arange(bins, dtype=u.dtype, device=u.device) + 0.5) / bins
     z = (u[..., None] - centres) * bins
-    return torch.exp(-0.5 * z * z).reshape(u.shape[0], -1)
+    return torch.exp(-0.5 * z * z).reshape(u.shape[0], u.shape[1] * bins)
 
 
 def _mlp(n_in: int, hidden: int, n_hidden_layers: int, n_out: int) -> nn.Sequential:

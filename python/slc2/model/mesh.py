@@ -54,7 +54,8 @@ from .._atomic import atomic_write
 from ..geometry.camera import intrinsics_params, project_points, transform_points
 from ..geometry.se3 import invert_pose
 
-__all__ = ["Mesh", "cull_to_depth", "extract_mesh", "grid_shape", "visible_points", "label_colors", "write_ply"]
+__all__ = ["Mesh", "cull_to_depth", "extract_mesh", "grid_shape", "observed_box", "visible_points", "label_colors",
+           "write_ply"]
 
 _MAX_GRID_POINTS = 2**31 - 1  # faces are int32, and beyond this a grid does not fit in memory anyway
 _INDEX_BLOCK = 2**20  # flat grid indices gathered per block, so index arrays stay bounded
@@ -115,6 +116,26 @@ def grid_shape(bounds: Any, voxel_size: float) -> tuple[np.ndarray, tuple[int, i
             f"{_MAX_GRID_POINTS} vertices; use a larger voxel size"
         )
     return b[0].copy(), n  # type: ignore[return-value]
+
+
+def observed_box(depths: Sequence[np.ndarray], K: np.ndarray, poses: np.ndarray, bounds: Any, pad: float,
+                 step: int = 4) -> np.ndarray:
+    """``[2, 3]``: the box around the valid depth of ``depths`` (every ``step``-th pixel) back-projected at
+    ``poses [N, 4, 4]``, grown by ``pad`` and cut to ``bounds``. The map's bounds may be much larger than what
+    the camera saw (a generous margin costs the hash grid little, a dense grid of cells a lot), so meshing
+    runs over this box. Without any valid depth: ``bounds``."""
+    from ..geometry.overlap import make_view
+
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for depth, pose in zip(depths, np.asarray(poses, np.float64)):
+        pts = make_view(np.asarray(depth), K, pose, step=step).points
+        if len(pts):
+            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+    b = np.asarray(bounds, np.float64)
+    if not np.all(hi >= lo):
+        return b.copy()
+    box = np.stack([np.maximum(lo - pad, b[0]), np.minimum(hi + pad, b[1])])
+    return box if np.all(box[1] > box[0]) else b.copy()
 
 
 def _parse_views(views: Sequence | None, max_view_depth: float | None) -> list:

@@ -52,6 +52,10 @@ class TrackingConfig:
         edge_fraction: share of the rays drawn in proportion to the image's colour and depth gradient
             magnitude (the pixels that constrain the pose; on a wall or table top uniform rays mostly see a
             plane, which leaves the pose free along it); the rest uniform. 0 = all uniform (Co-SLAM).
+        outlier_factor: rays whose rendered depth at the initial guess is off the measured depth by more than
+            this many times the batch's median error are left out of the frame's tracking (they see surfaces
+            the map does not hold yet: the camera walking into a new room; NICE-SLAM, Zhu et al. 2022, uses
+            10); 0 keeps every ray (Co-SLAM).
     """
 
     iters: int = ranged(10, at_least(0))
@@ -65,6 +69,7 @@ class TrackingConfig:
     converge_tol: float = ranged(0.0, within("[0, 1)"))
     converge_window: int = ranged(3, at_least(1))
     edge_fraction: float = ranged(0.0, within("[0, 1]"))
+    outlier_factor: float = ranged(0.0, at_least(0))
 
 
 @dataclass(frozen=True)
@@ -121,12 +126,16 @@ class BoundsConfig:
         min, max: corners for ``source: config``.
         margin: metres added on every side of the estimate (generous: the camera may travel past what the
             first frame sees; the grid is hashed, so a larger box costs resolution only at coarse levels).
+        dataset_margin: metres added on every side of the dataset's bounds (they may end at the walls, where
+            the samples behind a wall would be clamped onto it and the surface could not form: on the
+            multi-room scenario's first 500 frames 0.5 m lowers the ATE from 13.8 to 10.9 cm).
     """
 
     source: str = ranged("auto", one_of("auto", "dataset", "config", "estimate"))
     min: tuple = ()
     max: tuple = ()
     margin: float = ranged(2.5, at_least(0))
+    dataset_margin: float = ranged(0.5, at_least(0))
 
 
 @dataclass(frozen=True)
@@ -144,7 +153,7 @@ class SLAMConfig:
     Attributes:
         scale: image downscale factor applied when the dataset is opened (used when ``image_width`` is 0).
         image_width: downscale every sequence to about this width in pixels (never upscales); 0 = use
-            ``scale``. The ``cpu`` preset's 160 gives 160x120 for 7-Scenes (640x480) and the synthetic world.
+            ``scale``. The ``cpu`` preset's 320 gives 320x240 for 7-Scenes (640x480) and the synthetic world (320x240).
         truncation: SDF truncation band, metres.
         sharpness: rendering sigmoid scale (truncation units).
         checkpoint_every: frames between checkpoints (0: only at the end).

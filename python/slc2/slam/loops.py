@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..geometry.overlap import make_view
-from ..loop.closer import close_loop, icp_edge, propagate
+from ..loop.closer import close_loop, correction_chi2, icp_edge, propagate
 from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
@@ -69,6 +69,12 @@ def frame_labels(field, ft, K: np.ndarray, pose: np.ndarray, source: str, up: np
     lab = np.full(depth.shape, -1, np.int64)
     lab[depth > 0] = render_labels(field, torch.from_numpy(v.points).float()).numpy()
     return lab
+
+
+def travelled(kf_poses: torch.Tensor) -> np.ndarray:
+    """``float64 [N]``: estimated camera path length (m) from the first keyframe to each keyframe."""
+    c = kf_poses[:, :3, 3].double().numpy()
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
 
 
 class LoopClosure:
@@ -135,7 +141,11 @@ class LoopClosure:
         q_world = transform(samples.points, q_pose.float())
         q_labels = render_labels(slam.field, q_world) if source == "rendered" else samples.labels
         qd = query_descriptor(slam.field, samples, q_pose, self.db.centres, cfg)
-        cands = shortlist_and_retrieve(slam.field, self.db, qd, kfp, frame, cfg)
+        travel = travelled(kfp)
+        allowed = None
+        if cfg.min_travel_m > 0:
+            allowed = torch.tensor([float(travel[kf] - travel[k]) >= cfg.min_travel_m for k in self.db.kf])
+        cands = shortlist_and_retrieve(slam.field, self.db, qd, kfp, frame, cfg, allowed)
         poses = kfp.double().numpy()
         q_depth = ft.depth.cpu().numpy()
         checked = []
@@ -157,7 +167,8 @@ class LoopClosure:
             rec = {"query_frame": int(frame), "place_frame": int(self.db.frames[p]), "query_keyframe": int(kf),
                    "place_keyframe": int(pk), "descriptor_distance": dist, "overlap": v["overlap"],
                    "semantic_agreement": v["semantic"], "semantic_points": v["semantic_points"],
-                   "semantics_source": source, "detect_ms": 1000.0 * t_detect, "detected": bool(v["ok"]),
+                   "semantics_source": source, "travel_m": float(travel[kf] - travel[pk]),
+                   "detect_ms": 1000.0 * t_detect, "detected": bool(v["ok"]),
                    "accepted": False}
             if v["ok"]:
                 accepted = self._close(slam, ft, kf, pk, rec)
@@ -186,6 +197,7 @@ class LoopClosure:
         timer.add("loop_icp", t_icp)
         rec.update({"icp_fitness": icp.fitness, "icp_rmse": icp.rmse, "icp_correspondences": icp.correspondences,
                     "icp_correction_m": icp.correction_m, "icp_correction_deg": icp.correction_deg,
+                    "icp_correction_chi2": correction_chi2(icp, cfg), "icp_transform": icp.transform.tolist(),
                     "icp_ms": 1000.0 * t_icp})
         if icp.rejected:
             rec["rejected"] = icp.rejected

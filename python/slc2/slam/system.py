@@ -80,6 +80,7 @@ class SLAM:
         self.skipped: list[tuple[int, str]] = []
         self.loops = LoopClosure(cfg.loop, seed) if cfg.loop.enabled else None  # slam/loops.py
         self.loop_velocity: torch.Tensor | None = None  # the last frame-to-frame motion before a loop correction
+        self.hold_poses_until = -1  # BA keeps the keyframe poses fixed before this frame (after a loop)
 
     # ------------------------------------------------------------------ poses
     def pose(self, i: int) -> torch.Tensor:
@@ -137,7 +138,7 @@ class SLAM:
         if src == "dataset":
             if self.view.bounds is None:
                 raise ConfigError("bounds.source: 'dataset' but the dataset has no bounds")
-            bounds = np.asarray(self.view.bounds, np.float64)
+            bounds = np.asarray(self.view.bounds, np.float64) + np.array([[-1.0], [1.0]]) * bcfg.dataset_margin
             # The dataset's bounds are in its world frame; a run that starts at identity is in another.
             if not self.view.align_first_gt:
                 raise ConfigError("bounds.source: 'dataset' needs --align-first-gt (the run's frame is the dataset's)")
@@ -223,7 +224,10 @@ class SLAM:
             if d % cfg.mapping.map_every == 0 and cfg.mapping.iters:
                 # BA before the frame joins the store (Co-SLAM's order): its rays enter once, as the current frame.
                 t3 = time.perf_counter()
-                self.kf_poses, _ = self._ba(ft, pose, cfg.mapping.iters, cfg.mapping.optimize_poses)
+                # After a loop the map is refitted to the corrected poses first: moving the poses as well would
+                # pull them back towards the map, which still holds the surfaces where the drift put them.
+                poses_too = cfg.mapping.optimize_poses and d >= self.hold_poses_until
+                self.kf_poses, _ = self._ba(ft, pose, cfg.mapping.iters, poses_too)
                 self.timer.add("map", time.perf_counter() - t3)
             t2 = time.perf_counter()
             if d % cfg.mapping.keyframe_every == 0:
@@ -254,6 +258,7 @@ class SLAM:
         closed = self.loops.on_keyframe(self, ft, len(self.kf_frames) - 1, d) is not None
         if closed:
             self.loop_velocity = before
+            self.hold_poses_until = d + self.cfg.loop.hold_poses_frames
         return closed
 
     def _anchor(self, pose: torch.Tensor) -> None:
@@ -298,6 +303,7 @@ class SLAM:
             "phases": dict(self.timer.seconds),
             "loops": self.loops.state_dict() if self.loops is not None else None,
             "loop_velocity": self.loop_velocity if self.loop_velocity is not None else torch.empty(0),
+            "hold_poses_until": self.hold_poses_until,
         }
 
     def load_state_dict(self, s: dict) -> None:
@@ -326,3 +332,4 @@ class SLAM:
             self.loops.load_state_dict(s["loops"])
         lv = s.get("loop_velocity")
         self.loop_velocity = lv if lv is not None and lv.numel() else None
+        self.hold_poses_until = int(s.get("hold_poses_until", -1))

@@ -9,9 +9,9 @@ from torch.profiler import record_function
 
 from ..geometry.lie import se3_exp_matrix
 from ..model.field import SceneField
-from ..model.losses import LossWeights
+from ..model.losses import LossWeights, slam_losses
 from ..ops.raysample import DepthSampling
-from .batch import RayBatch, batch_loss
+from .batch import RayBatch, render_batch
 from .config import TrackingConfig
 from .frames import FrameTensors
 
@@ -56,6 +56,22 @@ def sample_pixels(frame: FrameTensors, n: int, border: int, gen: torch.Generator
         depth=frame.depth[v, u],
         labels=None if frame.labels is None else frame.labels[v, u],
     )
+
+
+def depth_inliers(rendered: torch.Tensor, measured: torch.Tensor, factor: float) -> torch.Tensor:
+    """``[R]`` bool: rays whose ``|rendered - measured|`` depth is at most ``factor`` times the median over the
+    rays with valid depth (``measured > 0``); rays without depth are kept (they carry only colour)."""
+    valid = measured > 0
+    err = (rendered - measured).abs()
+    if not bool(valid.any()):
+        return torch.ones_like(valid)
+    limit = factor * err[valid].median().clamp_min(1e-4)  # 0.1 mm floor: a perfect map keeps its rays
+    return ~valid | (err <= limit)
+
+
+def _subset(batch: RayBatch, keep: torch.Tensor) -> RayBatch:
+    return RayBatch(pixels=batch.pixels[keep], rgb=batch.rgb[keep], depth=batch.depth[keep],
+                    labels=None if batch.labels is None else batch.labels[keep])
 
 
 @dataclass
@@ -121,7 +137,17 @@ def track_frame(
                     break  # converged (and not a frame that needs its extra iterations)
             with record_function("slc2/pose"):
                 c2w = init_c2w @ se3_exp_matrix(torch.cat([rho, phi]))
-            loss, _ = batch_loss(field, batch, frame.K, c2w, sampling, weights, sharpness, truncation, semantics=False)
+            rendered, sdf, t = render_batch(field, batch, frame.K, c2w, sampling, sharpness, truncation,
+                                            semantics=False)
+            if it == 0 and cfg.outlier_factor > 0:
+                keep = depth_inliers(rendered["depth"].detach(), batch.depth, cfg.outlier_factor)
+                if not bool(keep.all()):
+                    # Scored on the kept rays from the first iteration on, so every iteration's loss compares.
+                    batch = _subset(batch, keep)
+                    rendered = {k: v[keep] for k, v in rendered.items()}
+                    sdf, t = sdf[keep], t[keep]
+            with record_function("slc2/loss"):
+                loss, _ = slam_losses(rendered, sdf, t, batch.targets(), weights, truncation)
             value = float(loss.detach())
             if first is None:
                 first = value

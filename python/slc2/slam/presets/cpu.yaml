@@ -1,7 +1,10 @@
 # Tuned for 2 CPU cores: ~160x120 images, fewer rays and samples, larger tracking steps with extra iterations
 # when the loss stays high (fast motion). Speed levers that change the method live here, never in `paper`.
 scale: 1.0
-image_width: 160
+# 320 px wide (7-Scenes is read at half its size, the synthetic scenes at theirs): as many rays as at 160, and the
+# multi-room scenario's first 500 frames drift 11.3 cm at 160 (10 m margin) against 7.7 cm at 320 (8 m margin)
+# (issue 27; history/drift.md).
+image_width: 320
 truncation: 0.1
 sharpness: 0.1
 checkpoint_every: 100
@@ -14,8 +17,12 @@ loss: {rgb: 5.0, depth: 0.1, sdf: 1000.0, fs: 10.0, sem: 10.0, smooth: 1.0e-6}
 # frame: 0:300 of 7-Scenes 2.49 cm vs 2.63 cm, synthetic 1.55 cm vs 1.42 cm; benchmarks/history/slam.md, issue 13).
 # Three quarters of the tracking rays are drawn where colour or depth changes (on a table top uniform rays see a
 # plane that leaves the pose free along it): 7-Scenes 4.00 -> 3.61 cm, synthetic 1.55 -> 1.36 cm (issue 13).
+# Rays whose rendered depth at the initial guess is off by more than 10x the median are left out of the frame's
+# tracking: they see what the map does not hold yet (the camera walking into a new room). With it and the 10 m
+# bounds margin below the cpu preset keeps track through the multi-room scenario (ATE 15.9 cm over 1821 frames,
+# against 4.9 m; its first 500 frames: 18.6 -> 13.8 cm with the dataset's bounds; issue 27, history/drift.md).
 tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3,
-           converge_tol: 0.01, converge_window: 3, edge_fraction: 0.75}
+           converge_tol: 0.01, converge_window: 3, edge_fraction: 0.75, outlier_factor: 10.0}
 # A frame between two keyframes takes its share of both keyframes' later BA corrections instead of moving
 # rigidly with the one before it (the step onto each keyframe was twice the others): reported poses only,
 # 7-Scenes 3.61 -> 3.50 cm, synthetic 1.36 -> 1.14 cm on the same runs (issue 13).
@@ -25,7 +32,10 @@ tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border:
 mapping: {first_iters: 150, iters: 2, map_every: 1, keyframe_every: 5, rays: 1024, current_rays: 256,
           store_fraction: 0.1, store_max_rays: 200000, optimize_poses: true, lr_grid: 1.0e-2,
           lr_decoder: 1.0e-2, lr_pose: 1.0e-3, smooth_points: 0, frame_poses: interpolate}
-bounds: {source: auto, margin: 2.5}
+# The first frame's box plus 10 m on every side (the hash grid is sparse, so a large box costs resolution only at
+# its coarse levels): with 2.5 m, 16 % of the multi-room scenario's first 500 frames fell outside and were
+# clamped (ATE 28.6 cm; 8 m: 7.7 cm). The dataset's bounds, where used, get 0.5 m (they may end at the walls).
+bounds: {source: auto, margin: 10.0, dataset_margin: 0.5}
 mesh: {voxel_size: 0.02}
 # Loop closure (slc2/loop/config.py documents every key; unlisted keys take its defaults).
 loop: {enabled: true, tau_covis: 0.45, tau_place: 0.3, semantics_source: auto, samples: 1024, codebook_size: 64,
