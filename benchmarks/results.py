@@ -456,6 +456,32 @@ def drift_table(d: dict) -> list[str]:
                   "revisit >= 3x RPE_5 and ATE >= 3 cm", f"keeps track (RPE_30 < {LOST_RPE30_CM:g} cm)"], rows)
 
 
+def loops_scenarios_table(d: dict) -> list[str]:
+    """bench_loops_scenarios.json: F1 / precision / recall@1 of each method under the three criteria, for the
+    protocol's places and the sparse place-recognition setup (latent: mean over the runs given)."""
+    def val(v):
+        return v["mean"] if isinstance(v, dict) else v
+
+    rows = []
+    for seq, s in d["summary"].items():
+        ate = ", ".join(f"{a:.1f}" for a in s["runs_ate_cm"] if a is not None)
+        for setup, t in s.items():
+            if setup == "runs_ate_cm":
+                continue
+            label = {"protocol": "protocol places", "place_recognition": "sparse places"}.get(setup, setup)
+            for m in ("random", "hsv", "orb-bow", "latent", "latent-random"):
+                if m not in t["paper"]:
+                    continue
+                cells = [f"{val(t[c][m]['f1']):.3f} / {val(t[c][m]['precision']):.3f} / "
+                         f"{val(t[c][m]['recall_at_1']):.3f}" for c in ("paper", "overlap", "strict")]
+                name = f"`{seq}`, {label} ({t['places']}), {m}" + (f" (runs' ATE {ate} cm)" if m == "latent" else "")
+                rows.append([name, *cells])
+            rows.append([f"`{seq}`, {label}: latent F1 / orb-bow F1 (target >= 1.2)",
+                         *[f"{t[c]['latent_f1_over_orb_bow']:.2f}" for c in ("paper", "overlap", "strict")]])
+    return table(["sequence, places, method", "paper 1 m / 35 deg: F1 / precision / R@1",
+                  "overlap >= 0.3: F1 / precision / R@1", "strict 0.3 m / 30 deg: F1 / precision / R@1"], rows)
+
+
 def tests_table(d: dict) -> list[str]:
     """test_suite.json: both tiers' wall time as CI runs them (bench_tests.py), targets full < 12 and unit < 3 min."""
     where = "a fresh clone" if d.get("fresh_clone") else "the working checkout"
@@ -487,6 +513,7 @@ TABLES = [
     ("Test suite", ["test_suite.json"], tests_table),
     ("Synthetic sensor against the Kinect", ["bench_sensor.json"], sensor_table),
     ("Drift on the multi-room scenarios", ["bench_drift.json"], drift_table),
+    ("Loop detection on the scenarios, three ground truths", ["bench_loops_scenarios.json"], loops_scenarios_table),
 ]
 
 

@@ -174,7 +174,8 @@ def test_cli_latent_methods_json(tiny):
              "--json", *PROTO)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out) == {"places", "queries", "positives", "methods"} and out["positives"] > 0
+    assert set(out) == {"places", "queries", "positives", "methods", "criterion", "criteria"} and out["positives"] > 0
+    assert out["criteria"]["paper"]["methods"] == out["methods"]
     assert list(out["methods"]) == ["random", "hsv", "latent-random", "latent", "latent-geometric"]
     for m in out["methods"].values():
         assert set(m) == {"precision", "recall", "f1", "recall_at", "ms_per_query"} and len(m["recall_at"]) == 3

@@ -43,7 +43,10 @@ def loopseq(tmp_path_factory):
 
 
 def _cfg(tmp_path, extra=None):
-    data = {**FAST, "loop": {"exclude_recent": 30, **(extra or {})}}
+    # These tests need 90 frames that drift enough for a loop to pay off: the tracking of before the outlier cut
+    # and the 10 m bounds margin (issue 27), which on this short sequence hold the drift under the 5 cm gate.
+    data = {**FAST, "tracking": {**FAST["tracking"], "outlier_factor": 0.0}, "bounds": {"margin": 2.5},
+            "loop": {"exclude_recent": 30, **(extra or {})}}
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump(data))
     return str(path)
@@ -165,7 +168,11 @@ def test_resume_through_loops_gives_the_same_trajectory(loopseq, tmp_path, monke
     for x, y in zip(a, b):  # timings aside; Open3D's ICP sums in a thread-dependent order (last-ulp changes)
         assert x.keys() == y.keys()
         for k in x:
-            if not k.endswith("_ms"):
+            if k.endswith("_ms"):
+                continue
+            if isinstance(y[k], list):  # the ICP edge (icp_transform): the same last-ulp freedom
+                np.testing.assert_allclose(x[k], y[k], rtol=1e-9, atol=1e-12, err_msg=k)
+            else:
                 assert x[k] == (pytest.approx(y[k], rel=1e-9) if isinstance(y[k], float) else y[k]), k
 
 
