@@ -61,6 +61,7 @@ def _cli(*args):
                           text=True, env=env, timeout=300)
 
 
+@pytest.mark.slow  # a SLAM run and the labels rendered at every keyframe: 34 s of the unit tier's 3 min
 def test_cli_on_a_run(finished_run):
     seq, run = finished_run
     r = _cli(run, seq, "--json")
@@ -80,6 +81,7 @@ def test_cli_on_a_run(finished_run):
     assert json.loads(_cli(run, "--json").stdout) == out
 
 
+@pytest.mark.slow  # shares that run
 def test_cli_errors(finished_run, tmp_path):
     seq, run = finished_run
     for args, culprit in [((tmp_path / "none",), "run folder not found"),
