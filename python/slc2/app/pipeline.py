@@ -226,13 +226,14 @@ def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
     field = slam.field
     h, w = slam.view.size
     poses = slam.kf_poses.double().numpy()
+    depths = [d.numpy() for d in slam.kf_depths]
     views = [(slam.view.K, p, (h, w)) for p in poses]
-    box = observed_box([d.numpy() for d in slam.kf_depths], slam.view.K, poses, field.bounds, 2 * cfg.truncation)
+    box = observed_box(depths, slam.view.K, poses, field.bounds, 2 * cfg.truncation)
     with torch.no_grad():
         device = field.lo.device
         mesh = extract_mesh(lambda x: field.sdf(x.float()), box, cfg.mesh.voxel_size, views=views,
                             max_view_depth=cfg.sampling.far, device=device)
-        mesh = cull_to_depth(mesh, views, [d.numpy() for d in slam.kf_depths], margin=cfg.truncation)
+        mesh = cull_to_depth(mesh, views, depths, margin=cfg.truncation)
         heads = [{k: v.cpu() for k, v in field(torch.from_numpy(c).float().to(device)).items()} for c in np.array_split(mesh.vertices, max(1, len(mesh.vertices) // 65536 + 1))]
     if len(mesh.vertices):
         rgb = torch.cat([o["rgb"] for o in heads]).numpy()

@@ -1,4 +1,4 @@
-# Tuned for 2 CPU cores: ~160x120 images, fewer rays and samples, larger tracking steps with extra iterations
+# Tuned for 2 CPU cores: ~320x240 images, fewer rays and samples, larger tracking steps with extra iterations
 # when the loss stays high (fast motion). Speed levers that change the method live here, never in `paper`.
 scale: 1.0
 # 320 px wide (7-Scenes is read at half its size, the synthetic scenes at theirs): as many rays as at 160, and the
