@@ -315,3 +315,21 @@ def test_correction_chi2_weighs_the_correction_by_the_edge_information():
     rot[:3, :3] = np.array([[np.cos(0.1), -np.sin(0.1), 0], [np.sin(0.1), np.cos(0.1), 0], [0, 0, 1]])
     spin = IcpResult(np.eye(4), 1.0, 0.01, 100, info, None, 0.0, 5.7, rot)
     assert correction_chi2(spin, cfg) == pytest.approx((2 * np.sin(0.05)) ** 2 / 0.01 ** 2 / 100, rel=1e-3)
+
+
+def test_correction_chi2_is_the_loop_edges_residual_in_the_pose_graph():
+    from slc2.geometry.se3 import pose_from_tq
+    from slc2.loop.closer import IcpResult, correction_chi2, loop_information
+    from slc2.ops.posegraph import PoseGraph
+
+    cfg = LoopConfig(loop_sigma=0.01)
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 6))
+    info = a @ a.T * 50 + np.eye(6)  # anisotropic: the translation's frame matters
+    init = pose_from_tq([0.4, -0.2, 0.9], [0.1, 0.2, 0.05, 0.97])
+    corr = pose_from_tq([0.03, 0.05, -0.02], [0.02, -0.03, 0.04, 0.998])
+    icp = IcpResult(init @ corr, 1.0, 0.01, 100, info, None, 0.0, 0.0, corr)
+    nodes = np.stack([np.eye(4), init])  # place (fixed), query at the current estimate
+    g = PoseGraph.from_edges(nodes, [(0, 1)], (init @ corr)[None], loop_information(icp, cfg)[None], ["loop"],
+                             fixed=(0,))
+    assert correction_chi2(icp, cfg) == pytest.approx(float((g.residuals() ** 2).sum()), rel=1e-6)

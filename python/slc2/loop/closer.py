@@ -49,16 +49,18 @@ def loop_information(icp: IcpResult, cfg: LoopConfig) -> np.ndarray:
 
 
 def correction_chi2(icp: IcpResult, cfg: LoopConfig) -> float:
-    """The correction's size against the edge's uncertainty: ``e^T L e`` with ``e = [t ; 2 sin(theta/2) a]``
-    of the correction (the pose graph's residual form) and ``L`` :func:`loop_information`. Under "no drift"
-    (the edge's error alone) it is chi-square with 6 degrees of freedom (99 %: 16.8)."""
+    """The correction's size against the edge's uncertainty: the loop edge's squared whitened residual
+    ``e^T L e`` in the pose graph at the current estimate, before it is solved (``e = [t ; 2 sin(theta/2) a]``
+    of ``Z^-1 T_place^-1 T_query``, i.e. of the inverse correction; ``L`` :func:`loop_information`). Under
+    "no drift" (the edge's error alone) it is chi-square with 6 degrees of freedom (99 %: 16.8)."""
     if icp.correction is None:
         return float("nan")
     from ..geometry.se3 import rotmat_to_quat
 
-    q = rotmat_to_quat(icp.correction[:3, :3])
+    r = invert_pose(icp.correction)
+    q = rotmat_to_quat(r[:3, :3])
     q = -q if q[3] < 0 else q
-    e = np.concatenate([icp.correction[:3, 3], 2.0 * q[:3]])
+    e = np.concatenate([r[:3, 3], 2.0 * q[:3]])
     return float(e @ loop_information(icp, cfg) @ e)
 
 
