@@ -68,7 +68,10 @@ def test_slam_with_loops_never_reads_ground_truth(loopseq, edge_target):
 
 def _run_guarded(loopseq, edge_target):
     ds = open_dataset(loopseq, max_frames=40)  # queries at frames 30 and 35 find place frame 0
-    loop = {"semantics_source": "geometric", "edge_target": edge_target}
+    # The travel gate and the post-loop pose hold on too, so that they also run on the guarded dataset (0.3 m:
+    # the queries at 30-35 frames are 0.6-0.7 m of path from frame 0 and still find it).
+    loop = {"semantics_source": "geometric", "edge_target": edge_target, "min_travel_m": 0.3,
+            "hold_poses_frames": 10}
     slam = SLAM(SLAMView(NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": loop}), seed=0)
     while slam.next_frame < len(ds):
         slam.step()
