@@ -89,6 +89,8 @@ def drift_metrics(est_poses: np.ndarray, data: Path) -> dict:
             k = np.arange(len(est) - lag)
             t, _ = relative_pose_errors(est, ref, np.stack([k, k + lag], 1))
             out[f"rpe_{lag}_cm"] = 100 * float(np.sqrt(np.mean(t ** 2)))
+    if not (data / "revisits.json").is_file():  # not a scenario of slc2 synth (7-Scenes): no revisit groups
+        return out
     rev = json.loads((data / "revisits.json").read_text())["pairs"]
     rev = [p for p in rev if p[1] < len(est)]
     groups = []

@@ -26,6 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _timing import result_path, run_metadata, write_result  # noqa: E402
+from bench_drift import drift_metrics  # noqa: E402
+from loop_diagnostics import _trajectory  # noqa: E402
 
 from slc2.eval.baselines import make_method  # noqa: E402
 from slc2.eval.datasets import load_keyframes  # noqa: E402
@@ -80,7 +82,12 @@ def bench(dataset: Path, runs: list[Path], spacing: float, vocab: int = 2000) ->
         out["setups"][name] = setup
     for run in runs:
         rj = json.loads((run / "run.json").read_text())
-        out["runs"].append({"dir": str(run), "seed": rj.get("seed"), "ate_cm": rj.get("metrics", {}).get("ate_rmse_cm"),
+        ate = rj.get("metrics", {}).get("ate_rmse_cm")
+        # latent reads the codes at the map-frame poses: with loop.correct: trajectory that frame's drift is
+        # the one beside its figures (the run's reported ATE is after the loop corrections).
+        tm = run / "trajectory_map.txt"
+        ate_map = drift_metrics(_trajectory(tm), dataset)["ate_cm"] if tm.is_file() else ate
+        out["runs"].append({"dir": str(run), "seed": rj.get("seed"), "ate_cm": ate, "ate_map_frame_cm": ate_map,
                             "loops_accepted": rj.get("loops_accepted"), "command": rj.get("command")})
     return out
 
@@ -129,7 +136,7 @@ def main(argv=None) -> int:
         results[name] = bench(Path(data), [Path(r) for r in seq[1:]], spacing.get(name, 0.0), args.vocab)
     summary = {n: {s: r["setups"][s]["summary"] | {"places": r["setups"][s]["places"],
                                                     "positives": r["setups"][s]["positives"]}
-                   for s in r["setups"]} | {"runs_ate_cm": [x["ate_cm"] for x in r["runs"]]}
+                   for s in r["setups"]} | {"runs_ate_cm": [x.get("ate_map_frame_cm", x["ate_cm"]) for x in r["runs"]]}
                for n, r in results.items()}
     write_result(args.json, meta, {"summary": summary, "results": results})
     print(json.dumps(summary, indent=1))

@@ -474,7 +474,7 @@ def loops_scenarios_table(d: dict) -> list[str]:
                     continue
                 cells = [f"{val(t[c][m]['f1']):.3f} / {val(t[c][m]['precision']):.3f} / "
                          f"{val(t[c][m]['recall_at_1']):.3f}" for c in ("paper", "overlap", "strict")]
-                name = f"`{seq}`, {label} ({t['places']}), {m}" + (f" (runs' ATE {ate} cm)" if m == "latent" else "")
+                name = f"`{seq}`, {label} ({t['places']}), {m}" + (f" (runs' map-frame ATE {ate} cm)" if m == "latent" else "")
                 rows.append([name, *cells])
             rows.append([f"`{seq}`, {label}: latent F1 / orb-bow F1 (target >= 1.2)",
                          *[f"{t[c]['latent_f1_over_orb_bow']:.2f}" for c in ("paper", "overlap", "strict")]])
@@ -498,6 +498,30 @@ def tests_table(d: dict) -> list[str]:
     return table(["tier", "measured", "target"], rows)
 
 
+def loop_payoff_table(d: dict) -> list[str]:
+    """loop_payoff.json: per sequence, ATE with and without loops over the runs (issue 27's targets), loops
+    accepted / at revisits / false, the edge's error, detection and pose-graph ms, and the mesh with and without."""
+    rows = []
+    for seq, s in d["summary"].items():
+        seeds = ", ".join(f"{a:.2f}/{b:.2f}" for a, b in zip(s["ate_with_cm"], s["ate_without_cm"]))
+        target = "<= 0.7" if seq.startswith("multiroom") and "twin" not in seq else "<= 1.02"
+        ok = s["ratio_of_means"] <= (0.7 if target == "<= 0.7" else 1.02)
+        rows.append([f"`{seq}` ({s['runs']} runs)", f"{s['ate_with_mean_cm']:.2f} / {s['ate_without_mean_cm']:.2f} ({seeds})",
+                     f"{s['ratio_of_means']:.3f} (target {target}: {verdict(ok)}; every run lower: "
+                     f"{'yes' if s['every_run_lower'] else 'no'})",
+                     f"{s['loops_accepted']} / {s['revisit_loops']} / {s['false_loops']}",
+                     "-" if s["edge_error_cm_median"] is None else f"{s['edge_error_cm_median']:.1f}",
+                     "-" if s["detect_ms_per_query"] is None else f"{s['detect_ms_per_query']:.0f}",
+                     "-" if s["pgo_update_ms_per_loop"] is None else f"{s['pgo_update_ms_per_loop']:.0f}"])
+        if "mesh" in s:
+            m = s["mesh"]
+            rows.append([f"`{seq}` mesh accuracy / completion ratio: online map, refit at map-frame poses, refit at "
+                         "world poses", " ; ".join(f"{m[k]['accuracy_cm']:.2f} cm / {m[k]['completion_ratio_pct']:.1f} %"
+                                                   for k in ("online", "refit_map", "refit_world")), "", "", "", "", ""])
+    return table(["sequence", "ATE with / without cm (mean; per run)", "ratio", "loops accepted / revisits / false",
+                  "edge error cm (median)", "detection ms/query", "PGO + update ms/loop"], rows)
+
+
 # ---------------------------------------------------------------------------------------------- assembly
 # (title, the JSON files it reads, the function that makes its table)
 TABLES = [
@@ -514,6 +538,7 @@ TABLES = [
     ("Synthetic sensor against the Kinect", ["bench_sensor.json"], sensor_table),
     ("Drift on the multi-room scenarios", ["bench_drift.json"], drift_table),
     ("Loop detection on the scenarios, three ground truths", ["bench_loops_scenarios.json"], loops_scenarios_table),
+    ("Loop closure with and without, on the scenarios", ["loop_payoff.json"], loop_payoff_table),
 ]
 
 

@@ -65,7 +65,8 @@ fi
 
 # ---- slc2 itself ----------------------------------------------------------------------------------
 if ! have_gpu; then export SLC2_CUDA="${SLC2_CUDA:-OFF}"; fi
-stamp_now=$( (cat pyproject.toml CMakeLists.txt; find csrc python -type f \( -name '*.py' -o -name '*.cpp' -o -name '*.h' -o -name '*.cu' -o -name '*.cuh' \) -print0 | sort -z | xargs -0 cat; echo "cuda=${SLC2_CUDA:-AUTO}") | sha256sum | cut -d' ' -f1)
+# Every file the wheel takes (presets and other package data too), not only the sources.
+stamp_now=$( (cat pyproject.toml CMakeLists.txt; find csrc python -type f -not -path '*/__pycache__/*' -not -name '*.pyc' -print0 | sort -z | xargs -0 cat; echo "cuda=${SLC2_CUDA:-AUTO}") | sha256sum | cut -d' ' -f1)
 stamp_file="$VENV/.slc2-build-stamp"
 if [ ! -f "$stamp_file" ] || [ "$(cat "$stamp_file")" != "$stamp_now" ] || ! "$VPY" -c 'import slc2, pytest, evo' >/dev/null 2>&1; then
   log "building and installing slc2 (SLC2_CUDA=${SLC2_CUDA:-AUTO})"

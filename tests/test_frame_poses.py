@@ -29,6 +29,7 @@ def _slam(view, mode):
     slam.frame_kf = [0, 0, 0, 0, 0, 1, 1, 1]
     slam.tracked = tracked
     slam.kf_poses = torch.stack([tracked[0], tracked[5]])
+    slam.kf_corr = torch.eye(4).expand(2, 4, 4).clone()  # no loop correction (loop.correct: trajectory)
     slam.rel_poses = [torch.linalg.inv(slam.kf_poses[k]) @ t for k, t in zip(slam.frame_kf, tracked)]
     return slam, tracked
 
@@ -62,3 +63,19 @@ def test_interpolation_spreads_the_next_keyframes_correction(view):
 def test_unknown_mode_is_a_config_error():
     with pytest.raises(ConfigError, match="mapping.frame_poses"):
         load_config("cpu", overrides={"mapping": {"frame_poses": "smooth"}})
+
+
+@pytest.mark.parametrize("mode", ["anchor", "interpolate"])
+def test_trajectory_corrections_move_the_reported_poses_not_the_map_frame(view, mode):
+    slam, tracked = _slam(view, mode)
+    shift = torch.eye(4)
+    shift[1, 3] = 0.2  # keyframe 1's map-to-world correction (a loop closed at it)
+    slam.kf_corr = torch.stack([torch.eye(4), shift])
+    np.testing.assert_allclose(slam.map_poses(), torch.stack(tracked).double().numpy(), atol=1e-6)
+    world = slam.poses()
+    np.testing.assert_allclose(world[5:, 1, 3], 0.2, atol=1e-6)  # keyframe 1 and the frames after it
+    np.testing.assert_allclose(world[0, 1, 3], 0.0, atol=1e-6)
+    if mode == "interpolate":  # frames between the keyframes take their share of the correction
+        np.testing.assert_allclose(world[1:5, 1, 3], 0.2 * np.arange(1, 5) / 5, atol=1e-6)
+    else:
+        np.testing.assert_allclose(world[1:5, 1, 3], 0.0, atol=1e-6)

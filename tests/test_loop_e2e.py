@@ -42,36 +42,39 @@ def loopseq(tmp_path_factory):
                       SynthConfig(seed=2, frames=90, width=80, height=60, speed=0.02))
 
 
-def _cfg(tmp_path, extra=None):
+def _cfg(tmp_path, extra=None, name="c.yaml"):
     # These tests need 90 frames that drift enough for a loop to pay off: the tracking of before the outlier cut
     # and the 10 m bounds margin (issue 27), which on this short sequence hold the drift under the 5 cm gate.
+    # The ICP gates of before the cpu preset's 30 deg and slide check too: at 80x60 the box-like rooms' clouds are
+    # too sparse for the constraint measure of 320x240 (these tests are about closing, not about the gates).
     data = {**FAST, "tracking": {**FAST["tracking"], "outlier_factor": 0.0}, "bounds": {"margin": 2.5},
-            "loop": {"exclude_recent": 30, **(extra or {})}}
-    path = tmp_path / "c.yaml"
+            "loop": {"exclude_recent": 30, "min_constraint": 0.0, "max_loop_deg": 35.0, **(extra or {})}}
+    path = tmp_path / name
     path.write_text(yaml.safe_dump(data))
     return str(path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("edge_target", ["frame", "fused"])
-def test_slam_with_loops_never_reads_ground_truth(loopseq, edge_target):
+@pytest.mark.parametrize("edge_target,correct", [("frame", "map"), ("fused", "trajectory")])
+def test_slam_with_loops_never_reads_ground_truth(loopseq, edge_target, correct):
     import torch
 
     # The SLAM class does not apply the preset's `threads` (run_slam does): one thread, as the cpu preset.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        _run_guarded(loopseq, edge_target)
+        _run_guarded(loopseq, edge_target, correct)
     finally:
         torch.set_num_threads(threads)
 
 
-def _run_guarded(loopseq, edge_target):
+def _run_guarded(loopseq, edge_target, correct):
     ds = open_dataset(loopseq, max_frames=40)  # queries at frames 30 and 35 find place frame 0
-    # The travel gate and the post-loop pose hold on too, so that they also run on the guarded dataset (0.3 m:
-    # the queries at 30-35 frames are 0.6-0.7 m of path from frame 0 and still find it).
+    # The travel gate, the post-loop pose hold and every correction on too, so that they also run on the guarded
+    # dataset (0.3 m: the queries at 30-35 frames are 0.6-0.7 m of path from frame 0 and still find it).
     loop = {"semantics_source": "geometric", "edge_target": edge_target, "min_travel_m": 0.3,
-            "hold_poses_frames": 10}
+            "hold_poses_frames": 10, "correct": correct, "min_constraint": 0.0, "max_loop_deg": 35.0,
+            "min_correction_m": 0.0, "min_correction_deg": 0.0}  # close what ICP passes: the pose graph runs too
     slam = SLAM(SLAMView(NoGT(ds)), load_config("cpu", overrides={**FAST, "loop": loop}), seed=0)
     while slam.next_frame < len(ds):
         slam.step()
@@ -82,6 +85,7 @@ def _run_guarded(loopseq, edge_target):
     assert any("icp_fitness" in r for r in slam.loops.log)
     if edge_target == "fused":
         assert max(r.get("fused_keyframes", 0) for r in slam.loops.log) >= 2
+    assert any(r["accepted"] for r in slam.loops.log)  # and closed a loop: the pose graph ran too
 
 
 def test_loop_config_keys_are_checked():
@@ -96,7 +100,7 @@ def test_loop_config_keys_are_checked():
 
 @pytest.mark.slow
 def test_loop_closure_end_to_end(loopseq, tmp_path):
-    common = dict(dataset=str(loopseq), config=_cfg(tmp_path), quiet=True, mesh=False)
+    common = dict(dataset=str(loopseq), config=_cfg(tmp_path, {"correct": "map"}), quiet=True, mesh=False)
     off = run_slam(RunOptions(out=str(tmp_path / "off"), loop=False, **common))
     on = run_slam(RunOptions(out=str(tmp_path / "on"), **common))
     assert "loops_accepted" not in off and not (tmp_path / "off" / "loops.json").exists()
@@ -118,6 +122,18 @@ def test_loop_closure_end_to_end(loopseq, tmp_path):
     assert on["metrics"]["ate_rmse_cm"] < off["metrics"]["ate_rmse_cm"], (on["metrics"], off["metrics"])
     places = [l for l in (out / "place_frames.txt").read_text().splitlines() if not l.startswith("#")]
     assert len(places) == on["loops"]["place_frames"] >= 1
+    assert not (out / "trajectory_map.txt").exists()  # correct: map moves the map frame itself
+    # correct: trajectory leaves tracking and the map as they were without loops: its map-frame trajectory is
+    # the --no-loop run's, bit for bit; the loops correct the reported trajectory only.
+    traj_cfg = _cfg(tmp_path, {"correct": "trajectory"}, name="traj.yaml")
+    traj = run_slam(RunOptions(out=str(tmp_path / "traj"), **{**common, "config": traj_cfg}))
+    assert traj["loops_accepted"] >= 1
+    assert (tmp_path / "traj" / "trajectory_map.txt").read_text().splitlines()[1:] == \
+        (tmp_path / "off" / "trajectory.txt").read_text().splitlines()[1:]
+    assert traj["metrics"]["ate_rmse_cm"] < off["metrics"]["ate_rmse_cm"], (traj["metrics"], off["metrics"])
+    kf = np.loadtxt(tmp_path / "traj" / "keyframes.txt")
+    tr = np.loadtxt(tmp_path / "traj" / "trajectory.txt")
+    assert np.allclose(kf[:, 3:], tr[kf[:, 0].astype(int), 1:], atol=1e-6)  # keyframes.txt: the world poses too
 
 
 @pytest.mark.slow
@@ -201,3 +217,37 @@ def test_cli_loop_flags(tmp_path):
     assert "--no-loop" in r.stdout and "loops.json" in r.stdout
     r = _cli("synth", "--help")
     assert "twin" in r.stdout
+
+
+@pytest.mark.slow
+def test_refit_puts_the_map_where_the_world_poses_are(loopseq):
+    import torch
+
+    from slc2.geometry.overlap import make_view
+
+    ds = open_dataset(loopseq, max_frames=10)
+    slam = SLAM(SLAMView(ds), load_config("cpu", overrides={**FAST, "loop": {"enabled": False}}), seed=0)
+    while slam.next_frame < len(ds):
+        slam.step()
+    online = slam.field
+    # A loop correction moving every keyframe 0.25 m along frame 0's optical axis (the depth direction).
+    shift = torch.eye(4)
+    shift[:3, 3] = 0.25 * slam.kf_poses[0, :3, 2]
+    slam.kf_corr = shift.expand(len(slam.kf_poses), 4, 4).clone()
+    world, mapped = slam.refit(150), slam.refit(150, world=False)
+    assert slam.field is online  # the run itself is unchanged
+
+    def sdf(field, pose):  # |SDF| at keyframe 0's depth points under a pose (median; truncation units, 0.1 m)
+        pts = make_view(slam.kf_depths[0].numpy(), slam.view.K, pose.double().numpy(), step=2).points
+        with torch.no_grad():
+            return float(field.sdf(torch.from_numpy(pts).float()).abs().median())
+
+    wp, mp = slam.world_kf_poses()[0], slam.kf_poses[0]
+    # Each refit holds the surface where its poses put it (measured 0.11 units, 1 cm); the map-frame points lie
+    # 0.25 m in front of the world refit's surface, in its free space (measured 0.89; behind a surface, where the
+    # world points lie for the map-frame refit, the SDF is unconstrained).
+    assert sdf(world, wp) < 0.3 and sdf(mapped, mp) < 0.3
+    assert sdf(world, mp) > 0.6
+    # A fixed seed: the same refit twice is the same map.
+    again = slam.refit(150)
+    assert all(torch.equal(a, b) for a, b in zip(world.state_dict().values(), again.state_dict().values()))

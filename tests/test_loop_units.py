@@ -333,3 +333,84 @@ def test_correction_chi2_is_the_loop_edges_residual_in_the_pose_graph():
     g = PoseGraph.from_edges(nodes, [(0, 1)], (init @ corr)[None], loop_information(icp, cfg)[None], ["loop"],
                              fixed=(0,))
     assert correction_chi2(icp, cfg) == pytest.approx(float((g.residuals() ** 2).sum()), rel=1e-6)
+
+
+def test_trajectory_pose_graph_moves_the_world_not_the_map():
+    from slc2.loop.closer import LoopEdge, close_trajectory
+
+    # 12 keyframes on a 1.5-turn walk; the map frame drifted 0.3 m in x and 3 degrees in yaw by the end; two
+    # loops (0 -> 11, 2 -> 9) say where the truth has them. The world estimate starts at the map poses.
+    true = np.stack([_se3(0, 0, np.degrees(a), [np.cos(a), np.sin(a), 0]) for a in np.linspace(0, 3 * np.pi, 12)])
+    drift = [_se3(0, 0, 3.0 * i / 11, [0.3 * i / 11, 0, 0]) for i in range(12)]
+    mp = np.stack([d @ t for d, t in zip(drift, true)])
+    edges = [LoopEdge(p, q, np.linalg.inv(true[p]) @ true[q], np.eye(6) * 1e4) for p, q in [(0, 11), (2, 9)]]
+    s = close_trajectory(mp, mp, edges, LoopConfig())
+    assert np.allclose(s.poses[0], mp[0], atol=1e-9)  # keyframe 0 defines the world
+    err = lambda P: max(np.linalg.norm(P[i][:3, 3] - true[i][:3, 3]) for i in range(12))
+    assert err(s.poses) < 0.25 * err(mp)
+    for p, q in [(0, 11), (2, 9)]:  # the loops hold (they are far stiffer than the odometry)
+        rel = np.linalg.inv(s.poses[p]) @ s.poses[q]
+        assert np.linalg.norm(rel[:3, 3] - (np.linalg.inv(true[p]) @ true[q])[:3, 3]) < 0.01
+    # Loops that agree with the map frame (a sequence without drift): the poses do not move.
+    calm = [LoopEdge(p, q, np.linalg.inv(true[p]) @ true[q], np.eye(6) * 1e4) for p, q in [(0, 11), (2, 9)]]
+    s2 = close_trajectory(true, true, calm, LoopConfig())
+    assert max(np.linalg.norm(a[:3, 3] - b[:3, 3]) for a, b in zip(s2.poses, true)) < 1e-3
+    with pytest.raises(ValueError, match="loop edge"):
+        close_trajectory(mp, mp, [], LoopConfig())
+
+
+def test_plane_information_is_the_point_to_plane_gauss_newton_hessian():
+    from slc2.geometry.lie import se3_exp_matrix
+    from slc2.loop.closer import plane_information
+
+    rng = np.random.default_rng(0)
+    tgt = rng.uniform(-1, 1, size=(400, 3)) + [0, 0, 3]
+    normals = rng.normal(size=(400, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    T = _se3(3, -2, 5, [0.1, -0.05, 0.2])
+    src = (tgt - T[:3, 3]) @ T[:3, :3]  # T @ src lands on tgt exactly: every point corresponds
+    H, m = plane_information(src, tgt, normals, T, 0.01)
+    assert m == 400
+    # J by finite differences of r_i(d) = n_i . (T Exp(d) p_i - q_i), d = [v, w] (translation first).
+    J = np.zeros((400, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = 1e-6
+        Tp = T @ se3_exp_matrix(torch.tensor(d[None])).numpy()[0]
+        J[:, k] = (np.einsum("ij,ij->i", normals, src @ Tp[:3, :3].T + Tp[:3, 3] - tgt)) / 1e-6
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-4, atol=1e-6)
+
+
+def test_icp_on_a_single_plane_is_rejected_as_unconstrained():
+    K = np.array([[40.0, 0, 39.5], [0, 40.0, 29.5], [0, 0, 1]])
+    depth = np.full((60, 80), 2.0)  # a wall facing the camera: nothing holds the alignment along the wall
+    pts = make_view(depth, K, np.eye(4)).points
+    r = icp_edge(pts, pts, np.eye(4), LoopConfig(min_constraint=0.05, min_correction_m=0.0, min_correction_deg=0.0))
+    assert r.constraint < 1e-6 and r.rejected and "slide" in r.rejected
+    # the box of the known-transform test constrains every direction
+    cam = _se3(10, 20, 0, [0.3, -0.2, 0.1])
+    box = make_view(_box_depth(K, cam, 120, 160), K, np.eye(4)).points
+    ok = icp_edge(box, box, np.eye(4), LoopConfig(min_constraint=0.05, min_correction_m=0.0, min_correction_deg=0.0))
+    assert ok.rejected is None and ok.constraint > 0.05
+
+
+def test_consistency_gate_closes_only_corrections_larger_than_the_edge_uncertainty():
+    from slc2.loop.closer import correction_chi2
+
+    K = np.array([[40.0, 0, 39.5], [0, 40.0, 29.5], [0, 0, 1]])
+    cam = _se3(10, 20, 0, [0.3, -0.2, 0.1])
+    tgt = make_view(_box_depth(K, cam, 120, 160), K, np.eye(4)).points
+    true = _se3(2, -3, 1.5, [0.05, -0.04, 0.03])
+    src = make_view(_box_depth(K, cam @ true, 120, 160), K, np.eye(4)).points
+    off = true.copy()
+    off[:3, 3] += [0.004, -0.003, 0.002]  # the estimate is 5 mm off the truth: drift-free, nothing to close
+    base = dict(min_correction_m=0.0, min_correction_deg=0.0, loop_sigma=0.01)
+    small = icp_edge(src, tgt, off, LoopConfig(**base))
+    chi2 = correction_chi2(small, LoopConfig(**base))
+    assert small.rejected is None and 0 < chi2 < 16.8
+    gated = icp_edge(src, tgt, off, LoopConfig(**base, min_correction_chi2=16.8))
+    assert gated.rejected and "chi2" in gated.rejected
+    far = true.copy()
+    far[:3, 3] += [0.08, 0.0, -0.05]  # 9 cm of drift: significant against the same edge
+    big = icp_edge(src, tgt, far, LoopConfig(**base, min_correction_chi2=16.8))
+    assert big.rejected is None and correction_chi2(big, LoopConfig(**base)) > 16.8

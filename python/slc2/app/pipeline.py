@@ -41,8 +41,9 @@ MAX_SEED = 2**31 - 1
 #: A first frame whose median depth lies outside this range (m) is no indoor RGB-D frame: wrong depth_scale.
 PLAUSIBLE_DEPTH_M = (0.3, 8.0)
 
-OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "keyframes.txt", "mesh.ply", "mesh_semantic.ply",
-           "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html", "profile.json") + LOOP_OUTPUTS
+OUTPUTS = ("config.yaml", "checkpoint.pt", "trajectory.txt", "trajectory_map.txt", "keyframes.txt", "mesh.ply",
+           "mesh_semantic.ply", "trajectory.png", "run.json", "metrics.json", "views.npz", "report.html",
+           "profile.json") + LOOP_OUTPUTS
 
 
 class RunError(ValueError):
@@ -218,17 +219,24 @@ def _backends() -> dict:
     return {fam: b["default"] for fam, b in rep["backends"].items()}
 
 
-def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
-    """Marching cubes on the SDF inside the keyframes' frusta, culled to what their depth observed, coloured
-    by ColorNet (and labelled by SemNet) at the final vertices."""
-    from ..model.mesh import cull_to_depth, extract_mesh, label_colors, observed_box, write_ply
+def mesh_source(slam: SLAM) -> str:
+    """Where the run's mesh comes from: ``map`` (the online map, whose frame is the world unless
+    ``loop.correct: trajectory`` closed a loop) or ``refit`` (``loop.refit_iters`` after such a loop)."""
+    lc = slam.cfg.loop
+    closed = slam.loops is not None and bool(slam.loops.edges)
+    return "refit" if lc.correct == "trajectory" and closed and lc.refit_iters > 0 else "map"
 
-    field = slam.field
+
+def run_mesh(slam: SLAM, field, kf_poses: np.ndarray, cfg: SLAMConfig):
+    """Marching cubes on ``field``'s SDF inside the keyframes' frusta at ``kf_poses [K, 4, 4]`` (the frame the
+    field was fitted in), culled to what their depth observed, coloured by ColorNet (and labelled by SemNet) at
+    the final vertices: a :class:`slc2.model.mesh.Mesh`."""
+    from ..model.mesh import cull_to_depth, extract_mesh, observed_box
+
     h, w = slam.view.size
-    poses = slam.kf_poses.double().numpy()
     depths = [d.numpy() for d in slam.kf_depths]
-    views = [(slam.view.K, p, (h, w)) for p in poses]
-    box = observed_box(depths, slam.view.K, poses, field.bounds, 2 * cfg.truncation)
+    views = [(slam.view.K, p, (h, w)) for p in kf_poses]
+    box = observed_box(depths, slam.view.K, kf_poses, field.bounds, 2 * cfg.truncation)
     with torch.no_grad():
         device = field.lo.device
         mesh = extract_mesh(lambda x: field.sdf(x.float()), box, cfg.mesh.voxel_size, views=views,
@@ -240,8 +248,23 @@ def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig) -> dict:
         mesh.colors = np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
         if field.sem is not None:
             mesh.labels = torch.cat([o["logits"].argmax(-1) for o in heads]).numpy().astype(np.int32)
+    return mesh
+
+
+def _mesh(slam: SLAM, out: Path, cfg: SLAMConfig, quiet: bool = True) -> dict:
+    """``mesh.ply`` (and ``mesh_semantic.ply``) of the online map, or of the map refitted at the world poses
+    (:func:`mesh_source`)."""
+    from ..model.mesh import label_colors, write_ply
+
+    source = mesh_source(slam)
+    if source == "refit":
+        log(f"refitting the map to the loop-corrected poses ({cfg.loop.refit_iters} iterations) ...", quiet)
+        field, poses = slam.refit(cfg.loop.refit_iters), slam.world_kf_poses().double().numpy()
+    else:
+        field, poses = slam.field, slam.kf_poses.double().numpy()
+    mesh = run_mesh(slam, field, poses, cfg)
     write_ply(out / "mesh.ply", mesh)
-    info = {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
+    info = {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)), "source": source}
     if field.sem is not None:
         labels = mesh.labels if mesh.labels is not None else np.zeros(0, np.int32)
         write_ply(out / "mesh_semantic.ply", mesh, colors=label_colors(labels))
@@ -301,19 +324,25 @@ def _metrics(ds, ids: list[int], stamps: np.ndarray, poses: np.ndarray, mesh_pat
             f"infinite in the dataset): the ATE is over the other {ev.result.pairs}", False)
     plot_trajectory(ev, out / "trajectory.png", title=f"ATE {m['ate_rmse_cm']:.2f} cm")
     if mesh_path is not None and ds.info.mesh_path is not None and Path(ds.info.mesh_path).is_file():
-        from ..eval.datasets import Camera
-        from ..eval.mesh import CullConfig, evaluate_mesh, load_mesh
-
         log("evaluating the mesh against the ground-truth mesh ...", quiet)
-        rec = load_mesh(mesh_path)
-        # The run's world is frame 0's camera (or GT's under --align-first-gt); frame 0's GT pose maps it to
-        # GT's world, as Co-SLAM's evaluation does (a trajectory fit is ill-posed on short, straight paths).
-        to_gt = gt_all[ids[0]] @ np.linalg.inv(poses[0])
-        rec.vertices = (rec.vertices @ to_gt[:3, :3].T + to_gt[:3, 3]).astype(rec.vertices.dtype)
-        cams = [Camera(ds.K, gt_all[i], ds.size) for i in ids[::10] if np.isfinite(gt_all[i]).all()]
-        res = evaluate_mesh(rec, ds.info.mesh_path, cull=CullConfig(cameras=cams))
-        m["mesh"] = res.to_json()
+        m["mesh"] = mesh_metrics(ds, ids, poses[0], mesh_path)
     return m
+
+
+def mesh_metrics(ds, ids: list[int], first_pose: np.ndarray, mesh_path: Path) -> dict:
+    """Accuracy / completion of a run's mesh against the dataset's GT mesh (``evaluate_mesh``'s JSON), culled
+    to every 10th frame's GT view; ``first_pose [4, 4]`` is the run's pose of frame ``ids[0]``."""
+    from ..eval.datasets import Camera
+    from ..eval.mesh import CullConfig, evaluate_mesh, load_mesh
+
+    gt_all = ds.poses()
+    rec = load_mesh(mesh_path)
+    # The run's world is frame 0's camera (or GT's under --align-first-gt); frame 0's GT pose maps it to
+    # GT's world, as Co-SLAM's evaluation does (a trajectory fit is ill-posed on short, straight paths).
+    to_gt = gt_all[ids[0]] @ np.linalg.inv(first_pose)
+    rec.vertices = (rec.vertices @ to_gt[:3, :3].T + to_gt[:3, 3]).astype(rec.vertices.dtype)
+    cams = [Camera(ds.K, gt_all[i], ds.size) for i in ids[::10] if np.isfinite(gt_all[i]).all()]
+    return evaluate_mesh(rec, ds.info.mesh_path, cull=CullConfig(cameras=cams)).to_json()
 
 
 def _profile_table(prof: dict) -> str:
@@ -524,7 +553,13 @@ def _finish(slam: SLAM, ds, opts: RunOptions, cfg: SLAMConfig, out: Path, meta: 
     write_tum(out / "trajectory.txt", Trajectory(stamps, poses, source="estimate"))
     kf_ids = list(slam.kf_frames)  # dataset indices of the keyframes
     _write_keyframes(out / "keyframes.txt", kf_ids, [ds.source_index(k) for k in kf_ids], all_stamps[kf_ids],
-                     slam.kf_poses.double().numpy())
+                     slam.world_kf_poses().double().numpy())
+    map_path = out / "trajectory_map.txt"
+    if slam.cfg.loop.correct == "trajectory" and slam.loops is not None and slam.loops.edges:
+        # The map frame's trajectory (tracking's; the mesh is in this frame): what the run is without its loops.
+        write_tum(map_path, Trajectory(stamps, slam.map_poses(), source="map frame"))
+    elif map_path.exists():
+        map_path.unlink()
     save_checkpoint(out, slam.state_dict(), {**meta, "finished": True, "next_frame": slam.next_frame,
                                              "seconds": wall, "frames_run": processed})
     phases = dict(slam.timer.seconds)
@@ -532,7 +567,7 @@ def _finish(slam: SLAM, ds, opts: RunOptions, cfg: SLAMConfig, out: Path, meta: 
     if opts.mesh and cfg.mesh.enabled:
         t = time.perf_counter()
         log("extracting the mesh ...", opts.quiet)
-        mesh_info = _mesh(slam, out, cfg)
+        mesh_info = _mesh(slam, out, cfg, opts.quiet)
         phases["mesh"] = time.perf_counter() - t
     t = time.perf_counter()
     has_mesh = bool(mesh_info and mesh_info["faces"])

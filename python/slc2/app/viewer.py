@@ -14,6 +14,10 @@ frame it logs, on the ``frame`` timeline (dataset frame index),
   (called at the end with the run's ``loops.json`` where the loop closure wrote one; loop code may call it
   as hypotheses arrive).
 
+Everything is in the map frame (the mesh's and the renders'); with ``loop.correct: trajectory`` the reported
+trajectory (``trajectory.txt``) is that frame under the loop corrections, and the final mesh, trajectory and
+keyframes are in the world where the mesh was refitted (``loop.refit_iters``).
+
 Cost: the cheap items (pose, trajectory, keyframes) are logged on every frame; the costly ones (input
 images, renders, meshes) only while the stream's measured time stays under ``budget`` (default 4 %) of the
 run's elapsed time, so the stream costs the run < 5 % whatever the machine. ``report()`` gives the measured
@@ -120,7 +124,7 @@ class RerunStream:
         d = int(record["frame"])
         i = len(slam.frame_ids) - 1
         rec.set_time("frame", sequence=d)
-        pose = slam.pose(i).double().numpy()
+        pose = slam.pose(i).double().numpy()  # map frame: the renders and the mesh are the map's
         rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         if not self._pinhole_logged:
             h, w = slam.view.size
@@ -130,7 +134,7 @@ class RerunStream:
         self.counts["frames"] += 1
         if d % self.image_every == 0 or i == 0:
             self._images(slam, d)
-            rec.log("world/trajectory", rr.LineStrips3D([slam.poses()[:, :3, 3]], colors=[[230, 60, 40]]))
+            rec.log("world/trajectory", rr.LineStrips3D([slam.map_poses()[:, :3, 3]], colors=[[230, 60, 40]]))
             rec.log("world/keyframes", rr.Points3D(slam.kf_poses[:, :3, 3].double().numpy(), colors=[[40, 120, 230]],
                                                    radii=0.02))
             self._render(slam, pose, d)
@@ -143,10 +147,14 @@ class RerunStream:
         """The final trajectory, keyframes, mesh and loops (called by ``run_slam`` after its outputs)."""
         t = time.perf_counter()
         rr, rec = self.rr, self.rec
-        poses = slam.poses()
+        from .pipeline import mesh_source
+
+        # The final mesh of a run refitted after its loops is in the world: so are the final trajectory and keyframes.
+        world = mesh_source(slam) == "refit"
+        poses = slam.poses() if world else slam.map_poses()
+        kf = slam.world_kf_poses() if world else slam.kf_poses
         rec.log("world/trajectory", rr.LineStrips3D([poses[:, :3, 3]], colors=[[230, 60, 40]]))
-        rec.log("world/keyframes", rr.Points3D(slam.kf_poses[:, :3, 3].double().numpy(), colors=[[40, 120, 230]],
-                                               radii=0.02))
+        rec.log("world/keyframes", rr.Points3D(kf[:, :3, 3].double().numpy(), colors=[[40, 120, 230]], radii=0.02))
         if out is not None:
             out = Path(out)
             if (out / "mesh.ply").is_file():

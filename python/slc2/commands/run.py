@@ -11,7 +11,7 @@ def register(sub) -> None:
         help="run the SLAM on an RGB-D sequence",
         description="Track the camera and reconstruct the scene of an RGB-D sequence (7-Scenes, Replica, "
         "ScanNet, TUM, slc2's synthetic layout or slc2's own folder layout). Writes trajectory.txt (TUM), "
-        "keyframes.txt, mesh.ply, mesh_semantic.ply (with semantics), config.yaml, trajectory.png, run.json, "
+        "trajectory_map.txt (the map frame's, once loop.correct: trajectory closed a loop), keyframes.txt, mesh.ply, mesh_semantic.ply (with semantics), config.yaml, trajectory.png, run.json, "
         "metrics.json (with ground truth), checkpoint.pt, views.npz and report.html into --out. Ground truth "
         "is never read by the SLAM itself (except frame 0's pose under --align-first-gt); it is used afterwards "
         "for metrics.json.",

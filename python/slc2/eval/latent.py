@@ -92,7 +92,7 @@ class LatentMethod:
         self.seed = int(slam.seed if seed is None else seed)
         import torch  # here, not at the top: `slc2 eval loops` checks its options before torch loads
 
-        self._poses = torch.from_numpy(slam.poses()).float()  # [N, 4, 4] estimated c2w of every run frame
+        self._poses = torch.from_numpy(slam.map_poses()).float()  # [N, 4, 4] c2w of every run frame, map frame (the codes')
         self._pos: dict[int, int] | None = None
         self._frames: dict[int, object] = {}  # run position -> FrameTensors (read once, in fit)
         # The geometric labels' frame: the run's own (up, first wall direction) where its loop layer kept them,

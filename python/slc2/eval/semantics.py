@@ -113,7 +113,7 @@ def evaluate_run_semantics(slam, dataset, every: int = 1, max_width: int = 160) 
     n = max(len(names), slam.field.cfg.n_classes)
     step = max(1, int(every))
     kf_views = [(slam.kf_frames[k], slam.kf_poses[k]) for k in range(0, len(slam.kf_frames), step)]
-    poses = slam.poses()
+    poses = slam.map_poses()  # SemNet is read where the map holds what the frames saw
     held = heldout_positions(list(slam.kf_frames), list(slam.frame_ids))[::step]
     held_views = [(slam.frame_ids[i], poses[i]) for i in held]
 

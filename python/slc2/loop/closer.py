@@ -6,6 +6,8 @@
 * :func:`close_loop`: nodes = the place frame (fixed), the covisible frames after it and the query; odometry
   edges between consecutive nodes from their current relative poses, the loop edge with the ICP information
   and a robust loss; solved by :func:`slc2.ops.posegraph.optimize`.
+* :func:`close_trajectory` (``correct: trajectory``): nodes = every keyframe in the world, odometry edges from
+  their map-frame poses, every accepted loop edge so far; keyframe 0 fixed.
 * :func:`propagate`: every keyframe follows its anchor covisible frame rigidly (its pose relative to the
   anchor is the current one, so bundle adjustment's refinements survive the correction).
 
@@ -22,13 +24,14 @@ import numpy as np
 from ..geometry.se3 import invert_pose, rotation_angle_deg
 from .config import LoopConfig
 
-__all__ = ["IcpResult", "icp_edge", "close_loop", "propagate", "LoopSolve", "loop_information", "correction_chi2"]
+__all__ = ["IcpResult", "icp_edge", "close_loop", "close_trajectory", "LoopEdge", "propagate", "LoopSolve", "loop_information", "correction_chi2"]
 
 
 @dataclass
 class IcpResult:
     """``transform [4, 4]`` maps query camera points into the place camera frame (``T_place^-1 T_query``);
-    ``information [6, 6]`` (translation block first) per unit point noise; ``rejected`` None or the reason."""
+    ``information [6, 6]`` (translation block first) per unit point noise (:func:`plane_information`, summed over
+    ``correspondences``); ``rejected`` None or the reason."""
 
     transform: np.ndarray
     fitness: float
@@ -39,6 +42,7 @@ class IcpResult:
     correction_m: float = 0.0
     correction_deg: float = 0.0
     correction: np.ndarray | None = None  # [4, 4] init^-1 @ transform: how the edge moves the query
+    constraint: float = 0.0  # smallest eigenvalue of the mean n n^T of the correspondences (plane_information)
 
 
 def loop_information(icp: IcpResult, cfg: LoopConfig) -> np.ndarray:
@@ -62,6 +66,34 @@ def correction_chi2(icp: IcpResult, cfg: LoopConfig) -> float:
     q = -q if q[3] < 0 else q
     e = np.concatenate([r[:3, 3], 2.0 * q[:3]])
     return float(e @ loop_information(icp, cfg) @ e)
+
+
+def plane_information(src: np.ndarray, tgt: np.ndarray, normals: np.ndarray, T: np.ndarray,
+                      max_dist: float) -> tuple[np.ndarray, int]:
+    """Gauss-Newton information ``[6, 6]`` of the point-to-plane residuals ``r_i = n_i . (T p_i - q_i)`` about the
+    query's pose, summed over the correspondences (each ``T p_i``'s nearest target point within ``max_dist``), and
+    their count.
+
+    The perturbation is on the right, ``T Exp(d)`` with ``d = [v, w]`` in the query camera frame (the pose graph's
+    edge error): ``J_i = [R^T n_i, p_i x R^T n_i]``. Unlike a point-to-point information, whose translation block
+    is the count times the identity, its translation block ``sum n n^T`` is weak along a direction that few
+    surfaces face (a corridor, a wall and the floor): Zhang, Kaess and Singh, "On degeneracy of
+    optimization-based state estimation problems", ICRA 2016.
+
+    Args:
+        src: ``[N, 3]`` query points (query camera frame). tgt, normals: ``[M, 3]`` place points and their unit
+            normals (place camera frame). T: ``[4, 4]`` query camera -> place camera.
+    """
+    from scipy.spatial import cKDTree
+
+    if not len(src) or not len(tgt):
+        return np.zeros((6, 6)), 0
+    R = T[:3, :3]
+    d, j = cKDTree(tgt).query(src @ R.T + T[:3, 3], distance_upper_bound=max_dist)
+    ok = np.isfinite(d)
+    n = normals[j[ok]] @ R  # R^T n_i, as rows
+    J = np.hstack([n, np.cross(src[ok], n)])
+    return J.T @ J, int(ok.sum())
 
 
 def _cloud(points: np.ndarray, voxel: float):
@@ -92,11 +124,8 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
         T = np.asarray(res.transformation).copy()
     n = len(np.asarray(res.correspondence_set))
     fine = cfg.icp_voxels[-1]
-    info_o3d = np.asarray(reg.get_information_matrix_from_point_clouds(
-        _cloud(src, fine), _cloud(tgt, fine), 2.0 * fine, T))
-    # Open3D orders (rotation, translation); the pose graph wants translation first.
-    perm = [3, 4, 5, 0, 1, 2]
-    info = info_o3d[np.ix_(perm, perm)]
+    info, m = plane_information(np.asarray(s.points), np.asarray(t.points), np.asarray(t.normals), T, 2.0 * fine)
+    constraint = float(np.linalg.eigvalsh(info[:3, :3] / max(m, 1))[0]) if m else 0.0
     delta = invert_pose(np.asarray(init, np.float64)) @ T
     dt, dr = float(np.linalg.norm(delta[:3, 3])), float(rotation_angle_deg(delta[:3, :3]))
     reason = None
@@ -104,6 +133,9 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
         reason = "ICP found no correspondences"
     elif res.fitness < cfg.min_fitness:
         reason = f"ICP fitness {res.fitness:.3f} < {cfg.min_fitness}"
+    elif constraint < cfg.min_constraint:
+        reason = (f"ICP constraint {constraint:.3f} < {cfg.min_constraint}: the surfaces leave the alignment free to "
+                  "slide along one direction")
     elif res.inlier_rmse > cfg.max_rmse:
         reason = f"ICP RMSE {res.inlier_rmse:.4f} > {cfg.max_rmse}"
     elif np.linalg.norm(T[:3, 3]) > cfg.max_loop_m or float(rotation_angle_deg(T[:3, :3])) > cfg.max_loop_deg:
@@ -114,7 +146,13 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
     elif dt < cfg.min_correction_m and dr < cfg.min_correction_deg:
         reason = (f"ICP correction {dt:.3f} m / {dr:.2f} deg below {cfg.min_correction_m} m / "
                   f"{cfg.min_correction_deg} deg: already consistent")
-    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason, dt, dr, delta)
+    out = IcpResult(T, float(res.fitness), float(res.inlier_rmse), n, info, reason, dt, dr, delta, constraint)
+    if reason is None and cfg.min_correction_chi2 > 0:
+        chi2 = correction_chi2(out, cfg)
+        if chi2 < cfg.min_correction_chi2:
+            out.rejected = (f"ICP correction chi2 {chi2:.1f} < {cfg.min_correction_chi2}: within the edge's own "
+                            "uncertainty")
+    return out
 
 
 def _orthonormal(poses: np.ndarray) -> np.ndarray:
@@ -164,6 +202,49 @@ def close_loop(nodes: np.ndarray, loop: IcpResult, cfg: LoopConfig) -> LoopSolve
     t0 = time.perf_counter()
     # From the tracked estimate, not a chordal start: the chain is short and already consistent, and a linear
     # solve could not down-weight the one edge that may be wrong (the loop).
+    r = optimize(g, backend=backend, robust=cfg.robust, robust_scale=cfg.robust_scale,
+                 options=SolverOptions(initialization="none"))
+    return LoopSolve(r.c2w(), float(r.initial_cost), float(r.final_cost), time.perf_counter() - t0,
+                     int(r.iterations))
+
+
+@dataclass
+class LoopEdge:
+    """An accepted loop: keyframes ``place`` and ``query``, ``transform [4, 4]`` (``T_place^-1 T_query``),
+    ``information [6, 6]`` (:func:`loop_information`)."""
+
+    place: int
+    query: int
+    transform: np.ndarray
+    information: np.ndarray
+
+
+def close_trajectory(map_poses: np.ndarray, world: np.ndarray, loops: list[LoopEdge], cfg: LoopConfig) -> LoopSolve:
+    """Pose graph of the whole trajectory (``correct: trajectory``).
+
+    Args:
+        map_poses: ``[K, 4, 4]`` every keyframe's c2w in the map frame (tracking and BA's), whose consecutive
+            relative poses are the odometry edges (information as in :func:`close_loop`).
+        world: ``[K, 4, 4]`` their current world estimate (the start of the solve).
+        loops: every accepted loop edge so far (a robust loss on each).
+
+    Returns:
+        the keyframes' world poses ``[K, 4, 4]``; keyframe 0 is held fixed (it defines the world frame).
+    """
+    from ..ops.posegraph import PoseGraph, SolverOptions, optimize
+
+    m, w = _orthonormal(map_poses), _orthonormal(world)
+    n = len(m)
+    if n < 2 or not loops:
+        raise ValueError("close_trajectory: need two keyframes and a loop edge")
+    edges = [(i, i + 1) for i in range(n - 1)] + [(e.place, e.query) for e in loops]
+    meas = [invert_pose(m[i]) @ m[i + 1] for i in range(n - 1)] + [e.transform for e in loops]
+    odo = np.diag([1 / cfg.odom_sigma_t ** 2] * 3 + [1 / cfg.odom_sigma_r ** 2] * 3)
+    info = np.stack([odo] * (n - 1) + [e.information for e in loops])
+    kinds = ["odometry"] * (n - 1) + ["loop"] * len(loops)
+    g = PoseGraph.from_edges(w, edges, _orthonormal(np.stack(meas)), info, kinds, fixed=(0,))
+    backend = None if cfg.backend == "auto" else cfg.backend
+    t0 = time.perf_counter()
     r = optimize(g, backend=backend, robust=cfg.robust, robust_scale=cfg.robust_scale,
                  options=SolverOptions(initialization="none"))
     return LoopSolve(r.c2w(), float(r.initial_cost), float(r.final_cost), time.perf_counter() - t0,

@@ -53,6 +53,11 @@ class LoopConfig:
         icp_iters: ICP iterations per level.
         min_fitness: ICP acceptance: share of query points with a correspondence at the finest level.
         max_rmse: ICP acceptance: inlier RMSE (m) at the finest level.
+        min_constraint: ICP acceptance: the smallest eigenvalue of the mean ``n n^T`` over the finest level's
+            correspondences (place normals; ``slc2.loop.closer.plane_information``; at most 1/3). Below it the
+            registration can slide along a direction few surfaces face: on the multi-room scenario (seed 1) the
+            four accepted edges 25-69 cm off the ground truth had 0.007-0.047, the 50 accurate ones of seeds
+            0-1 0.028-0.41 (all of seed 0's >= 0.068).
         max_correction_m, max_correction_deg: ICP acceptance: how far the edge may move the query from its
             current estimate relative to the place frame.
         min_correction_m, min_correction_deg: an edge that moves the query less than both (its estimate is
@@ -63,6 +68,11 @@ class LoopConfig:
             ICP disagrees with the ground truth by 1-5 cm, as much as the tracking drift it would correct; at
             3 cm / 1.5 deg 22 loops were closed and ATE rose 4.00 -> 4.90 cm, at 5 cm / 2.5 deg 5 loops and
             4.08 cm (benchmarks/history/loop-closure.md, "Loop closure").
+        min_correction_chi2: an edge whose correction is smaller than this against its own uncertainty
+            (``closer.correction_chi2``; chi-square with 6 degrees of freedom if the edge's error alone made it:
+            16.8 at 99 %) is not closed (ORB-SLAM's and Kimera's consistency idea); 0 = off. Measured offline on
+            the runs of issue 27 (same edges, pose graph re-solved): at 16.8 no 7-Scenes loop passes (ATE 1.000x
+            without, against 1.023x), the multi-room scenario keeps 18 of 40 (0.709x against 0.637x).
         max_loop_m, max_loop_deg: ICP acceptance: the aligned query must lie within this distance and angle
             of the place frame (the loop definition of the SLC2-SLAM protocol, 1 m / 35 deg, applied to the
             *estimated* relative pose; farther pairs can overlap, but are not revisits).
@@ -75,6 +85,19 @@ class LoopConfig:
         ba_poses: let that bundle adjustment move the keyframe poses too (false: the map is refitted to the
             corrected poses, which the pose graph has just made consistent).
         cooldown: frames after an accepted loop during which no new loop is searched.
+        correct: what an accepted loop corrects. ``map`` (the paper's): the pose graph's poses replace the
+            keyframe poses and ``ba_iters`` BA iterations refit the map to them. ``trajectory``: the map and the
+            tracking stay in the frame the map was built in (the *map frame*; a run's tracking is then the same
+            with loops or without) and the loop corrects where that frame lies in the world, keyframe by
+            keyframe: a pose graph over every keyframe (odometry edges from the map-frame poses, every accepted
+            loop edge so far, keyframe 0 fixed) gives keyframe k its correction ``C_k`` (world = ``C_k`` map),
+            which its frames follow and the keyframes after it inherit; validation and ICP start from the
+            corrected poses. On the multi-room scenario the map carries the drift, and ``map`` corrections
+            were pulled back by tracking (ATE 1.12-2.3x the run without loops; issue 27).
+        refit_iters: with ``correct: trajectory``, once a loop was closed: the run's mesh comes from a map fitted
+            from scratch at the world poses (``refit_iters`` bundle-adjustment iterations over the keyframe ray
+            store, poses held; ``SLAM.refit``), so that it lies where the corrected trajectory does. 0: the mesh
+            is the online map's, in the map frame (``trajectory_map.txt``).
         hold_poses_frames: frames after an accepted loop during which the regular bundle adjustment keeps the
             keyframe poses fixed and refits only the map to them (the map still holds the surfaces where the
             drift put them, and moving the poses too pulls them back there); 0 = poses move again at once.
@@ -109,9 +132,11 @@ class LoopConfig:
     icp_iters: int = ranged(30, at_least(1))
     min_fitness: float = ranged(0.3, within("[0, 1]"))
     max_rmse: float = ranged(0.025, greater_than(0))
+    min_constraint: float = ranged(0.0, within("[0, 1]"))
     max_correction_m: float = ranged(0.5, greater_than(0))
     max_correction_deg: float = ranged(15.0, within("(0, 180]"))
     min_correction_m: float = ranged(0.05, at_least(0))
+    min_correction_chi2: float = ranged(0.0, at_least(0))
     max_loop_m: float = ranged(1.0, greater_than(0))
     max_loop_deg: float = ranged(35.0, within("(0, 180]"))
     min_correction_deg: float = ranged(2.5, at_least(0))
@@ -125,3 +150,5 @@ class LoopConfig:
     ba_poses: bool = False
     cooldown: int = ranged(15, at_least(0))
     hold_poses_frames: int = ranged(0, at_least(0))
+    correct: str = ranged("map", one_of("map", "trajectory"))
+    refit_iters: int = ranged(0, at_least(0))

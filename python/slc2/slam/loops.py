@@ -6,8 +6,11 @@ Per keyframe (after bundle adjustment, once it has joined the keyframe list):
 2. its place in the hierarchy (covisible / place frame, anchor) by overlap under the estimated poses;
 3. a query: descriptors of every place frame from the current map, top-k retrieval, validation, ICP (against
    the place frame's depth, or the place's keyframes fused into a TSDF: ``edge_target``), and
-   for the first candidate that passes all, the pose graph; the corrected keyframe poses are applied
-   (through the anchors) and ``ba_iters`` bundle-adjustment iterations follow;
+   for the first candidate that passes all, the pose graph. ``correct: map``: the corrected keyframe poses are
+   applied (through the anchors) and ``ba_iters`` bundle-adjustment iterations follow; ``correct:
+   trajectory``: a pose graph over every keyframe and every loop so far sets each keyframe's map-to-world
+   correction, and the map, its frame and the tracking are left as they were. Descriptors read the codes at
+   the map-frame poses; validation and ICP start from the world poses;
 4. a new place frame joins the database and the codebook is updated (warm start).
 
 Every hypothesis is logged (``loops.json``). Only estimated poses are used.
@@ -21,7 +24,9 @@ import numpy as np
 import torch
 
 from ..geometry.overlap import make_view
-from ..loop.closer import close_loop, correction_chi2, icp_edge, propagate
+from ..loop.closer import (
+    LoopEdge, close_loop, close_trajectory, correction_chi2, icp_edge, loop_information, propagate,
+)
 from ..loop.config import LoopConfig
 from ..loop.detector import (
     PlaceDatabase, query_descriptor, render_labels, sample_frame, shortlist_and_retrieve, transform, validate,
@@ -91,6 +96,7 @@ class LoopClosure:
         self.last_accept = -(10 ** 9)
         self.up: np.ndarray | None = None  # world "up" for the geometric labels: frame 0's camera -y
         self.azimuth0 = 0.0  # the first keyframe's wall direction (geometric labels' quadrants)
+        self.edges: list[LoopEdge] = []  # every accepted loop edge (the trajectory pose graph's)
 
     # ------------------------------------------------------------------ labels
     def _labels(self, slam, ft, pose: np.ndarray, source: str) -> np.ndarray:
@@ -136,24 +142,27 @@ class LoopClosure:
         cfg, K, timer = self.cfg, slam.view.K, slam.timer
         t0 = time.perf_counter()
         self.queries += 1
-        kfp = slam.kf_poses
+        kfp = slam.kf_poses  # map frame: where the codes (and SemNet's labels) are
+        wp = slam.world_kf_poses()  # validation and ICP: the poses under the loop corrections so far
         q_pose = kfp[kf]
-        q_world = transform(samples.points, q_pose.float())
-        q_labels = render_labels(slam.field, q_world) if source == "rendered" else samples.labels
+        q_map = transform(samples.points, q_pose.float())
+        q_labels = render_labels(slam.field, q_map) if source == "rendered" else samples.labels
+        q_world = transform(samples.points, wp[kf].float())
         qd = query_descriptor(slam.field, samples, q_pose, self.db.centres, cfg)
         travel = travelled(kfp)
         allowed = None
         if cfg.min_travel_m > 0:
             allowed = torch.tensor([float(travel[kf] - travel[k]) >= cfg.min_travel_m for k in self.db.kf])
         cands = shortlist_and_retrieve(slam.field, self.db, qd, kfp, frame, cfg, allowed)
-        poses = kfp.double().numpy()
+        poses = wp.double().numpy()
         q_depth = ft.depth.cpu().numpy()
         checked = []
         for p, dist in cands:
             pk = self.db.kf[p]
             sel = self.db.group == p
-            p_world = transform(self.db.points[sel], kfp[pk].float())
-            p_labels = self._place_labels(slam, p_world, self.db.labels[sel], source)
+            p_labels = self._place_labels(slam, transform(self.db.points[sel], kfp[pk].float()),
+                                          self.db.labels[sel], source)
+            p_world = transform(self.db.points[sel], wp[pk].float())
             v = validate(q_depth, slam.kf_depths[pk].numpy(), K, poses[kf], poses[pk], q_world, q_labels,
                          p_world, p_labels, cfg)
             checked.append((p, pk, dist, v))
@@ -180,7 +189,7 @@ class LoopClosure:
     def _close(self, slam, ft, kf: int, pk: int, rec: dict) -> dict | None:
         cfg, K, timer = self.cfg, slam.view.K, slam.timer
         t0 = time.perf_counter()
-        poses = slam.kf_poses.double().numpy()
+        poses = slam.world_kf_poses().double().numpy()
         eye = np.eye(4)
         src = make_view(ft.depth.cpu().numpy(), K, eye).points
         rel = np.linalg.inv(poses[pk]) @ poses[kf]
@@ -198,19 +207,28 @@ class LoopClosure:
         rec.update({"icp_fitness": icp.fitness, "icp_rmse": icp.rmse, "icp_correspondences": icp.correspondences,
                     "icp_correction_m": icp.correction_m, "icp_correction_deg": icp.correction_deg,
                     "icp_correction_chi2": correction_chi2(icp, cfg), "icp_transform": icp.transform.tolist(),
+                    "icp_constraint": icp.constraint,
                     "icp_ms": 1000.0 * t_icp})
         if icp.rejected:
             rec["rejected"] = icp.rejected
             return None
         t1 = time.perf_counter()
-        nodes = [c for c in self.hier.covisible if c >= pk and c != kf] + [kf]
-        solve = close_loop(poses[nodes], icp, cfg)
-        new = propagate(poses, np.asarray(self.hier.anchors), dict(zip(nodes, solve.poses)))
-        slam.kf_poses = torch.from_numpy(new).to(slam.kf_poses.dtype)
+        if cfg.correct == "trajectory":
+            self.edges.append(LoopEdge(int(pk), int(kf), icp.transform, loop_information(icp, cfg)))
+            mp = slam.kf_poses.double().numpy()
+            solve = close_trajectory(mp, poses, self.edges, cfg)
+            new = solve.poses
+            slam.kf_corr = torch.from_numpy(new @ np.linalg.inv(mp)).to(slam.kf_corr.dtype)
+            nodes = list(range(len(new)))
+        else:
+            nodes = [c for c in self.hier.covisible if c >= pk and c != kf] + [kf]
+            solve = close_loop(poses[nodes], icp, cfg)
+            new = propagate(poses, np.asarray(self.hier.anchors), dict(zip(nodes, solve.poses)))
+            slam.kf_poses = torch.from_numpy(new).to(slam.kf_poses.dtype)
         t_pgo = time.perf_counter() - t1
         timer.add("loop_pgo", t_pgo)
         t2 = time.perf_counter()
-        if cfg.ba_iters:
+        if cfg.ba_iters and cfg.correct == "map":  # a trajectory correction leaves the map as it was built
             poses_too = cfg.ba_poses and slam.cfg.mapping.optimize_poses
             slam.kf_poses, _ = slam._ba(ft, slam.kf_poses[kf].clone(), cfg.ba_iters, poses_too)
         t_ba = time.perf_counter() - t2
@@ -239,7 +257,9 @@ class LoopClosure:
     def state_dict(self) -> dict:
         return {"hier": self.hier.state_dict(), "db": self.db.state_dict(), "log": list(self.log),
                 "queries": self.queries, "detect_ms": list(self.detect_ms), "last_accept": self.last_accept,
-                "up": torch.as_tensor(self.up if self.up is not None else np.zeros(0)), "azimuth0": self.azimuth0}
+                "up": torch.as_tensor(self.up if self.up is not None else np.zeros(0)), "azimuth0": self.azimuth0,
+                "edges": [{"place": e.place, "query": e.query, "transform": torch.from_numpy(e.transform),
+                           "information": torch.from_numpy(e.information)} for e in self.edges]}
 
     def load_state_dict(self, s: dict) -> None:
         self.hier.load_state_dict(s["hier"])
@@ -248,3 +268,5 @@ class LoopClosure:
         self.detect_ms = list(s["detect_ms"])
         self.up = s["up"].numpy() if s["up"].numel() else None
         self.azimuth0 = float(s.get("azimuth0", 0.0))
+        self.edges = [LoopEdge(int(e["place"]), int(e["query"]), e["transform"].numpy(), e["information"].numpy())
+                      for e in s.get("edges", [])]

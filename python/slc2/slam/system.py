@@ -1,8 +1,10 @@
 """The SLAM loop (Co-SLAM's design): track every frame, store a keyframe every ``keyframe_every`` frames,
 bundle-adjust map and keyframe poses every ``map_every`` frames.
 
-Poses: keyframes hold world c2w poses; every other frame is stored relative to the last keyframe before it,
-so BA (and later loop corrections) that move a keyframe move its frames too.
+Poses: keyframes hold c2w poses in the map frame (the one tracking and BA work in); every other frame is stored
+relative to the last keyframe before it, so BA (and loop corrections) that move a keyframe move its frames too.
+With ``loop.correct: trajectory`` each keyframe also holds the correction ``C_k`` from the map frame to the world
+(identity until a loop is closed): the reported poses are ``C_k`` times the map-frame ones.
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ class SLAM:
         self.field: SceneField | None = None
         self.map_opt = None
         self.store = KeyframeStore(cfg.mapping.store_fraction, cfg.mapping.store_max_rays)
-        self.kf_poses = torch.empty(0, 4, 4)
+        self.kf_poses = torch.empty(0, 4, 4)  # map frame
+        self.kf_corr = torch.empty(0, 4, 4)  # C_k: map frame -> world of each keyframe (loop.correct: trajectory)
         self.kf_frames: list[int] = []
         self.kf_depths: list[torch.Tensor] = []  # each keyframe's depth map (mesh culling, overlap tests)
         self.frame_kf: list[int] = []  # keyframe id each processed frame is anchored to
@@ -87,12 +90,24 @@ class SLAM:
         """World c2w ``[4, 4]`` of processed frame ``i``."""
         return self.kf_poses[self.frame_kf[i]] @ self.rel_poses[i]
 
+    def world_kf_poses(self) -> torch.Tensor:
+        """``[K, 4, 4]`` keyframe c2w in the world (the map-frame poses under their loop corrections)."""
+        return self.kf_corr @ self.kf_poses
+
     def poses(self) -> np.ndarray:
-        """``float64 [N, 4, 4]`` c2w of every processed frame (``mapping.frame_poses`` says how a frame between
-        two keyframes follows their BA and loop corrections)."""
+        """``float64 [N, 4, 4]`` world c2w of every processed frame, as reported (``mapping.frame_poses`` says how
+        a frame between two keyframes follows their BA and loop corrections)."""
+        return self._frame_poses(self.world_kf_poses())
+
+    def map_poses(self) -> np.ndarray:
+        """``float64 [N, 4, 4]`` c2w of every processed frame in the map frame (where the field holds what the
+        frame saw; the same as :meth:`poses` unless ``loop.correct: trajectory`` closed a loop)."""
+        return self._frame_poses(self.kf_poses)
+
+    def _frame_poses(self, kf_poses: torch.Tensor) -> np.ndarray:
         if not self.rel_poses:
             return np.zeros((0, 4, 4))
-        kf = self.kf_poses[torch.as_tensor(self.frame_kf)]
+        kf = kf_poses[torch.as_tensor(self.frame_kf)]
         anchored = (kf @ torch.stack(self.rel_poses)).double()
         if self.cfg.mapping.frame_poses == "interpolate" and len(self.tracked) == len(self.rel_poses):
             anchored = self._interpolated(anchored)
@@ -245,6 +260,9 @@ class SLAM:
         self.store.add(ft, len(self.kf_frames), self.gen)
         self.kf_depths.append(ft.depth.cpu())
         self.kf_poses = torch.cat([self.kf_poses, pose[None].float()])
+        # A new keyframe lies where the last correction put the map frame.
+        corr = self.kf_corr[-1:] if len(self.kf_corr) else torch.eye(4)[None]
+        self.kf_corr = torch.cat([self.kf_corr, corr.float()])
         self.kf_frames.append(i)
         self.frame_kf.append(len(self.kf_frames) - 1)
         self.rel_poses.append(torch.eye(4))
@@ -256,7 +274,7 @@ class SLAM:
         i = len(self.frame_ids) - 1
         before = torch.linalg.inv(self.pose(i - 1)) @ self.pose(i) if i >= 1 else None
         closed = self.loops.on_keyframe(self, ft, len(self.kf_frames) - 1, d) is not None
-        if closed:
+        if closed and self.cfg.loop.correct == "map":  # a trajectory correction leaves the map frame as it was
             self.loop_velocity = before
             self.hold_poses_until = d + self.cfg.loop.hold_poses_frames
         return closed
@@ -277,6 +295,21 @@ class SLAM:
                 optimize_poses,
             )
 
+    def refit(self, iters: int, world: bool = True) -> SceneField:
+        """A new map fitted from scratch to the stored keyframe rays at the keyframes' world poses (``world``;
+        else at their map-frame poses), ``iters`` bundle-adjustment iterations with the poses held: the map
+        the loop-corrected trajectory implies, which the online map (in the map frame) is not once
+        ``loop.correct: trajectory`` has closed a loop. Deterministic in the run's seed; the run is unchanged."""
+        cfg = self.cfg
+        torch.manual_seed(self.seed * 1_000_003 + 999_983)
+        field = SceneField(self.field.cfg, np.asarray(self.field.bounds)).to(self.device)
+        opt = make_map_optimizer(field, cfg.mapping)
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + 999_979)
+        poses = self.world_kf_poses() if world else self.kf_poses
+        bundle_adjust(field, opt, self.store, poses, self.K, None, None, int(iters), cfg.mapping, cfg.sampling,
+                      cfg.loss, cfg.sharpness, cfg.truncation, gen, self.seed * 1_000_003 + 999_961, False)
+        return field
+
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         """Everything needed to continue bit for bit (tensors and plain Python only: ``weights_only`` loads)."""
@@ -291,6 +324,7 @@ class SLAM:
             "map_opt": self.map_opt.state_dict(),
             "store": self.store.state_dict(),
             "kf_poses": self.kf_poses,
+            "kf_corr": self.kf_corr,
             "kf_frames": list(self.kf_frames),
             "kf_depths": torch.stack(self.kf_depths) if self.kf_depths else torch.empty(0),
             "frame_kf": list(self.frame_kf),
@@ -313,6 +347,8 @@ class SLAM:
         self.map_opt.load_state_dict(s["map_opt"])
         self.store.load_state_dict(s["store"])
         self.kf_poses = s["kf_poses"]
+        corr = s.get("kf_corr")  # absent from checkpoints before loop.correct: no corrections
+        self.kf_corr = corr if corr is not None else torch.eye(4).expand(len(self.kf_poses), 4, 4).clone()
         self.kf_frames = list(s["kf_frames"])
         self.kf_depths = list(s["kf_depths"].unbind(0)) if len(s["kf_frames"]) else []
         self.frame_kf = list(s["frame_kf"])

@@ -38,5 +38,10 @@ mapping: {first_iters: 150, iters: 2, map_every: 1, keyframe_every: 5, rays: 102
 bounds: {source: auto, margin: 10.0, dataset_margin: 0.5}
 mesh: {voxel_size: 0.02}
 # Loop closure (slc2/loop/config.py documents every key; unlisted keys take its defaults).
+# The loops correct the trajectory, not the map (correct: trajectory): on the multi-room scenario the map
+# carries the drift and moved poses were pulled back to it (ATE 1.12-2.3x without loops; issue 27). Accepted
+# loops must be 30 degrees apart at most by the estimate (5 below the ground-truth criterion: a 35.0-degree pair
+# was accepted at 35), and an ICP that can slide along a direction (min_constraint) is not an edge.
 loop: {enabled: true, tau_covis: 0.45, tau_place: 0.3, semantics_source: auto, samples: 1024, codebook_size: 64,
-       kmeans_iters: 10, top_k: 3, exclude_recent: 30, min_overlap: 0.2, min_semantic: 0.6, ba_iters: 10}
+       kmeans_iters: 10, top_k: 3, exclude_recent: 30, min_overlap: 0.2, min_semantic: 0.6, ba_iters: 10,
+       correct: trajectory, max_loop_deg: 30.0, min_constraint: 0.06, refit_iters: 1000}
