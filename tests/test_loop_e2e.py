@@ -43,11 +43,12 @@ def loopseq(tmp_path_factory):
 
 
 def _cfg(tmp_path, extra=None, name="c.yaml"):
-    # These tests need 90 frames that drift enough for a loop to pay off: the tracking of before the outlier cut
-    # and the 10 m bounds margin (issue 27), which on this short sequence hold the drift under the 5 cm gate.
+    # These tests need 90 frames that drift enough for a loop to pay off: the tracking of before the outlier cut,
+    # the 10 m bounds margin and the odometry guess (issue 27), which on this short sequence hold the drift under
+    # the 5 cm gate (with the odometry guess the trajectory run's ATE is 2.11 cm without loops, 2.30 with).
     # The ICP gates of before the cpu preset's 30 deg and slide check too: at 80x60 the box-like rooms' clouds are
     # too sparse for the constraint measure of 320x240 (these tests are about closing, not about the gates).
-    data = {**FAST, "tracking": {**FAST["tracking"], "outlier_factor": 0.0}, "bounds": {"margin": 2.5},
+    data = {**FAST, "tracking": {**FAST["tracking"], "outlier_factor": 0.0, "init": "velocity"}, "bounds": {"margin": 2.5},
             "loop": {"exclude_recent": 30, "min_constraint": 0.0, "max_loop_deg": 35.0, **(extra or {})}}
     path = tmp_path / name
     path.write_text(yaml.safe_dump(data))

@@ -84,14 +84,20 @@ def _zero_depth(scene, frame: int) -> None:
     cv2.imwrite(str(p), np.zeros_like(d))
 
 
-def test_ctrl_c_saves_the_frame_reached_and_resume_is_bit_exact(seq, rules, cli, tmp_path, monkeypatch):
-    ref = tmp_path / "ref"
-    code, err = cli("run", seq, "--frames", "0:10", "--out", ref, "--config", rules, *QUIET)
+def _whole_and_cut(seq, config, cli, tmp_path, monkeypatch):
+    """Frames 0:10 run whole (``ref``) and again stopped by Ctrl-C after frame 5 (``cut``): both folders and
+    the stopped run's stderr."""
+    ref, out = tmp_path / "ref", tmp_path / "cut"
+    code, err = cli("run", seq, "--frames", "0:10", "--out", ref, "--config", config, *QUIET)
     assert code == 0, err
-    out = tmp_path / "cut"
     _signal_at(monkeypatch, 6, signal.SIGINT)
-    code, err = cli("run", seq, "--frames", "0:10", "--out", out, "--config", rules, *QUIET)
-    assert code == 130
+    code, err = cli("run", seq, "--frames", "0:10", "--out", out, "--config", config, *QUIET)
+    assert code == 130, err
+    return ref, out, err
+
+
+def test_ctrl_c_saves_the_frame_reached_and_resume_is_bit_exact(seq, rules, cli, tmp_path, monkeypatch):
+    ref, out, err = _whole_and_cut(seq, rules, cli, tmp_path, monkeypatch)
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "stopped at frame 6 of 10" in lines[0]
     assert f"slc2 run --resume {out}" in lines[0]
@@ -112,6 +118,24 @@ def test_ctrl_c_saves_the_frame_reached_and_resume_is_bit_exact(seq, rules, cli,
     assert [c[-2:] for c in rep["commands"]] == [["--no-report", "--quiet"], ["--resume", str(out)]]
     # the original --no-mesh / --no-report choices hold for the resumed part
     assert not (out / "mesh.ply").exists() and not (out / "report.html").exists()
+
+
+def test_resume_with_odometry_init_is_bit_exact(seq, cli, tmp_path, monkeypatch):
+    """``tracking.init: odometry`` (the cpu preset's) starts each frame from the previous frame's images: a
+    resumed run reads that frame again, so it ends bit for bit like an uncut run; the init is not a no-op."""
+    odo = tmp_path / "odometry.yaml"
+    odo.write_text(yaml.safe_dump({**RULES, "tracking": {**RULES["tracking"], "init": "odometry"}}))
+    ref, out, _ = _whole_and_cut(seq, odo, cli, tmp_path, monkeypatch)
+    monkeypatch.undo()
+    code, err = cli("run", seq, "--resume", out)
+    assert code == 0, err
+    assert (out / "trajectory.txt").read_bytes() == (ref / "trajectory.txt").read_bytes()
+    vel = tmp_path / "velocity.yaml"
+    vel.write_text(yaml.safe_dump({**RULES, "tracking": {**RULES["tracking"], "init": "velocity"}}))
+    plain = tmp_path / "plain"
+    code, err = cli("run", seq, "--frames", "0:10", "--out", plain, "--config", vel, *QUIET)
+    assert code == 0, err
+    assert (plain / "trajectory.txt").read_bytes() != (ref / "trajectory.txt").read_bytes()  # it was used
 
 
 def test_sigterm_stops_at_a_frame_too(seq, rules, cli, tmp_path, monkeypatch):

@@ -78,3 +78,43 @@ def test_outlier_factor_is_validated_and_off_by_default():
     assert load_config("paper").tracking.outlier_factor == 0.0
     with pytest.raises(ConfigError, match="tracking.outlier_factor"):
         load_config("cpu", overrides={"tracking": {"outlier_factor": -1}})
+
+
+def test_odometry_init_recovers_the_motion_between_two_frames(tmp_path):
+    """``tracking.init: odometry``: dense RGB-D odometry between consecutive frames of a synthetic scene is
+    within millimetres of the ground-truth relative motion (read here, by the test); a frame without depth
+    gives None (the tracker then starts from the constant-velocity guess)."""
+    import numpy as np
+
+    from slc2.data.synth import SynthConfig, synthesize
+    from slc2.data import open_dataset
+    from slc2.geometry.se3 import rotation_angle_deg
+    from slc2.slam.frames import to_tensors
+    from slc2.slam.odometry import relative_motion
+
+    ds = open_dataset(synthesize(tmp_path / "seq", SynthConfig(seed=3, frames=6, width=160, height=120)))
+    gt = ds.poses()
+    a, b = to_tensors(ds[2]), to_tensors(ds[4])
+    T = relative_motion(a, b).double().numpy()
+    truth = np.linalg.inv(gt[2]) @ gt[4]
+    err = np.linalg.inv(truth) @ T
+    assert np.linalg.norm(truth[:3, 3]) > 0.01  # the camera moved
+    assert np.linalg.norm(err[:3, 3]) < 0.005 and rotation_angle_deg(err[:3, :3]) < 0.5
+    assert all(torch.equal(relative_motion(a, b), relative_motion(a, b)) for _ in range(3))  # reproducible
+    b.depth.zero_()
+    assert relative_motion(a, b) is None
+
+
+def test_odometry_pyramid_keeps_its_coarsest_level_at_least_40_pixels_wide():
+    from slc2.slam.odometry import PYRAMID_ITERS, pyramid_iters
+
+    assert pyramid_iters(320) == pyramid_iters(160) == PYRAMID_ITERS == (10, 5, 3)
+    assert pyramid_iters(159) == pyramid_iters(80) == (10, 5)
+    assert pyramid_iters(79) == pyramid_iters(8) == (10,)
+
+
+def test_tracking_init_is_validated_velocity_in_the_paper_preset():
+    assert load_config("paper").tracking.init == "velocity" and load_config("cpu").tracking.init == "odometry"
+    assert load_config("cpu", overrides={"tracking": {"init": "odometry"}}).tracking.init == "odometry"
+    with pytest.raises(ConfigError, match=r"tracking\.init"):
+        load_config("cpu", overrides={"tracking": {"init": "imu"}})

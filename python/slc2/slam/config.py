@@ -56,6 +56,9 @@ class TrackingConfig:
             this many times the batch's median error are left out of the frame's tracking (they see surfaces
             the map does not hold yet: the camera walking into a new room; NICE-SLAM, Zhu et al. 2022, uses
             10); 0 keeps every ray (Co-SLAM).
+        init: the pose each frame's descent starts from: ``velocity`` (the last frame-to-frame motion again,
+            Co-SLAM's) or ``odometry`` (dense RGB-D odometry from the previous frame's images to this one's,
+            :mod:`slc2.slam.odometry`, on one thread; where it fails, ``velocity``).
     """
 
     iters: int = ranged(10, at_least(0))
@@ -70,6 +73,7 @@ class TrackingConfig:
     converge_window: int = ranged(3, at_least(1))
     edge_fraction: float = ranged(0.0, within("[0, 1]"))
     outlier_factor: float = ranged(0.0, at_least(0))
+    init: str = ranged("velocity", one_of("velocity", "odometry"))
 
 
 @dataclass(frozen=True)

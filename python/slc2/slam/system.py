@@ -84,6 +84,7 @@ class SLAM:
         self.loops = LoopClosure(cfg.loop, seed) if cfg.loop.enabled else None  # slam/loops.py
         self.loop_velocity: torch.Tensor | None = None  # the last frame-to-frame motion before a loop correction
         self.hold_poses_until = -1  # BA keeps the keyframe poses fixed before this frame (after a loop)
+        self._odo_prev: tuple[int, FrameTensors] | None = None  # tracking.init odometry: the last frame read
 
     # ------------------------------------------------------------------ poses
     def pose(self, i: int) -> torch.Tensor:
@@ -218,7 +219,11 @@ class SLAM:
         else:
             t1 = time.perf_counter()
             prev = self.pose(i - 1)
-            if self.loop_velocity is not None:  # a loop just moved the last frames unequally: their motion before it
+            motion = self._odometry(ft) if cfg.tracking.init == "odometry" else None
+            if motion is not None:
+                init = prev @ motion
+                self.loop_velocity = None
+            elif self.loop_velocity is not None:  # a loop just moved the last frames unequally: their motion before it
                 init = prev @ self.loop_velocity
                 self.loop_velocity = None
             elif i >= 2:
@@ -254,6 +259,21 @@ class SLAM:
                 rec["loop"] = self._loop(ft, d)
         self.track_log.append(rec)
         return rec
+
+    def _odometry(self, ft: FrameTensors) -> torch.Tensor | None:
+        """``tracking.init: odometry``: the motion from the last processed frame to ``ft`` (None where the
+        odometry fails). The last frame's images are kept; after a resume they are read again from the dataset,
+        so a resumed run starts its next frame from the same guess as an uninterrupted one."""
+        from .odometry import relative_motion
+
+        last = self.frame_ids[-2]
+        if self._odo_prev is not None and self._odo_prev[0] == last:
+            prev = self._odo_prev[1]
+        else:
+            prev = to_tensors(self.view[last], self.device, far=self.cfg.sampling.far)
+        self._odo_prev = (self.frame_ids[-1], ft)
+        with record_function("slc2.odometry"):
+            return relative_motion(prev, ft)
 
     def _add_keyframe(self, ft: FrameTensors, pose: torch.Tensor, i: int) -> None:
         self.tracked.append(pose.detach().cpu().float().clone())

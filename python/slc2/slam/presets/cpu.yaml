@@ -21,8 +21,12 @@ loss: {rgb: 5.0, depth: 0.1, sdf: 1000.0, fs: 10.0, sem: 10.0, smooth: 1.0e-6}
 # tracking: they see what the map does not hold yet (the camera walking into a new room). With it and the 10 m
 # bounds margin below the cpu preset keeps track through the multi-room scenario (ATE 15.9 cm over 1821 frames,
 # against 4.9 m; its first 500 frames: 18.6 -> 13.8 cm with the dataset's bounds; issue 27, history/drift.md).
+# Each frame's descent starts from dense RGB-D odometry against the previous frame (it needs no map), not from
+# the last motion again: on the multi-room scenario seeds 1 and 2 lost track from the constant-velocity guess
+# (ATE 2.0 and 2.4 m without loops; seed 0 15.9 cm) and keep it from odometry (9.4 and 8.0 cm; issue 27,
+# history/drift.md).
 tracking: {iters: 15, extra_iters: 10, high_loss_factor: 1.5, rays: 256, border: 5, lr_rot: 3.0e-3, lr_trans: 3.0e-3,
-           converge_tol: 0.01, converge_window: 3, edge_fraction: 0.75, outlier_factor: 10.0}
+           converge_tol: 0.01, converge_window: 3, edge_fraction: 0.75, outlier_factor: 10.0, init: odometry}
 # A frame between two keyframes takes its share of both keyframes' later BA corrections instead of moving
 # rigidly with the one before it (the step onto each keyframe was twice the others): reported poses only,
 # 7-Scenes 3.61 -> 3.50 cm, synthetic 1.36 -> 1.14 cm on the same runs (issue 13).
