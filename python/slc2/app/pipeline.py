@@ -219,12 +219,15 @@ def _backends() -> dict:
     return {fam: b["default"] for fam, b in rep["backends"].items()}
 
 
+def corrected_trajectory(slam: SLAM) -> bool:
+    """``loop.correct: trajectory`` closed a loop: the world poses are no longer the map frame's."""
+    return slam.cfg.loop.correct == "trajectory" and slam.loops is not None and bool(slam.loops.edges)
+
+
 def mesh_source(slam: SLAM) -> str:
     """Where the run's mesh comes from: ``map`` (the online map, whose frame is the world unless
     ``loop.correct: trajectory`` closed a loop) or ``refit`` (``loop.refit_iters`` after such a loop)."""
-    lc = slam.cfg.loop
-    closed = slam.loops is not None and bool(slam.loops.edges)
-    return "refit" if lc.correct == "trajectory" and closed and lc.refit_iters > 0 else "map"
+    return "refit" if corrected_trajectory(slam) and slam.cfg.loop.refit_iters > 0 else "map"
 
 
 def run_mesh(slam: SLAM, field, kf_poses: np.ndarray, cfg: SLAMConfig):
@@ -555,7 +558,7 @@ def _finish(slam: SLAM, ds, opts: RunOptions, cfg: SLAMConfig, out: Path, meta: 
     _write_keyframes(out / "keyframes.txt", kf_ids, [ds.source_index(k) for k in kf_ids], all_stamps[kf_ids],
                      slam.world_kf_poses().double().numpy())
     map_path = out / "trajectory_map.txt"
-    if slam.cfg.loop.correct == "trajectory" and slam.loops is not None and slam.loops.edges:
+    if corrected_trajectory(slam):
         # The map frame's trajectory (tracking's; the mesh is in this frame): what the run is without its loops.
         write_tum(map_path, Trajectory(stamps, slam.map_poses(), source="map frame"))
     elif map_path.exists():

@@ -24,7 +24,8 @@ import numpy as np
 from ..geometry.se3 import invert_pose, rotation_angle_deg
 from .config import LoopConfig
 
-__all__ = ["IcpResult", "icp_edge", "close_loop", "close_trajectory", "LoopEdge", "propagate", "LoopSolve", "loop_information", "correction_chi2"]
+__all__ = ["IcpResult", "icp_edge", "close_loop", "close_trajectory", "LoopEdge", "propagate", "LoopSolve",
+           "loop_information", "odometry_information", "correction_chi2"]
 
 
 @dataclass
@@ -155,6 +156,12 @@ def icp_edge(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, cfg: LoopConfig
     return out
 
 
+def odometry_information(cfg: LoopConfig) -> np.ndarray:
+    """``[6, 6]`` information of an odometry edge (translation first): ``diag(1/odom_sigma_t^2 x3,
+    1/odom_sigma_r^2 x3)``."""
+    return np.diag([1 / cfg.odom_sigma_t ** 2] * 3 + [1 / cfg.odom_sigma_r ** 2] * 3)
+
+
 def _orthonormal(poses: np.ndarray) -> np.ndarray:
     """``[N, 4, 4]`` float64 with each rotation projected onto SO(3) (float32 poses drift off it by ~1e-5,
     beyond the pose graph's tolerance)."""
@@ -193,7 +200,7 @@ def close_loop(nodes: np.ndarray, loop: IcpResult, cfg: LoopConfig) -> LoopSolve
         raise ValueError("close_loop: need the place frame and the query")
     edges = [(i, i + 1) for i in range(n - 1)] + [(0, n - 1)]
     meas = [invert_pose(nodes[i]) @ nodes[i + 1] for i in range(n - 1)] + [loop.transform]
-    odo = np.diag([1 / cfg.odom_sigma_t ** 2] * 3 + [1 / cfg.odom_sigma_r ** 2] * 3)
+    odo = odometry_information(cfg)
     li = loop_information(loop, cfg)
     info = np.stack([odo] * (n - 1) + [li])
     kinds = ["odometry"] * (n - 1) + ["loop"]
@@ -239,7 +246,7 @@ def close_trajectory(map_poses: np.ndarray, world: np.ndarray, loops: list[LoopE
         raise ValueError("close_trajectory: need two keyframes and a loop edge")
     edges = [(i, i + 1) for i in range(n - 1)] + [(e.place, e.query) for e in loops]
     meas = [invert_pose(m[i]) @ m[i + 1] for i in range(n - 1)] + [e.transform for e in loops]
-    odo = np.diag([1 / cfg.odom_sigma_t ** 2] * 3 + [1 / cfg.odom_sigma_r ** 2] * 3)
+    odo = odometry_information(cfg)
     info = np.stack([odo] * (n - 1) + [e.information for e in loops])
     kinds = ["odometry"] * (n - 1) + ["loop"] * len(loops)
     g = PoseGraph.from_edges(w, edges, _orthonormal(np.stack(meas)), info, kinds, fixed=(0,))

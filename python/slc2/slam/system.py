@@ -88,7 +88,7 @@ class SLAM:
 
     # ------------------------------------------------------------------ poses
     def pose(self, i: int) -> torch.Tensor:
-        """World c2w ``[4, 4]`` of processed frame ``i``."""
+        """Map-frame c2w ``[4, 4]`` of processed frame ``i`` (tracking's; :meth:`poses` gives the world's)."""
         return self.kf_poses[self.frame_kf[i]] @ self.rel_poses[i]
 
     def world_kf_poses(self) -> torch.Tensor:
