@@ -22,7 +22,13 @@ if("$ENV{SLC2_REQUIRE_CERES}" STREQUAL "1" AND SLC2_CERES STREQUAL "AUTO")
   set(SLC2_CERES "ON")
 endif()
 # Kernel families compiled into the module; developers build a subset to iterate on one part.
-set(SLC2_PARTS "hashgrid;raysample;posegraph" CACHE STRING "Kernel families to build")
+# Empty (the default) builds every part, so a build folder configured before a part existed gets it too; the
+# old default list is read as empty for the same reason.
+set(SLC2_ALL_PARTS "hashgrid;field;raysample;posegraph")
+set(SLC2_PARTS "" CACHE STRING "Kernel families to build (empty: all of ${SLC2_ALL_PARTS})")
+if(SLC2_PARTS STREQUAL "" OR SLC2_PARTS STREQUAL "hashgrid;raysample;posegraph")
+  set(SLC2_PARTS "${SLC2_ALL_PARTS}")
+endif()
 
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release)
@@ -91,8 +97,11 @@ if(SLC2_WITH_CUDA)
 endif()
 
 foreach(part IN LISTS SLC2_PARTS)
-  if(NOT part MATCHES "^(hashgrid|raysample|posegraph)$")
-    message(FATAL_ERROR "SLC2_PARTS: unknown part '${part}' (known: hashgrid, raysample, posegraph)")
+  if(NOT part MATCHES "^(hashgrid|field|raysample|posegraph)$")
+    message(FATAL_ERROR "SLC2_PARTS: unknown part '${part}' (known: hashgrid, field, raysample, posegraph)")
+  endif()
+  if(part STREQUAL "field" AND NOT "hashgrid" IN_LIST SLC2_PARTS)
+    message(FATAL_ERROR "SLC2_PARTS: the field part needs the hashgrid part (it calls its kernels)")
   endif()
   string(TOUPPER "${part}" PART)
   if(part STREQUAL "posegraph")
@@ -112,6 +121,15 @@ foreach(part IN LISTS SLC2_PARTS)
     endif()
   endif()
 endforeach()
+# The fused field's block kernels are compiled twice (csrc/field/field_block_*.cpp): for baseline x86-64 and for
+# AVX2 + FMA, chosen at run time; contraction into FMAs is allowed in the AVX2 build only (its twin is torch's
+# matmul, whose summation order differs anyway: the tests compare to float tolerance).
+if("field" IN_LIST SLC2_PARTS AND CMAKE_SYSTEM_PROCESSOR MATCHES "^(x86_64|AMD64|amd64)$")
+  set_source_files_properties(csrc/field/field_block_avx2.cpp PROPERTIES
+    COMPILE_OPTIONS "-mavx2;-mfma;-ffp-contract=fast" COMPILE_DEFINITIONS SLC2_FIELD_AVX2=1)
+  # 32-byte vectors in the baseline build are internal (never passed across the ABI): GCC's note is moot.
+  set_source_files_properties(csrc/field/field_block_base.cpp PROPERTIES COMPILE_OPTIONS "-Wno-psabi")
+endif()
 if(SLC2_WITH_CUDA)
   # An object library needs at least one source even when no part has CUDA code.
   target_sources(slc2_cuda PRIVATE csrc/bindings/cuda_probe.cu)

@@ -40,13 +40,15 @@ def _load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def run_one(name: str, dataset: Path, frames: str | None, out: Path, preset: str, extra: list[str]) -> dict:
+def run_one(name: str, dataset: Path, frames: str | None, out: Path, preset: str, extra: list[str],
+            env: dict | None = None) -> dict:
+    """One ``slc2 run`` in its own process (``env``: its environment, default this one's)."""
     cmd = [sys.executable, "-m", "slc2", "run", str(dataset), "--preset", preset, "--no-loop", "--out", str(out),
            "--overwrite", "--quiet", *extra]
     if frames:
         cmd += ["--frames", frames]
     load_before = _load()
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if r.returncode != 0:
         raise SystemExit(f"bench_slam: {name} failed:\n{r.stderr[-2000:]}")
     rep = json.loads((out / "run.json").read_text())

@@ -11,20 +11,6 @@ namespace {
 
 using hashgrid::Layout;
 
-Layout layout_from(const carray<float>& scale, const carray<uint32_t>& res, const carray<uint32_t>& offset,
-                   const carray<uint32_t>& size, int64_t n_entries, int n_features) {
-  const py::ssize_t L = scale.size();
-  check_shape(scale, "scale", {-1});
-  check_shape(res, "resolution", {L});
-  check_shape(offset, "offset", {L});
-  check_shape(size, "size", {L});
-  Layout lay;
-  const std::string err = hashgrid::make_layout(static_cast<int>(L), n_features, n_entries, scale.data(),
-                                                res.data(), offset.data(), size.data(), &lay);
-  if (!err.empty()) throw std::invalid_argument("hashgrid layout: " + err);
-  return lay;
-}
-
 py::ssize_t check_points(const carray<float>& x) {
   check_shape(x, "x", {-1, 3});
   return x.shape(0);
@@ -38,25 +24,26 @@ void check_threads(int n_threads) {
   if (n_threads < 1) throw std::invalid_argument("n_threads: expected >= 1, got " + std::to_string(n_threads));
 }
 
-// An output array, or None: borrowed without conversion, since a converted copy would silently drop the
-// result.
-template <typename T>
-T* borrow_mutable(const py::object& obj, const char* name, std::vector<py::ssize_t> shape, carray<T>* keep) {
-  if (obj.is_none()) return nullptr;
-  if (!carray<T>::check_(obj))
-    throw std::invalid_argument(std::string(name) + ": expected a C-contiguous " +
-                                (sizeof(T) == 1 ? "uint8" : "float32") + " array or None");
-  *keep = obj.cast<carray<T>>();
-  check_shape(*keep, name, shape);
-  return keep->mutable_data();
-}
-
 #ifdef SLC2_WITH_CUDA
 const float* cptr(std::uintptr_t p) { return reinterpret_cast<const float*>(p); }
 float* mptr(std::uintptr_t p) { return reinterpret_cast<float*>(p); }
 #endif
 
 }  // namespace
+
+Layout hashgrid_layout(const carray<float>& scale, const carray<uint32_t>& res, const carray<uint32_t>& offset,
+                       const carray<uint32_t>& size, int64_t n_entries, int n_features) {
+  const py::ssize_t L = scale.size();
+  check_shape(scale, "scale", {-1});
+  check_shape(res, "resolution", {L});
+  check_shape(offset, "offset", {L});
+  check_shape(size, "size", {L});
+  Layout lay;
+  const std::string err = hashgrid::make_layout(static_cast<int>(L), n_features, n_entries, scale.data(),
+                                                res.data(), offset.data(), size.data(), &lay);
+  if (!err.empty()) throw std::invalid_argument("hashgrid layout: " + err);
+  return lay;
+}
 
 void bind_hashgrid(py::module_& m) {
   m.def(
@@ -67,7 +54,7 @@ void bind_hashgrid(py::module_& m) {
         check_threads(n_threads);
         const py::ssize_t n = check_points(x);
         check_params(params, "params");
-        const Layout lay = layout_from(scale, res, offset, size, params.shape(0), static_cast<int>(params.shape(1)));
+        const Layout lay = hashgrid_layout(scale, res, offset, size, params.shape(0), static_cast<int>(params.shape(1)));
         check_shape(out, "out", {n, py::ssize_t(lay.n_levels) * lay.n_features});
         float* o = out.mutable_data();
         py::gil_scoped_release nogil;
@@ -87,7 +74,7 @@ void bind_hashgrid(py::module_& m) {
         check_threads(n_threads);
         const py::ssize_t n = check_points(x);
         check_params(params, "params");
-        const Layout lay = layout_from(scale, res, offset, size, params.shape(0), static_cast<int>(params.shape(1)));
+        const Layout lay = hashgrid_layout(scale, res, offset, size, params.shape(0), static_cast<int>(params.shape(1)));
         check_shape(grad_out, "grad_out", {n, py::ssize_t(lay.n_levels) * lay.n_features});
         carray<float> gp_arr, gx_arr;
         carray<uint8_t> mask_arr;
@@ -139,7 +126,7 @@ void bind_hashgrid(py::module_& m) {
          const carray<float>& scale, const carray<uint32_t>& res, const carray<uint32_t>& offset,
          const carray<uint32_t>& size, std::uintptr_t out, std::uintptr_t stream) {
         if (n < 0) throw std::invalid_argument("n must be >= 0");
-        const Layout lay = layout_from(scale, res, offset, size, n_entries, n_features);
+        const Layout lay = hashgrid_layout(scale, res, offset, size, n_entries, n_features);
         std::string err;
         {
           py::gil_scoped_release nogil;
@@ -160,7 +147,7 @@ void bind_hashgrid(py::module_& m) {
          const carray<uint32_t>& offset, const carray<uint32_t>& size, std::uintptr_t grad_params,
          std::uintptr_t grad_x, std::uintptr_t touched, std::uintptr_t stream) {
         if (n < 0) throw std::invalid_argument("n must be >= 0");
-        const Layout lay = layout_from(scale, res, offset, size, n_entries, n_features);
+        const Layout lay = hashgrid_layout(scale, res, offset, size, n_entries, n_features);
         std::string err;
         {
           py::gil_scoped_release nogil;

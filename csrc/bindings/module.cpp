@@ -19,7 +19,7 @@ std::string slc2_cuda_probe();
 #endif
 
 PYBIND11_MODULE(_native, m) {
-  m.doc() = "slc2 native kernels (hash grid, ray sampling, pose graph); see slc2._backend";
+  m.doc() = "slc2 native kernels (hash grid, fused field, ray sampling, pose graph); see slc2._backend";
 
   py::list parts;
 #ifdef SLC2_WITH_HASHGRID
@@ -29,6 +29,10 @@ PYBIND11_MODULE(_native, m) {
 #ifdef SLC2_WITH_RAYSAMPLE
   slc2::bind_raysample(m);
   parts.append("raysample");
+#endif
+#ifdef SLC2_WITH_FIELD
+  slc2::bind_field(m);
+  parts.append("field");
 #endif
 #ifdef SLC2_WITH_POSEGRAPH
   slc2::bind_posegraph(m);

@@ -86,6 +86,10 @@ SLC2_HD void trilinear_dt(const float s[8], const float t[3], float dt[3]) {
 // n_threads: the most OpenMP threads to use (the Python wrapper passes slc2._backend.num_threads(); >= 1).
 // out: [N, L*F], fully written.
 void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out, int n_threads);
+// forward_cpu plus jac [N, L*F, 3] = d out / d x (zero along an axis where x is outside [0, 1]): with it, dL/dx of
+// a frozen table is a per-point product (the fused field's tracking path) instead of a second sweep of the table.
+void forward_jacobian_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out, float* jac,
+                          int n_threads);
 // grad_params: [E, F] or nullptr, accumulated into (the caller zeroes it once; repeated calls add up, like
 // torch's .grad). grad_x: [N, 3] or nullptr, overwritten. touched: [E] bytes or nullptr; every row the
 // backward adds to is set to 1 (one writer per level, so no synchronisation), for the touched-row Adam.

@@ -136,6 +136,43 @@ void forward_level(const Layout& lay, int l, const float* __restrict__ x, int64_
   }
 }
 
+// forward_level that also writes d out / d x: jac[i][(l*F + f)*3 + d] (the clamp's zero where x_d is outside
+// [0, 1]), from the same corner values; the backward to x is then a [L*F] x [L*F, 3] product per point.
+template <int F>
+void forward_jacobian_level(const Layout& lay, int l, const float* __restrict__ x, int64_t n0, int64_t n1,
+                            const float* __restrict__ params, float* __restrict__ out, float* __restrict__ jac) {
+  const float* table = params + int64_t(lay.offset[l]) * F;
+  const float scale = lay.scale[l];
+  const uint32_t res = lay.res[l], size = lay.size[l];
+  const bool hashed = lay.hashed[l] != 0;
+  const int64_t stride = int64_t(lay.n_levels) * F;
+  for (int64_t i = n0; i < n1; ++i) {
+    const Cell cell = locate(x + 3 * i, scale);
+    uint32_t rows[8];
+    corner_rows(cell.g[0], cell.g[1], cell.g[2], res, size, hashed, rows);
+    float w[8];
+    corner_weights(cell.t, w);
+    float acc[F] = {};
+    float v[F][8];
+    SLC2_UNROLL
+    for (int c = 0; c < 8; ++c) {
+      const float* r = table + int64_t(rows[c]) * F;
+      for (int f = 0; f < F; ++f) {
+        acc[f] += w[c] * r[f];
+        v[f][c] = r[f];
+      }
+    }
+    float* o = out + i * stride + int64_t(l) * F;
+    float* jo = jac + (i * stride + int64_t(l) * F) * 3;
+    for (int f = 0; f < F; ++f) {
+      o[f] = acc[f];
+      float dt[3];
+      trilinear_dt(v[f], cell.t, dt);
+      for (int d = 0; d < 3; ++d) jo[f * 3 + d] = cell.inside[d] ? scale * dt[d] : 0.0f;
+    }
+  }
+}
+
 // One level over points [n0, n1): scatter into the level's gradient rows; add dL/dx into dx (may be null).
 template <int F>
 void backward_level(const Layout& lay, int l, const float* __restrict__ x, int64_t n0, int64_t n1,
@@ -228,6 +265,18 @@ void forward_impl(const Layout& lay, const float* x, int64_t n, const float* par
 }
 
 template <int F>
+void forward_jacobian_impl(const Layout& lay, const float* x, int64_t n, const float* params, float* out, float* jac,
+                           int budget) {
+  const int64_t n_chunks = (n + kChunk - 1) / kChunk;
+#pragma omp parallel num_threads(n_threads_for(n * lay.n_levels, budget))
+  for (int l = 0; l < lay.n_levels; ++l) {
+#pragma omp for schedule(dynamic) nowait
+    for (int64_t c = 0; c < n_chunks; ++c)
+      forward_jacobian_level<F>(lay, l, x, c * kChunk, std::min(n, (c + 1) * kChunk), params, out, jac);
+  }
+}
+
+template <int F>
 void backward_impl(const Layout& lay, const float* x, int64_t n, const float* params, const float* grad_out,
                    float* grad_params, float* grad_x, uint8_t* touched, int budget) {
   const int L = lay.n_levels;
@@ -269,6 +318,17 @@ void forward_cpu(const Layout& lay, const float* x, int64_t n, const float* para
     case 2: return forward_impl<2>(lay, x, n, params, out, n_threads);
     case 4: return forward_impl<4>(lay, x, n, params, out, n_threads);
     case 8: return forward_impl<8>(lay, x, n, params, out, n_threads);
+  }
+}
+
+void forward_jacobian_cpu(const Layout& lay, const float* x, int64_t n, const float* params, float* out, float* jac,
+                          int n_threads) {
+  if (n == 0) return;
+  switch (lay.n_features) {
+    case 1: return forward_jacobian_impl<1>(lay, x, n, params, out, jac, n_threads);
+    case 2: return forward_jacobian_impl<2>(lay, x, n, params, out, jac, n_threads);
+    case 4: return forward_jacobian_impl<4>(lay, x, n, params, out, jac, n_threads);
+    case 8: return forward_jacobian_impl<8>(lay, x, n, params, out, jac, n_threads);
   }
 }
 

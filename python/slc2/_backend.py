@@ -4,6 +4,9 @@ Families and their implementations:
 
 * ``hashgrid``, ``raysample``: ``torch`` (pure-torch twin, always there), ``cpu`` (native OpenMP kernel),
   ``cuda`` (native CUDA kernel; needs a CUDA build of the module *and* a CUDA device in torch).
+* ``field``: ``torch`` (SceneField's torch path: the hash-grid op plus torch MLPs), ``cpu`` (the fused native
+  field, csrc/field; CPU tensors only). ``SLC2_FIELD=torch|native`` picks one for the whole process (unset,
+  empty or ``auto``: the default); ``native`` without the kernel warns once and runs the twin.
 * ``posegraph``: ``torch`` (sparse Gauss-Newton/LM in torch), ``ceres`` (native Ceres core),
   ``pypose`` (PyPose's LM, the paper's optimiser; a reference for small graphs).
 
@@ -28,7 +31,7 @@ import warnings
 from dataclasses import dataclass, field
 from types import ModuleType
 
-FAMILIES = ("hashgrid", "raysample", "posegraph")
+FAMILIES = ("hashgrid", "field", "raysample", "posegraph")
 
 
 @dataclass(frozen=True)
@@ -160,13 +163,15 @@ def available(family: str) -> list[str]:
     impls = ["torch"]
     if has_native(family):
         impls.append("cpu")
-        if cuda_usable():
+        if family != "field" and cuda_usable():
             impls.append("cuda")
     return impls
 
 
 def default(family: str, device: str = "cpu") -> str:
     """The implementation used for ``family`` on tensors of ``device`` ("cpu", "cuda"; any other: torch)."""
+    if family == "field":
+        return field_backend(device)
     impls = available(family)
     if family == "posegraph":
         return "ceres" if "ceres" in impls else "torch"
@@ -175,6 +180,43 @@ def default(family: str, device: str = "cpu") -> str:
     if device.startswith("cuda"):
         return "cuda" if "cuda" in impls else "torch"
     return "cpu" if "cpu" in impls else "torch"
+
+
+_FIELD_VALUES = ("", "auto", "torch", "native")
+
+
+@functools.lru_cache(maxsize=None)
+def _field_native_missing_warning() -> None:
+    warnings.warn(
+        "slc2: SLC2_FIELD=native but the native module has no fused field "
+        f"({native().error or 'built without the field part'}); running the torch twin",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
+def field_choice() -> str:
+    """``SLC2_FIELD`` checked (``""``, ``"auto"``, ``"torch"`` or ``"native"``) without loading the native module."""
+    value = os.environ.get("SLC2_FIELD", "").strip().lower()
+    if value not in _FIELD_VALUES:
+        raise ValueError(f"SLC2_FIELD: unknown value {value!r} (allowed: torch, native, auto, or unset)")
+    return value
+
+
+def field_backend(device: str = "cpu") -> str:
+    """The scene field's implementation on tensors of ``device``: ``cpu`` (fused kernel) or ``torch``.
+
+    ``SLC2_FIELD`` (read at every call): ``torch`` forces the twin, ``native`` asks for the kernel (one warning
+    and the twin where it is missing), unset / ``auto`` the default (the kernel on CPU tensors where built).
+    """
+    value = field_choice()
+    if value == "torch" or device != "cpu":
+        return "torch"
+    if "cpu" in available("field"):
+        return "cpu"
+    if value == "native":
+        _field_native_missing_warning()
+    return "torch"
 
 
 def resolve(family: str, requested: str | None, device: str = "cpu") -> str:
@@ -193,6 +235,11 @@ def resolve(family: str, requested: str | None, device: str = "cpu") -> str:
 def _check_family(family: str) -> None:
     if family not in FAMILIES:
         raise ValueError(f"unknown kernel family {family!r} (known: {', '.join(FAMILIES)})")
+
+
+def _field_isa() -> str | None:
+    st = native()
+    return st.module.field_isa() if has_native("field") and hasattr(st.module, "field_isa") else None
 
 
 def report() -> dict:
@@ -221,4 +268,6 @@ def report() -> dict:
         "threads": num_threads(),
         "threads_source": "SLC2_NUM_THREADS" if os.environ.get("SLC2_NUM_THREADS", "").strip() else "torch",
         "backends": {f: {"available": available(f), "default": default(f, dev)} for f in FAMILIES},
+        "field": {"backend": field_backend("cpu"), "isa": _field_isa(),
+                  "source": "SLC2_FIELD" if os.environ.get("SLC2_FIELD", "").strip() else "default"},
     }

@@ -40,4 +40,8 @@ def run(args) -> int:
         print(f"native module: not loaded ({nat['error']}); pure-torch fallbacks in use")
     for fam, b in rep["backends"].items():
         print(f"{fam:10s} default {b['default']:7s} available: {', '.join(b['available'])}")
+    fld = rep["field"]
+    how = "the fused native op" if fld["backend"] == "cpu" else "the torch twin"
+    isa = f", {fld['isa']} block kernels" if fld["isa"] and fld["backend"] == "cpu" else ""
+    print(f"scene field on CPU: {how}{isa} (from {fld['source']}; SLC2_FIELD=torch|native)")
     return 0

@@ -121,9 +121,12 @@ def run(args) -> int:
         args.threads = cores
     from ..app.pipeline import RunError, check_seed
 
+    from .. import _backend
+
     try:
         check_seed(args.seed)  # before the dataset is opened or --out made
-    except RunError as exc:
+        _backend.field_choice()  # a bad SLC2_FIELD, named (without loading the native module yet)
+    except (RunError, ValueError) as exc:
         raise CLIError(str(exc)) from None
     if not Path(args.dataset).exists():
         raise CLIError(f"{args.dataset}: dataset folder not found")

@@ -6,6 +6,8 @@
     SemNet([oneblob(u), feature])   -> class logits           (only when the dataset has labels)
 
 The hash grid (``slc2.ops.hashgrid``) holds the map's shared latent codes, which loop closure reads back.
+:meth:`SceneField.forward` runs all of it as one native op on CPU tensors (``slc2.ops.field``, the fused field)
+and the torch code below is its twin (``SLC2_FIELD=torch`` selects it for a whole run).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from torch import nn
 from torch.profiler import record_function
 
 from .._checks import at_least, greater_than, one_of, ranged, within
+from .. import _backend
+from ..ops.field import field_arch, fused_field, pack_weights
 from ..ops.hashgrid import HashGrid, HashGridConfig
 
 __all__ = ["FieldConfig", "SceneField", "oneblob", "grid_config_for"]
@@ -131,17 +135,36 @@ class SceneField(nn.Module):
             h = self.geo(code)
         return h[:, 0], h[:, 1:], blob
 
-    def forward(self, x: torch.Tensor, semantics: bool = True) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, semantics: bool = True, backend: str | None = None) -> dict[str, torch.Tensor]:
         """All heads at world points ``x`` ``[N, 3]``.
+
+        Args:
+            backend: ``"cpu"`` (the fused native op), ``"torch"`` (the twin) or None for
+                :func:`slc2._backend.field_backend` (the fused op on float32 CPU tensors where it is built).
 
         Returns:
             ``{"sdf": [N], "rgb": [N, 3]}`` plus ``"logits": [N, C]`` when SemNet is on and ``semantics``.
         """
+        semantics = semantics and self.sem is not None
+        impl = backend if backend is not None else _backend.field_backend(x.device.type)
+        if impl == "cpu" and x.dtype == torch.float32 and self.grid.backend in (None, "cpu"):
+            with record_function("slc2/field"):
+                c = self.cfg
+                arch = field_arch(self.grid.n_output_dims, c.oneblob_bins, c.geo_feature, c.hidden, c.geo_layers,
+                                  c.color_layers, c.sem_layers, c.n_classes)
+                sdf, rgb, logits = fused_field(self.normalise(x), self.grid, pack_weights([self.geo, self.color,
+                                               self.sem]), arch, semantics)
+            out = {"sdf": sdf, "rgb": rgb}
+            if logits is not None:
+                out["logits"] = logits
+            return out
+        if impl not in ("cpu", "torch"):
+            raise ValueError(f"backend: expected 'cpu', 'torch' or None, got {backend!r}")
         sdf, feat, blob = self.geometry(x)
         with record_function("slc2/mlp"):
             head_in = torch.cat([blob, feat], dim=-1)
             out = {"sdf": sdf, "rgb": torch.sigmoid(self.color(head_in))}
-            if semantics and self.sem is not None:
+            if semantics:
                 out["logits"] = self.sem(head_in)
         return out
 
