@@ -164,7 +164,11 @@ def test_torch_library_registration():
     from slc2.ops.field import field_arch, pack_weights
     from slc2.ops.hashgrid import _Levels
 
-    field = _field(ARCHS["semantic"])
+    for name in ("semantic", "odd"):
+        _opcheck(_field(ARCHS[name]), field_arch, pack_weights, _Levels)
+
+
+def _opcheck(field, field_arch, pack_weights, _Levels):
     c = field.cfg
     arch = field_arch(field.grid.n_output_dims, c.oneblob_bins, c.geo_feature, c.hidden, c.geo_layers,
                       c.color_layers, c.sem_layers, c.n_classes)
@@ -172,9 +176,10 @@ def test_torch_library_registration():
     u = field.normalise(_points(40, seed=2)).detach().requires_grad_(True)
     weights = pack_weights([field.geo, field.color, field.sem]).detach().requires_grad_(True)
     layout = [list(lv.scale), list(lv.resolution), list(lv.offset), list(lv.size)]
-    for want_jac in (False, True):
+    for want_jac, keep_acts in ((False, False), (False, True), (True, True)):
         table = field.grid.params.detach().clone().requires_grad_(not want_jac)
-        torch.library.opcheck(torch.ops.slc2.field.default, (u, table, weights, *layout, arch, True, want_jac))
+        torch.library.opcheck(torch.ops.slc2.field.default,
+                              (u, table, weights, *layout, arch, True, want_jac, keep_acts))
 
 
 @needs_field

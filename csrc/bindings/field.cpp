@@ -37,7 +37,7 @@ void bind_field(py::module_& m) {
       [](const carray<float>& u, const carray<float>& table, const carray<float>& scale, const carray<uint32_t>& res,
          const carray<uint32_t>& offset, const carray<uint32_t>& size, const carray<float>& weights,
          const std::vector<int>& arch_sizes, carray<float> code, carray<float> sdf, carray<float> rgb,
-         py::object logits, py::object jac, int n_threads) {
+         py::object logits, py::object jac, py::object acts, int n_threads) {
         if (n_threads < 1) throw std::invalid_argument("n_threads: expected >= 1");
         check_shape(u, "u", {-1, 3});
         const py::ssize_t n = u.shape(0);
@@ -54,21 +54,26 @@ void bind_field(py::module_& m) {
         if (lg != nullptr && !arch.has_sem) throw std::invalid_argument("logits: the field has no SemNet");
         carray<float> j_arr;
         float* jc = borrow_mutable(jac, "jac", {n, arch.lf, 3}, &j_arr);
+        carray<float> a_arr;
+        const py::ssize_t n_blocks = (n + field::kBlock - 1) / field::kBlock;
+        float* ac = borrow_mutable(acts, "acts", {n_blocks, py::ssize_t(field::act_floats(arch))}, &a_arr);
         float *c = code.mutable_data(), *s = sdf.mutable_data(), *r = rgb.mutable_data();
         py::gil_scoped_release nogil;
-        field::forward_cpu(lay, arch, u.data(), n, table.data(), weights.data(), c, s, r, lg, jc, n_threads);
+        field::forward_cpu(lay, arch, u.data(), n, table.data(), weights.data(), c, s, r, lg, jc, ac, n_threads);
       },
       py::arg("u"), py::arg("table"), py::arg("scale"), py::arg("resolution"), py::arg("offset"), py::arg("size"),
       py::arg("weights"), py::arg("arch"), py::arg("code").noconvert(), py::arg("sdf").noconvert(),
-      py::arg("rgb").noconvert(), py::arg("logits"), py::arg("jac"), py::arg("n_threads"),
+      py::arg("rgb").noconvert(), py::arg("logits"), py::arg("jac"), py::arg("acts"), py::arg("n_threads"),
       "Fused field forward on the CPU (csrc/field/field.h): writes code [N, L*F], sdf [N], rgb [N, 3] and, "
-      "unless None, logits [N, C] and jac [N, L*F, 3] (d code / d u).");
+      "unless None, logits [N, C], jac [N, L*F, 3] (d code / d u) and acts [blocks, act floats] (the "
+      "activations, for the backward).");
 
   m.def(
       "field_backward",
       [](const carray<float>& u, const carray<float>& table, const carray<float>& scale, const carray<uint32_t>& res,
          const carray<uint32_t>& offset, const carray<uint32_t>& size, const carray<float>& weights,
-         const std::vector<int>& arch_sizes, const carray<float>& code, py::object jac, py::object grad_sdf,
+         const std::vector<int>& arch_sizes, const carray<float>& code, py::object jac, py::object acts,
+         py::object grad_sdf,
          py::object grad_rgb,
          py::object grad_logits, py::object grad_weights, py::object grad_table, py::object touched,
          py::object grad_u, int n_threads) {
@@ -85,6 +90,9 @@ void bind_field(py::module_& m) {
         carray<float> j_arr, gs_arr, gr_arr, gl_arr, gw_arr, gt_arr, gu_arr;
         carray<uint8_t> t_arr;
         const float* jc = borrow_const(jac, "jac", {n, arch.lf, 3}, &j_arr);
+        carray<float> a_arr;
+        const py::ssize_t n_blocks = (n + field::kBlock - 1) / field::kBlock;
+        const float* ac = borrow_const(acts, "acts", {n_blocks, py::ssize_t(field::act_floats(arch))}, &a_arr);
         const float* gs = borrow_const(grad_sdf, "grad_sdf", {n}, &gs_arr);
         const float* gr = borrow_const(grad_rgb, "grad_rgb", {n, 3}, &gr_arr);
         const float* gl = borrow_const(grad_logits, "grad_logits", {n, C}, &gl_arr);
@@ -93,17 +101,28 @@ void bind_field(py::module_& m) {
         uint8_t* tc = borrow_mutable(touched, "touched", {table.shape(0)}, &t_arr);
         float* gu = borrow_mutable(grad_u, "grad_u", {n, 3}, &gu_arr);
         py::gil_scoped_release nogil;
-        field::backward_cpu(lay, arch, u.data(), n, table.data(), weights.data(), code.data(), jc, gs, gr, gl, gw, gt,
+        field::backward_cpu(lay, arch, u.data(), n, table.data(), weights.data(), code.data(), jc, ac, gs, gr, gl, gw,
+                            gt,
                             tc,
                             gu, n_threads);
       },
       py::arg("u"), py::arg("table"), py::arg("scale"), py::arg("resolution"), py::arg("offset"), py::arg("size"),
-      py::arg("weights"), py::arg("arch"), py::arg("code"), py::arg("jac"), py::arg("grad_sdf"), py::arg("grad_rgb"),
+      py::arg("weights"), py::arg("arch"), py::arg("code"), py::arg("jac"), py::arg("acts"), py::arg("grad_sdf"), py::arg("grad_rgb"),
       py::arg("grad_logits"), py::arg("grad_weights"), py::arg("grad_table"), py::arg("touched"), py::arg("grad_u"),
       py::arg("n_threads"),
       "Fused field backward on the CPU: grad_weights [W] and grad_u [N, 3] overwritten, grad_table [E, F] added "
       "into (rows marked in touched [E] uint8); any output may be None; jac: the forward's (or None).");
 
+  m.def(
+      "field_sizes",
+      [](const std::vector<int>& a) {
+        if (a.size() != 8) throw std::invalid_argument("arch: expected 8 sizes");
+        field::Arch arch;
+        const std::string err = field::make_arch(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], &arch);
+        if (!err.empty()) throw std::invalid_argument("field arch: " + err);
+        return py::make_tuple(arch.n_weights, field::act_floats(arch), field::kBlock);
+      },
+      py::arg("arch"), "(weights, activation floats per block, points per block) of an architecture.");
   m.def("field_isa", []() { return std::string(field::isa_in_use()); },
         "The instruction set of the fused field's block kernels in use (avx2+fma or baseline).");
 }

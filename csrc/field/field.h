@@ -73,16 +73,19 @@ std::string make_arch(int lf, int bins, int feature, int hidden, int geo_layers,
 
 // Forward. weights: [n_weights]; code: [N, lf] written (kept for the backward); sdf [N], rgb [N, 3] written;
 // logits [N, C] written when not nullptr (needs arch.has_sem); jac [N, lf, 3] (d code / d u) written when not
-// nullptr (hashgrid::forward_jacobian_cpu), for a backward that needs dL/du but no table gradient.
+// nullptr (hashgrid::forward_jacobian_cpu), for a backward that needs dL/du but no table gradient; acts
+// [ceil(N / kBlock), act_floats] written when not nullptr: every block's activations, so that the backward
+// need not recompute them (the memory the torch twin's autograd keeps too).
 void forward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, int64_t n, const float* table,
-                 const float* weights, float* code, float* sdf, float* rgb, float* logits, float* jac, int n_threads);
+                 const float* weights, float* code, float* sdf, float* rgb, float* logits, float* jac, float* acts,
+                 int n_threads);
 
 // Backward from dL/dsdf [N], dL/drgb [N, 3] and dL/dlogits [N, C] (either of the last two may be nullptr: zero).
 // grad_weights [n_weights] or nullptr: overwritten. grad_table [E, F] or nullptr: added into, rows marked in
 // touched [E] (or nullptr). grad_u [N, 3] or nullptr: overwritten. jac: the forward's, or nullptr; with it and no
 // grad_table, the hash part of dL/du is sum_k dL/dcode_k jac_k (per point, codes in order) instead of the table sweep.
 void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, int64_t n, const float* table,
-                  const float* weights, const float* code, const float* jac, const float* grad_sdf,
+                  const float* weights, const float* code, const float* jac, const float* acts, const float* grad_sdf,
                   const float* grad_rgb,
                   const float* grad_logits, float* grad_weights, float* grad_table, uint8_t* touched, float* grad_u,
                   int n_threads);
@@ -90,15 +93,18 @@ void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u,
 // The per-block kernels, built once per instruction set (field_block.inc).
 struct BlockKernels {
   // prepared: prepare()'s buffer; grad_pad: a padded gradient partial (Net::gw, gb) added into, or nullptr.
+  // acts: the block's act_floats activations, written by the forward (kept for the backward) or nullptr; the
+  // backward reads them, or recomputes them where nullptr.
   void (*forward)(const Arch&, const float* u, const float* code, int n, const float* prepared, float* scratch,
-                  float* sdf, float* rgb, float* logits);
-  void (*backward)(const Arch&, const float* u, const float* code, int n, const float* prepared,
+                  float* acts, float* sdf, float* rgb, float* logits);
+  void (*backward)(const Arch&, const float* u, const float* code, int n, const float* prepared, const float* acts,
                    const float* grad_sdf, const float* grad_rgb, const float* grad_logits, float* scratch,
                    float* grad_pad, float* grad_code, float* grad_u);
   const char* isa;
 };
-// Floats of scratch one block needs.
+// Floats of scratch one block needs, and of the part of it that holds the activations.
 int64_t scratch_floats(const Arch& arch);
+int64_t act_floats(const Arch& arch);
 const BlockKernels& kernels_baseline();
 const BlockKernels* kernels_avx2();  // nullptr when not built
 const BlockKernels& kernels();       // the best this CPU runs

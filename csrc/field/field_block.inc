@@ -164,7 +164,8 @@ inline void net_backward(const Net& net, const float* prep, int n, const Acts& a
   }
 }
 
-// Scratch of one block, carved from one buffer (scratch_floats floats).
+// One block's buffers: the activations (act_floats floats, kept by a forward that saves them for its backward)
+// and the gradient scratch (the rest of scratch_floats).
 struct Block {
   float* blob;  // [n][3 bins]
   float* z;     // [n][3 bins]
@@ -175,8 +176,13 @@ struct Block {
   float* dgeo;   // [n][pad8(geo input width)]
 };
 
-inline Block carve(const Arch& arch, float* s) {
+inline Block carve(const Arch& arch, float* s, float* acts = nullptr) {
   Block b;
+  float* grad_part = nullptr;
+  if (acts != nullptr) {  // activations elsewhere: the gradient scratch starts the buffer
+    grad_part = s;
+    s = acts;
+  }
   auto take = [&](int width) {
     float* p = s;
     s += int64_t(kBlock) * pad8(width);
@@ -195,6 +201,7 @@ inline Block carve(const Arch& arch, float* s) {
       mw = std::max(mw, std::max(net->in[j], net->out[j]));
     }
   }
+  if (grad_part != nullptr) s = grad_part;
   b.dy = take(mw);
   b.tmp = take(mw);
   b.dhead = take(arch.color.in[0]);
@@ -232,9 +239,14 @@ inline void block_run(const Arch& arch, const float* u, const float* code, int n
 }
 
 void block_forward(const Arch& arch, const float* u, const float* code, int n, const float* prep, float* scratch,
-                   float* sdf, float* rgb, float* logits) {
-  Block b = carve(arch, scratch);
+                   float* acts, float* sdf, float* rgb, float* logits) {
+  Block b = carve(arch, scratch, acts);
   block_run(arch, u, code, n, prep, b, false, logits != nullptr);
+  if (acts != nullptr) {  // kept activations are defined everywhere: blob and z rows are unpadded, zero their tail
+    const int64_t used = int64_t(n) * 3 * arch.bins, room = int64_t(kBlock) * pad8(3 * arch.bins);
+    std::memset(b.blob + used, 0, sizeof(float) * size_t(room - used));
+    std::memset(b.z + used, 0, sizeof(float) * size_t(room - used));
+  }
   const int go8 = pad8(1 + arch.feature), co8 = pad8(3);
   const float* g = b.geo.act[arch.geo.n_layers];
   const float* c = b.color.act[arch.color.n_layers];
@@ -251,11 +263,12 @@ void block_forward(const Arch& arch, const float* u, const float* code, int n, c
 }
 
 void block_backward(const Arch& arch, const float* u, const float* code, int n, const float* prep,
-                    const float* grad_sdf, const float* grad_rgb, const float* grad_logits, float* scratch,
-                    float* g, float* grad_code, float* grad_u) {
-  Block b = carve(arch, scratch);
+                    const float* acts, const float* grad_sdf, const float* grad_rgb, const float* grad_logits,
+                    float* scratch, float* g, float* grad_code, float* grad_u) {
+  // The forward's activations when it kept them (read only below), else recomputed into the scratch.
+  Block b = carve(arch, scratch, const_cast<float*>(acts));
   const bool sem = grad_logits != nullptr;
-  block_run(arch, u, code, n, prep, b, true, sem);
+  if (acts == nullptr) block_run(arch, u, code, n, prep, b, true, sem);
   const int bw = 3 * arch.bins, G = arch.feature, gi8 = pad8(arch.geo.in[0]), hi8 = pad8(arch.color.in[0]);
   const int go8 = pad8(1 + G), co8 = pad8(3);
   // ColorNet, through the sigmoid (rgb' = rgb (1 - rgb)).

@@ -109,6 +109,16 @@ void prepare(const Arch& arch, const float* weights, float* prepared) {
     }
 }
 
+int64_t act_floats(const Arch& arch) {  // carve() in field_block.inc: blob, z, then every net's activations
+  int64_t widths = 2 * pad8(3 * arch.bins);
+  for (const Net* net : {&arch.geo, &arch.color, &arch.sem}) {
+    if (net->n_layers == 0) continue;
+    widths += pad8(net->in[0]);
+    for (int j = 0; j < net->n_layers; ++j) widths += pad8(net->out[j]);
+  }
+  return int64_t(kBlock) * widths;
+}
+
 int64_t scratch_floats(const Arch& arch) {  // carve() in field_block.inc takes these widths
   int64_t widths = 2 * pad8(3 * arch.bins) + pad8(arch.color.in[0]) + pad8(arch.geo.in[0]);
   int mw = 0;
@@ -136,7 +146,8 @@ const BlockKernels& kernels() {
 const char* isa_in_use() { return kernels().isa; }
 
 void forward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, int64_t n, const float* table,
-                 const float* weights, float* code, float* sdf, float* rgb, float* logits, float* jac, int n_threads) {
+                 const float* weights, float* code, float* sdf, float* rgb, float* logits, float* jac, float* acts,
+                 int n_threads) {
   if (n == 0) return;
   if (jac != nullptr)
     hashgrid::forward_jacobian_cpu(lay, u, n, table, code, jac, n_threads);
@@ -155,14 +166,17 @@ void forward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, 
     for (int64_t blk = 0; blk < n_blocks; ++blk) {
       const int64_t p0 = blk * kBlock;
       const int m = static_cast<int>(std::min<int64_t>(kBlock, n - p0));
-      k.forward(arch, u + 3 * p0, code + p0 * arch.lf, m, prep.data(), scratch.data(), sdf + p0,
+      float* block_acts = acts != nullptr ? acts + blk * act_floats(arch) : nullptr;
+      // A short last block leaves rows unwritten: zeros there, so the saved activations are all defined.
+      if (block_acts != nullptr && m < kBlock) std::memset(block_acts, 0, sizeof(float) * size_t(act_floats(arch)));
+      k.forward(arch, u + 3 * p0, code + p0 * arch.lf, m, prep.data(), scratch.data(), block_acts, sdf + p0,
                 rgb + 3 * p0, logits != nullptr ? logits + p0 * C : nullptr);
     }
   }
 }
 
 void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, int64_t n, const float* table,
-                  const float* weights, const float* code, const float* jac, const float* grad_sdf,
+                  const float* weights, const float* code, const float* jac, const float* acts, const float* grad_sdf,
                   const float* grad_rgb,
                   const float* grad_logits, float* grad_weights, float* grad_table, uint8_t* touched, float* grad_u,
                   int n_threads) {
@@ -191,7 +205,8 @@ void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u,
       const int64_t end = std::min<int64_t>(n, (g + 1) * kGroup);
       for (int64_t p0 = g * kGroup; p0 < end; p0 += kBlock) {
         const int m = static_cast<int>(std::min<int64_t>(kBlock, end - p0));
-        k.backward(arch, u + 3 * p0, code + p0 * arch.lf, m, prep.data(), grad_sdf ? grad_sdf + p0 : nullptr,
+        k.backward(arch, u + 3 * p0, code + p0 * arch.lf, m, prep.data(),
+                   acts != nullptr ? acts + (p0 / kBlock) * act_floats(arch) : nullptr, grad_sdf ? grad_sdf + p0 : nullptr,
                    grad_rgb ? grad_rgb + 3 * p0 : nullptr, gl ? gl + p0 * C : nullptr, scratch.data(), gw,
                    grad_code.data() + p0 * arch.lf, du_blob.data() + 3 * p0);
       }
