@@ -522,12 +522,50 @@ def loop_payoff_table(d: dict) -> list[str]:
                   "edge error cm (median)", "detection ms/query", "PGO + update ms/loop"], rows)
 
 
+def field_table(d: dict) -> list[str]:
+    """bench_field.json: the fused native field against its torch twin, forward + backward (issue 29: >= 3x on the
+    tracking and mapping cases)."""
+    labels = {"tracking": "tracking: 1024 x 43 points, frozen map, dL/dx",
+              "mapping": "mapping: 2048 x 43 points, table + weights + x",
+              "tracking_cpu_preset": "the cpu preset's tracking batch: 256 x 23",
+              "mapping_cpu_preset": "the cpu preset's mapping batch: 1280 x 23",
+              "mapping_semantic": "mapping with SemNet (20 classes): 2048 x 43"}
+    s = d["summary"]
+    rows = []
+    for name, c in d["cases"].items():
+        target = f">= 3x: {verdict(c['speedup'] >= 3)}" if name in ("tracking", "mapping") else ""
+        rows.append([labels.get(name, name), f(c["native_ms"], 1, " ms"), f(c["torch_ms"], 1, " ms"),
+                     f(c["speedup"], 2, "x"), f(c.get("speedup_cpu_time"), 2, "x"), f"{c['max_rel_err']:.1e}", target])
+    rows.append([f"({s['threads']} threads, {s['isa']} block kernels)", "", "", "", "", "", ""])
+    return table(["case", "fused native", "torch twin", "speedup (wall, best of N)", "speedup (process CPU time)",
+                  "largest relative difference", "target"], rows)
+
+
+def field_slam_table(d: dict) -> list[str]:
+    """bench_field_slam.json: the cpu preset with the fused field and with the twin, side by side per seed (issue
+    29: frames/s >= 1.6x, ATE within the seed spread, peak memory not higher)."""
+    rows = []
+    for seq, s in d["summary"].items():
+        fps = ", ".join(f"{a:.2f}/{b:.2f}" for a, b in zip(s["fps"]["native"], s["fps"]["torch"]))
+        ate = ", ".join(f"{a:.2f}/{b:.2f}" for a, b in zip(s["ate_cm"]["native"], s["ate_cm"]["torch"]))
+        label = {"7scenes": f"7-Scenes RedKitchen, frames {d.get('frames_7scenes', '')}",
+                 "synth": "default synthetic scene, 300 frames"}.get(seq, seq)
+        r = s["fps_ratio_mean"]
+        rows.append([label, fps, f"{r:.3f} (>= 1.6: {verdict(r >= 1.6)})", ate,
+                     f"{s['ate_cm_mean']['native']:.2f} / {s['ate_cm_mean']['torch']:.2f}",
+                     f"{s['peak_rss_mb']['native']:.0f} / {s['peak_rss_mb']['torch']:.0f} MB"])
+    return table(["sequence", "frames/s native / twin (per seed)", "ratio (mean)", "ATE cm native / twin (per seed)",
+                  "ATE mean", "peak RSS native / twin"], rows)
+
+
 # ---------------------------------------------------------------------------------------------- assembly
 # (title, the JSON files it reads, the function that makes its table)
 TABLES = [
     ("SLAM: accuracy and throughput beside Open3D", ["bench_slam.json"], slam_table),
     ("Hash-grid kernel", ["bench_hashgrid.json"], hashgrid_table),
     ("Ray-sampling kernel", ["bench_raysample.json"], raysample_table),
+    ("Fused field kernel", ["bench_field.json"], field_table),
+    ("The fused field in the SLAM", ["bench_field_slam.json"], field_slam_table),
     ("Pose graph against GTSAM", ["bench_posegraph.json"], posegraph_table),
     ("Loop detection: latent codes against the baselines", ["bench_loops_latent.json"], loops_table),
     ("Data layer, synthetic camera, mesh metric floor",
