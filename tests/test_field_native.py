@@ -92,7 +92,13 @@ def _assert_close(a: dict, b: dict, rtol: float) -> None:
 @needs_field
 @pytest.mark.parametrize("arch", list(ARCHS))
 @pytest.mark.parametrize("path", ["mapping", "tracking", "functional"])
-def test_fused_matches_twin_forward_and_backward(arch, path):
+@pytest.mark.parametrize("kept", [False, True], ids=["recompute", "kept"])
+def test_fused_matches_twin_forward_and_backward(arch, path, kept, monkeypatch):
+    # kept: the forward keeps the activations and (tracking) the codes' Jacobian for the backward
+    from slc2.ops import field as fused
+
+    monkeypatch.setattr(fused, "KEEP_ACTIVATIONS", kept)
+    monkeypatch.setattr(fused, "TRACKING_JACOBIAN", kept)
     field = _field(ARCHS[arch])
     x = _points(3000, seed=3)
     nat, twin = _step(field, "cpu", x, path), _step(field, "torch", x, path)
@@ -134,7 +140,7 @@ def test_fused_results_do_not_depend_on_the_thread_count():
         torch.set_num_threads(threads)
     for path in one:
         for k in one[path]:
-            if path == "mapping" and k == "grad_x":
+            if k == "grad_x":
                 # the hash grid's dL/dx sums its levels' partials per thread (hashgrid.h); the rest is fixed-order
                 torch.testing.assert_close(one[path][k], two[path][k], rtol=1e-6, atol=1e-6)
             else:
@@ -164,11 +170,11 @@ def test_torch_library_registration():
     from slc2.ops.field import field_arch, pack_weights
     from slc2.ops.hashgrid import _Levels
 
-    for name in ("semantic", "odd"):
-        _opcheck(_field(ARCHS[name]), field_arch, pack_weights, _Levels)
+    for name, combos in (("semantic", ((False, False), (True, True))), ("odd", ((False, True),))):
+        _opcheck(_field(ARCHS[name]), combos, field_arch, pack_weights, _Levels)
 
 
-def _opcheck(field, field_arch, pack_weights, _Levels):
+def _opcheck(field, combos, field_arch, pack_weights, _Levels):
     c = field.cfg
     arch = field_arch(field.grid.n_output_dims, c.oneblob_bins, c.geo_feature, c.hidden, c.geo_layers,
                       c.color_layers, c.sem_layers, c.n_classes)
@@ -176,7 +182,7 @@ def _opcheck(field, field_arch, pack_weights, _Levels):
     u = field.normalise(_points(40, seed=2)).detach().requires_grad_(True)
     weights = pack_weights([field.geo, field.color, field.sem]).detach().requires_grad_(True)
     layout = [list(lv.scale), list(lv.resolution), list(lv.offset), list(lv.size)]
-    for want_jac, keep_acts in ((False, False), (False, True), (True, True)):
+    for want_jac, keep_acts in combos:
         table = field.grid.params.detach().clone().requires_grad_(not want_jac)
         torch.library.opcheck(torch.ops.slc2.field.default,
                               (u, table, weights, *layout, arch, True, want_jac, keep_acts))

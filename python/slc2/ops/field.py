@@ -11,6 +11,11 @@ dL/dweights and dL/dtable in one pass over blocks of 32 points that keep their a
 ``bias``, GeomNet, ColorNet, SemNet in that order), concatenated with ``torch.cat`` so autograd hands each
 parameter its share of the gradient.
 
+What the forward keeps for the backward: the codes ``[N, L*F]``; on request (the op's ``keep_acts``) every
+block's activations, read back instead of recomputed; on request (``want_jac``, with a frozen table) the codes'
+Jacobian ``d code / du`` ``[N, L*F, 3]``, so that dL/du needs no second sweep of the table. :func:`fused_field`
+asks for neither (:data:`KEEP_ACTIVATIONS`, :data:`TRACKING_JACOBIAN`: measured slower in the SLAM).
+
 Numerics: the same function as the twin up to float summation order (the kernels' orders are fixed and do not
 depend on the thread count; csrc/field/field.h), and ``exp`` to ~2 ulp. ReLU of a NaN gives 0 here (torch:
 NaN); the SLAM's inputs are finite (it validates each frame).
@@ -32,6 +37,14 @@ from .. import _backend
 from .hashgrid import HashGrid, _Levels
 
 __all__ = ["field_arch", "fused_field", "pack_weights"]
+
+# What the forward keeps beyond the codes (the op takes both as arguments; these are fused_field's choice). Both
+# are off: in the SLAM each call allocates them afresh (1.4 kB of activations and 384 B of Jacobian a point), and
+# the page faults of those buffers cost more than the recompute they save. 7-Scenes 0:120, cpu preset, two runs
+# side by side (2026-12-22): both on 1.89 frames/s (twin 2.19), activations off 2.30, both off 2.33 (map 230 /
+# track 177 ms a frame); in isolation (bench_field) keeping them was 5-20 % faster (benchmarks/history/kernels.md).
+KEEP_ACTIVATIONS = False
+TRACKING_JACOBIAN = False
 
 
 def pack_weights(nets: list[nn.Module | None]) -> torch.Tensor:
@@ -180,7 +193,8 @@ class _FieldAccum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, weights, param, lv: _Levels, arch, semantics, touched):
-        code, sdf, rgb, logits, jac, acts = _forward(u, param.detach(), weights, lv, arch, semantics, keep_acts=True)
+        code, sdf, rgb, logits, jac, acts = _forward(u, param.detach(), weights, lv, arch, semantics,
+                                                     keep_acts=KEEP_ACTIVATIONS)
         ctx.save_for_backward(u, weights, code, jac, acts)
         ctx.param, ctx.lv, ctx.arch, ctx.touched = param, lv, arch, touched
         if not semantics:
@@ -225,7 +239,8 @@ def fused_field(u: torch.Tensor, grid: HashGrid, weights: torch.Tensor, arch: li
     else:
         # The table is constant here: a backward to u alone (tracking) reads the forward's Jacobian of the codes.
         grad = torch.is_grad_enabled() and (u.requires_grad or weights.requires_grad or params.requires_grad)
-        want_jac = grad and u.requires_grad and not params.requires_grad
+        want_jac = TRACKING_JACOBIAN and grad and u.requires_grad and not params.requires_grad
+        grad = grad and KEEP_ACTIVATIONS
         sdf, rgb, logits, *_ = torch.ops.slc2.field(u, params, weights, *(list(a) for a in (
             lv.scale, lv.resolution, lv.offset, lv.size)), arch, semantics, want_jac, grad)
     return sdf, rgb, (logits if semantics else None)
