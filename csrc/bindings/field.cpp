@@ -29,6 +29,29 @@ const T* borrow_const(const py::object& obj, const char* name, std::vector<py::s
   return keep->data();
 }
 
+// What both calls check: threads, shapes, the level layout against the table, the architecture against the
+// weights and the codes.
+struct Checked {
+  py::ssize_t n;
+  hashgrid::Layout lay;
+  field::Arch arch;
+};
+
+Checked check_inputs(const carray<float>& u, const carray<float>& table, const carray<float>& scale,
+                     const carray<uint32_t>& res, const carray<uint32_t>& offset, const carray<uint32_t>& size,
+                     const carray<float>& weights, const std::vector<int>& arch_sizes, const carray<float>& code,
+                     int n_threads) {
+  if (n_threads < 1) throw std::invalid_argument("n_threads: expected >= 1");
+  check_shape(u, "u", {-1, 3});
+  check_shape(table, "table", {-1, -1});
+  Checked in{u.shape(0), hashgrid_layout(scale, res, offset, size, table.shape(0), static_cast<int>(table.shape(1))),
+             arch_from(arch_sizes, weights)};
+  if (in.arch.lf != in.lay.n_levels * in.lay.n_features)
+    throw std::invalid_argument("arch: L*F differs from the table's");
+  check_shape(code, "code", {in.n, in.arch.lf});
+  return in;
+}
+
 }  // namespace
 
 void bind_field(py::module_& m) {
@@ -38,15 +61,10 @@ void bind_field(py::module_& m) {
          const carray<uint32_t>& offset, const carray<uint32_t>& size, const carray<float>& weights,
          const std::vector<int>& arch_sizes, carray<float> code, carray<float> sdf, carray<float> rgb,
          py::object logits, py::object jac, py::object acts, int n_threads) {
-        if (n_threads < 1) throw std::invalid_argument("n_threads: expected >= 1");
-        check_shape(u, "u", {-1, 3});
-        const py::ssize_t n = u.shape(0);
-        check_shape(table, "table", {-1, -1});
-        const hashgrid::Layout lay =
-            hashgrid_layout(scale, res, offset, size, table.shape(0), static_cast<int>(table.shape(1)));
-        const field::Arch arch = arch_from(arch_sizes, weights);
-        if (arch.lf != lay.n_levels * lay.n_features) throw std::invalid_argument("arch: L*F differs from the table's");
-        check_shape(code, "code", {n, arch.lf});
+        const Checked in = check_inputs(u, table, scale, res, offset, size, weights, arch_sizes, code, n_threads);
+        const py::ssize_t n = in.n;
+        const hashgrid::Layout& lay = in.lay;
+        const field::Arch& arch = in.arch;
         check_shape(sdf, "sdf", {n});
         check_shape(rgb, "rgb", {n, 3});
         carray<float> lg_arr;
@@ -73,19 +91,13 @@ void bind_field(py::module_& m) {
       [](const carray<float>& u, const carray<float>& table, const carray<float>& scale, const carray<uint32_t>& res,
          const carray<uint32_t>& offset, const carray<uint32_t>& size, const carray<float>& weights,
          const std::vector<int>& arch_sizes, const carray<float>& code, py::object jac, py::object acts,
-         py::object grad_sdf,
-         py::object grad_rgb,
-         py::object grad_logits, py::object grad_weights, py::object grad_table, py::object touched,
+         py::object grad_sdf, py::object grad_rgb, py::object grad_logits, py::object grad_weights,
+         py::object grad_table, py::object touched,
          py::object grad_u, int n_threads) {
-        if (n_threads < 1) throw std::invalid_argument("n_threads: expected >= 1");
-        check_shape(u, "u", {-1, 3});
-        const py::ssize_t n = u.shape(0);
-        check_shape(table, "table", {-1, -1});
-        const hashgrid::Layout lay =
-            hashgrid_layout(scale, res, offset, size, table.shape(0), static_cast<int>(table.shape(1)));
-        const field::Arch arch = arch_from(arch_sizes, weights);
-        if (arch.lf != lay.n_levels * lay.n_features) throw std::invalid_argument("arch: L*F differs from the table's");
-        check_shape(code, "code", {n, arch.lf});
+        const Checked in = check_inputs(u, table, scale, res, offset, size, weights, arch_sizes, code, n_threads);
+        const py::ssize_t n = in.n;
+        const hashgrid::Layout& lay = in.lay;
+        const field::Arch& arch = in.arch;
         const py::ssize_t C = arch.has_sem ? arch.sem.width_out() : 0;
         carray<float> j_arr, gs_arr, gr_arr, gl_arr, gw_arr, gt_arr, gu_arr;
         carray<uint8_t> t_arr;
@@ -102,12 +114,11 @@ void bind_field(py::module_& m) {
         float* gu = borrow_mutable(grad_u, "grad_u", {n, 3}, &gu_arr);
         py::gil_scoped_release nogil;
         field::backward_cpu(lay, arch, u.data(), n, table.data(), weights.data(), code.data(), jc, ac, gs, gr, gl, gw,
-                            gt,
-                            tc,
-                            gu, n_threads);
+                            gt, tc, gu, n_threads);
       },
       py::arg("u"), py::arg("table"), py::arg("scale"), py::arg("resolution"), py::arg("offset"), py::arg("size"),
-      py::arg("weights"), py::arg("arch"), py::arg("code"), py::arg("jac"), py::arg("acts"), py::arg("grad_sdf"), py::arg("grad_rgb"),
+      py::arg("weights"), py::arg("arch"), py::arg("code"), py::arg("jac"), py::arg("acts"), py::arg("grad_sdf"),
+      py::arg("grad_rgb"),
       py::arg("grad_logits"), py::arg("grad_weights"), py::arg("grad_table"), py::arg("touched"), py::arg("grad_u"),
       py::arg("n_threads"),
       "Fused field backward on the CPU: grad_weights [W] and grad_u [N, 3] overwritten, grad_table [E, F] added "

@@ -86,9 +86,8 @@ void forward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, 
 // grad_table, the hash part of dL/du is sum_k dL/dcode_k jac_k (per point, codes in order) instead of the table sweep.
 void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, int64_t n, const float* table,
                   const float* weights, const float* code, const float* jac, const float* acts, const float* grad_sdf,
-                  const float* grad_rgb,
-                  const float* grad_logits, float* grad_weights, float* grad_table, uint8_t* touched, float* grad_u,
-                  int n_threads);
+                  const float* grad_rgb, const float* grad_logits, float* grad_weights, float* grad_table,
+                  uint8_t* touched, float* grad_u, int n_threads);
 
 // The per-block kernels, built once per instruction set (field_block.inc).
 struct BlockKernels {

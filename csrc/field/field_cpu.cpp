@@ -177,9 +177,8 @@ void forward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, 
 
 void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u, int64_t n, const float* table,
                   const float* weights, const float* code, const float* jac, const float* acts, const float* grad_sdf,
-                  const float* grad_rgb,
-                  const float* grad_logits, float* grad_weights, float* grad_table, uint8_t* touched, float* grad_u,
-                  int n_threads) {
+                  const float* grad_rgb, const float* grad_logits, float* grad_weights, float* grad_table,
+                  uint8_t* touched, float* grad_u, int n_threads) {
   if (grad_weights != nullptr) std::memset(grad_weights, 0, sizeof(float) * size_t(arch.n_weights));
   if (grad_u != nullptr) std::memset(grad_u, 0, sizeof(float) * 3 * size_t(n));
   if (n == 0) return;
@@ -206,7 +205,8 @@ void backward_cpu(const hashgrid::Layout& lay, const Arch& arch, const float* u,
       for (int64_t p0 = g * kGroup; p0 < end; p0 += kBlock) {
         const int m = static_cast<int>(std::min<int64_t>(kBlock, end - p0));
         k.backward(arch, u + 3 * p0, code + p0 * arch.lf, m, prep.data(),
-                   acts != nullptr ? acts + (p0 / kBlock) * act_floats(arch) : nullptr, grad_sdf ? grad_sdf + p0 : nullptr,
+                   acts != nullptr ? acts + (p0 / kBlock) * act_floats(arch) : nullptr,
+                   grad_sdf ? grad_sdf + p0 : nullptr,
                    grad_rgb ? grad_rgb + 3 * p0 : nullptr, gl ? gl + p0 * C : nullptr, scratch.data(), gw,
                    grad_code.data() + p0 * arch.lf, du_blob.data() + 3 * p0);
       }
