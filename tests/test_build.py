@@ -101,7 +101,7 @@ def test_module_without_ceres_builds_and_reports_it(tmp_path):
     assert info.returncode == 0, info.stderr
     rep = json.loads(info.stdout)
     assert rep["native"]["loaded"] and rep["native"]["features"]["ceres"] is False
-    assert rep["native"]["features"]["parts"] == ["hashgrid", "raysample"]
+    assert rep["native"]["features"]["parts"] == ["hashgrid", "raysample", "field"]
     assert rep["backends"]["posegraph"]["default"] == "torch"
     assert "ceres" not in rep["backends"]["posegraph"]["available"]
     assert rep["backends"]["hashgrid"]["default"] == "cpu"

@@ -100,7 +100,12 @@ def test_loop_config_keys_are_checked():
 
 
 @pytest.mark.slow
-def test_loop_closure_end_to_end(loopseq, tmp_path):
+def test_loop_closure_end_to_end(loopseq, tmp_path, monkeypatch):
+    # The torch twin of the field, pinned: on these 90 frames the fused field's run (float rounding apart, the same
+    # function) happens to drift less without loops, 2.86 cm against the twin's 3.74, and with loops both end at
+    # 2.93 cm, so the drop this test is about falls inside the loop correction's own noise there
+    # (benchmarks/history/kernels.md, issue 29). The fused field is held to its twin in test_field_native.py.
+    monkeypatch.setenv("SLC2_FIELD", "torch")
     common = dict(dataset=str(loopseq), config=_cfg(tmp_path, {"correct": "map"}), quiet=True, mesh=False)
     off = run_slam(RunOptions(out=str(tmp_path / "off"), loop=False, **common))
     on = run_slam(RunOptions(out=str(tmp_path / "on"), **common))

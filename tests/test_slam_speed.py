@@ -62,7 +62,12 @@ def test_run_profile_writes_profile_json(seq, tmp_path):
     prof = json.loads((out / "profile.json").read_text())
     assert prof["profiled_frames"] == 5  # frames 1-5 of every 50
     assert prof["frames"] == rep["frames"] - 5  # the phase table covers the frames the profiler left alone
-    for key in ("track/encode", "track/encode.backward", "track/mlp", "map/mlp.backward", "map/optim"):
+    from slc2 import _backend
+
+    # The fused field is one op (one category); the twin splits it into the hash grid and the MLPs.
+    field = ["field"] if _backend.field_backend("cpu") == "cpu" else ["encode", "mlp"]
+    keys = [f"{ph}/{c}{bw}" for ph in ("track", "map") for c in field for bw in ("", ".backward")]
+    for key in (*keys, "map/optim"):
         assert prof["ops"][key]["ms_per_frame"] > 0, key
     assert set(prof["phases"]) >= {"track", "map", "read"}
     # Without --profile there is no profile.json, and a rerun removes a stale one.

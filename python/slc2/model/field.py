@@ -147,7 +147,13 @@ class SceneField(nn.Module):
         """
         semantics = semantics and self.sem is not None
         impl = backend if backend is not None else _backend.field_backend(x.device.type)
-        if impl == "cpu" and x.dtype == torch.float32 and self.grid.backend in (None, "cpu"):
+        if impl not in ("cpu", "torch"):
+            raise ValueError(f"backend: expected 'cpu', 'torch' or None, got {backend!r}")
+        if impl == "cpu" and "cpu" not in _backend.available("field"):
+            raise ValueError("backend 'cpu': the native module has no fused field "
+                             f"({_backend.native().error or 'built without the field part'})")
+        # float64, CUDA tensors or a grid pinned to another backend: the twin, which computes the same thing
+        if impl == "cpu" and x.device.type == "cpu" and x.dtype == torch.float32 and self.grid.backend in (None, "cpu"):
             with record_function("slc2/field"):
                 c = self.cfg
                 arch = field_arch(self.grid.n_output_dims, c.oneblob_bins, c.geo_feature, c.hidden, c.geo_layers,
@@ -158,8 +164,6 @@ class SceneField(nn.Module):
             if logits is not None:
                 out["logits"] = logits
             return out
-        if impl not in ("cpu", "torch"):
-            raise ValueError(f"backend: expected 'cpu', 'torch' or None, got {backend!r}")
         sdf, feat, blob = self.geometry(x)
         with record_function("slc2/mlp"):
             head_in = torch.cat([blob, feat], dim=-1)

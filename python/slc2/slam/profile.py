@@ -60,6 +60,7 @@ CATEGORIES = {
     "raygen": "ray generation and sampling along rays",
     "encode": "hash-grid encoding (and OneBlob)",
     "mlp": "GeomNet, ColorNet, SemNet",
+    "field": "the fused field: hash codes, OneBlob and the MLPs in one native op (SLC2_FIELD=native)",
     "render": "SDF to weights, compositing",
     "loss": "loss terms",
     "optim": "optimiser steps and gradient zeroing",
